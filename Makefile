@@ -1,0 +1,42 @@
+# Every target bootstraps .venv on a fresh machine; nothing else needs installing.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+CONFIG ?= experiments/default.toml
+OUT    ?=
+PYTEST_ARGS ?=
+
+.PHONY: venv test lint bench-env bench-networks bench-train train eval-noise clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[dev,plot]"
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+lint: $(STAMP)
+	$(PY) -m ruff check bac envs experiments tests
+
+bench-env: $(STAMP)
+	$(PY) experiments/bench_env.py
+
+bench-networks: $(STAMP)
+	$(PY) experiments/bench_networks.py
+
+bench-train: $(STAMP)
+	$(PY) experiments/bench_train.py
+
+train: $(STAMP)
+	$(PY) -m bac train --config $(CONFIG) $(if $(OUT),--out $(OUT),)
+
+eval-noise: $(STAMP)
+	$(PY) -m bac eval-noise $(if $(OUT),--out $(OUT),)
+
+clean:
+	rm -rf $(VENV) .pytest_cache

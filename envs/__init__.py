@@ -1,0 +1,1 @@
+"""envs: MJX differential-drive robot environments with depth vision (knows nothing of bac)."""
