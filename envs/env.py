@@ -1,0 +1,401 @@
+"""The functional environment: static ``Env`` (config, models, tables) + dynamic ``EnvState``.
+
+``reset(key, pose=None) -> (state, obs)`` and ``step(state, action) -> (state, obs, reward,
+done, info)`` are pure functions of their arguments (jit/vmap-able; batch with ``jax.vmap``).
+``step`` auto-resets: where ``done``, the returned state/obs are a fresh episode's, and
+``info`` describes the step that just ended (``final_obs``, ``pose``, ``depth`` before reset).
+
+Physics: each 0.1 s control step runs ``substeps`` ``mjx.step`` calls; the velocity targets are
+recomputed from the current yaw every substep. Collision is any lidar beam < 0.21 m, which
+fires before the chassis (radius 0.18 m) touches a wall at the commanded speeds.
+
+Mapping hook: a ``mapper`` with ``init(key, walls, pose, lidar) -> map_state`` and
+``update(key, map_state, pose, lidar) -> (map_state, entropy, metrics)`` (metrics: dict of
+scalars, merged into ``info``; ``map_info_gain`` also feeds the ``explore`` reward). Its entropy
+feeds the reward's H. By default (``mapping=True``) it is ``envs.mapping.Mapper`` built from the
+world and the ``map_cell_size`` / ``odometry_noise`` overrides; ``make(..., mapper=...)`` swaps
+in another. With ``mapping=False`` ``state.map_state`` is ``()`` and ``state.map_entropy`` is
++inf (the H term is 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs import mapping, rewards, robot, sensors, worlds
+
+# (v m/s, omega rad/s) per action: 0 forward, 1 left, 2 right.
+ACTION_PRESETS = {
+    "paper": ((0.10, 0.0), (0.05, 0.3), (0.05, -0.3)),
+    "gym-gazebo-camera": ((0.20, 0.0), (0.05, 0.2), (0.05, -0.2)),
+}
+RESOLUTION = 32
+FOVY_DEG = 60.0
+NEAR, FAR = 0.05, 8.0
+WORLDS = ("circuit2", "empty", "maze")
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Resolved environment settings (every field can be overridden in ``envs.make``).
+
+    world: "circuit2" | "empty" | "maze". actions / rewards: preset names.
+    max_steps: episode length cap (truncation). substeps: physics steps per 0.1 s control step.
+    spawn: "random" (sampled free pose) | "start" (the world's start pose).
+    clearance: minimum distance (m) from a spawned robot centre to any wall.
+    collision_distance: lidar range (m) below which the step is a collision.
+    lidar_beams / lidar_max_range: beam count over 270 degrees, max range (m).
+    spawn_table: fixed worlds only: number of random spawn poses drawn once (seed 0) with their
+    observations rendered once, so a reset costs no rendering (0: sample and render each reset).
+    size: interior side (m) of the ``empty`` room. maze_cells / maze_cell: grid cells per side
+    and cell side (m) of the ``maze``. World-specific keys only apply to their world.
+    mapping: keep an occupancy map per env (``envs.mapping``; its entropy is the paper reward's
+    H and ``info`` gains map_entropy, explored_fraction, map_accuracy, pose_error,
+    map_info_gain); False drops the map state, those keys, and the cost.
+    map_cell_size: map cell side (m); the grid covers the world's extent (circuit2 at 0.05 m:
+    188 x 191 cells, one byte each per env). odometry_noise: relative std of the odometry
+    increments the map is built at (0 = the true pose).
+    """
+
+    world: str
+    actions: str = "paper"
+    rewards: str = "paper"
+    max_steps: int = 1000
+    substeps: int = 2
+    spawn: str = "random"
+    clearance: float = 0.4
+    collision_distance: float = 0.21
+    lidar_beams: int = 100
+    lidar_max_range: float = 8.0
+    spawn_table: int = 1024
+    size: float = 6.0
+    maze_cells: int = 4
+    maze_cell: float = 1.5
+    mapping: bool = True
+    map_cell_size: float = 0.05
+    odometry_noise: float = 0.05
+
+
+_WORLD_KEYS = {"size": ("empty",), "spawn_table": ("circuit2", "empty"), "maze_cells": ("maze",),
+               "maze_cell": ("maze",)}
+_CHOICES = {"actions": tuple(ACTION_PRESETS), "rewards": tuple(rewards.PRESETS),
+            "spawn": ("random", "start")}
+_INT_RANGES = {"max_steps": (1, 10**7), "substeps": (1, 20), "lidar_beams": (8, 2000),
+               "spawn_table": (0, 65536), "maze_cells": (2, 10)}
+_BOOLS = ("mapping",)
+_NONNEGATIVE = {"odometry_noise": 10.0}  # closed range [0, hi]
+_FLOAT_RANGES = {"map_cell_size": (0.0, 1.0), "clearance": (0.0, 5.0),
+                 "collision_distance": (0.0, 1.0), "lidar_max_range": (0.5, 100.0),
+                 "size": (1.0, 100.0), "maze_cell": (0.8, 10.0)}
+
+
+def _check_value(key: str, value: Any) -> Any:
+    """Type/range check of one override; returns the normalised value or raises ValueError."""
+    if key in _BOOLS:
+        if not isinstance(value, bool | np.bool_):
+            raise ValueError(f"bad value for env override {key!r}: {value!r}; expected a bool")
+        return bool(value)
+    if key in _NONNEGATIVE:
+        hi = _NONNEGATIVE[key]
+        if isinstance(value, bool) or not isinstance(value, int | float | np.number) \
+                or not math.isfinite(value) or not 0.0 <= value <= hi:
+            raise ValueError(f"bad value for env override {key!r}: {value!r}; "
+                             f"expected a number in [0, {hi}]")
+        return float(value)
+    if key in _CHOICES:
+        if value not in _CHOICES[key]:
+            raise ValueError(f"bad value for env override {key!r}: {value!r}; "
+                             f"choose one of {_CHOICES[key]}")
+        return value
+    if key in _INT_RANGES:
+        lo, hi = _INT_RANGES[key]
+        is_int = isinstance(value, int | np.integer) and not isinstance(value, bool)
+        if not is_int or not lo <= value <= hi:
+            raise ValueError(f"bad value for env override {key!r}: {value!r}; "
+                             f"expected an int in [{lo}, {hi}]")
+        return int(value)
+    lo, hi = _FLOAT_RANGES[key]
+    if isinstance(value, bool) or not isinstance(value, int | float | np.number) \
+            or not math.isfinite(value) or not lo < value <= hi:
+        raise ValueError(f"bad value for env override {key!r}: {value!r}; "
+                         f"expected a number in ({lo}, {hi}]")
+    return float(value)
+
+
+def resolve_config(name: str, **overrides) -> EnvConfig:
+    """Validate ``overrides`` for world ``name`` into an ``EnvConfig`` (ValueError names the
+    bad key)."""
+    if name not in WORLDS:
+        raise ValueError(f"unknown env {name!r}; choose one of {WORLDS}")
+    known = [f.name for f in dataclasses.fields(EnvConfig) if f.name != "world"]
+    values = {}
+    for key, value in overrides.items():
+        if key not in known:
+            raise ValueError(f"unknown env override {key!r} for {name!r}; valid: {known}")
+        if key in _WORLD_KEYS and name not in _WORLD_KEYS[key]:
+            raise ValueError(f"env override {key!r} does not apply to {name!r} (only to "
+                             f"{_WORLD_KEYS[key]!r})")
+        values[key] = _check_value(key, value)
+    cfg = EnvConfig(world=name, **values)
+    if cfg.clearance <= max(cfg.collision_distance, robot.CHASSIS_RADIUS):
+        raise ValueError(f"bad value for env override 'clearance': {cfg.clearance}; it must "
+                         f"exceed collision_distance ({cfg.collision_distance}) and the chassis "
+                         f"radius ({robot.CHASSIS_RADIUS})")
+    if cfg.rewards in rewards.NEEDS_MAPPING and not cfg.mapping:
+        raise ValueError(f"bad value for env override 'rewards': {cfg.rewards!r} reads the map; "
+                         f"it needs mapping=True")
+    if cfg.collision_distance >= cfg.lidar_max_range:
+        raise ValueError("bad value for env override 'collision_distance': it must be below "
+                         "lidar_max_range")
+    if name == "empty" and cfg.size <= 2 * cfg.clearance:
+        raise ValueError(f"bad value for env override 'size': {cfg.size}; the room must be wider "
+                         f"than 2 * clearance ({2 * cfg.clearance})")
+    if name == "maze" and cfg.maze_cell / 2 - worlds.THICKNESS / 2 <= cfg.clearance:
+        raise ValueError(f"bad value for env override 'maze_cell': {cfg.maze_cell}; half a cell "
+                         f"less half a wall must exceed clearance ({cfg.clearance})")
+    return cfg
+
+
+@jax.tree_util.register_dataclass
+@dataclass(frozen=True)
+class EnvState:
+    """Dynamic state of one env (all leaves jax arrays; batch by vmap).
+
+    qpos, qvel: [3] planar joints (x m, y m, yaw rad wrapped to [-pi, pi)) and their rates.
+    walls: [K, 5] the current walls (x, y, yaw, length, thickness).
+    key: PRNG key for auto-resets (and the mapper). t: int32 steps taken this episode.
+    episode_return: float32 sum of rewards this episode.
+    turn_history: bool [history_len], recent actions that were turns, oldest first.
+    map_state: the mapper's state (``()`` without one). map_entropy: float32 (+inf without one).
+    """
+
+    qpos: jax.Array
+    qvel: jax.Array
+    walls: jax.Array
+    key: jax.Array
+    t: jax.Array
+    episode_return: jax.Array
+    turn_history: jax.Array
+    map_state: Any
+    map_entropy: jax.Array
+
+    @property
+    def pose(self) -> jax.Array:
+        """[..., 3] robot pose (x, y, yaw)."""
+        return self.qpos
+
+
+def _make_world(cfg: EnvConfig) -> worlds.World:
+    if cfg.world == "circuit2":
+        return worlds.fixed_world("circuit2", worlds.circuit2_walls(), (0.0, 0.0, 0.0),
+                                  cfg.clearance)
+    if cfg.world == "empty":
+        return worlds.fixed_world("empty", worlds.room_walls(cfg.size), (0.0, 0.0, 0.0),
+                                  cfg.clearance)
+    return worlds.maze_world(cfg.maze_cells, cfg.maze_cell, cfg.clearance)
+
+
+class Env:
+    """A differential-drive robot world (static part); see the module docstring.
+
+    Attributes: config, num_actions (3), observation_shape (32, 32, 1), mj_model, mjx_model,
+    max_depth (m), lidar_angles ([n_beams] rad, robot frame), lidar_max_range (m),
+    world_extent (xmin, xmax, ymin, ymax) m, walls ([K, 5] for fixed worlds, None for maze),
+    num_walls (K), control_dt (s), camera (sensors.Camera), reward_preset, mapper.
+    """
+
+    num_actions = 3
+    observation_shape = (RESOLUTION, RESOLUTION, 1)
+    control_dt = 0.1
+
+    def __init__(self, config: EnvConfig, mapper=None):
+        self.config = config
+        self.mapper = mapper
+        self.world = _make_world(config)
+        self.mj_model = robot.build_model(self.world.slot_sizes, self.control_dt / config.substeps,
+                                          name=f"kobuki_{config.world}")
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self._data0 = mjx.make_data(self.mjx_model)
+        self.camera = sensors.camera_from_model(self.mj_model, "depth", RESOLUTION, NEAR, FAR)
+        self.max_depth = FAR
+        self.lidar_angles = sensors.lidar_angles(config.lidar_beams)
+        self.lidar_max_range = config.lidar_max_range
+        self.world_extent = self.world.extent
+        self.walls = self.world.fixed_walls
+        self.num_walls = int(self.world.slot_sizes.shape[0])
+        self.reward_preset = rewards.PRESETS[config.rewards]
+        if self.mapper is None and config.mapping:
+            self.mapper = self._make_mapper()
+        self._commands = np.asarray(ACTION_PRESETS[config.actions], np.float32)
+        self._spawns = self._spawn_table()
+
+    def _make_mapper(self) -> mapping.Mapper:
+        """The occupancy mapper for this world (ground truth rasterised once if walls are
+        fixed; the explored fraction then counts the free cells reachable from the start)."""
+        fixed = self.world.fixed_walls
+        try:
+            return mapping.make_mapper(
+                self.world_extent, self.lidar_angles, self.lidar_max_range, fixed_walls=fixed,
+                start=None if fixed is None else tuple(self.world.start[:2]),
+                cell_size=self.config.map_cell_size, odometry_noise=self.config.odometry_noise)
+        except ValueError as err:
+            raise ValueError(f"bad value for env override 'map_cell_size': {err}") from None
+
+    # --- physics -------------------------------------------------------------------------
+
+    def mjx_data(self, qpos, qvel, walls) -> mjx.Data:
+        """An ``mjx.Data`` with the given joints and walls, kinematics *not* yet computed."""
+        mocap_pos, mocap_quat = robot.walls_to_mocap(walls)
+        return self._data0.replace(qpos=qpos, qvel=qvel, mocap_pos=mocap_pos,
+                                   mocap_quat=mocap_quat)
+
+    def _physics(self, qpos, qvel, walls, v, omega) -> mjx.Data:
+        """Advance one control period holding the twist (v, omega); returns the last Data."""
+        d = self.mjx_data(qpos, qvel, walls)
+        for _ in range(self.config.substeps):  # few, static: unrolled
+            ctrl = robot.joint_velocity_targets(d.qpos[2], v, omega)
+            d = mjx.step(self.mjx_model, d.replace(ctrl=ctrl))
+        return d
+
+    # --- sensors -------------------------------------------------------------------------
+
+    def _depth(self, d: mjx.Data, pose):
+        return sensors.depth(self.mjx_model, d, pose, self.camera)
+
+    def _lidar(self, d: mjx.Data, pose):
+        return sensors.lidar(self.mjx_model, d, pose, self.lidar_angles, self.lidar_max_range)
+
+    def _obs(self, depth):
+        return (depth / self.max_depth)[..., None]
+
+    # --- spawns ------------------------------------------------------------------------------
+
+    def _spawn_table(self):
+        """(poses [N, 3], obs [N, 32, 32, 1]) drawn and rendered once (fixed worlds), or None."""
+        cfg = self.config
+        if self.walls is None or (cfg.spawn == "random" and cfg.spawn_table == 0):
+            return None
+        walls = jnp.asarray(self.walls)
+        if cfg.spawn == "start":
+            poses = jnp.asarray([self.world.start], jnp.float32)
+        else:
+            keys = jax.random.split(jax.random.key(0), cfg.spawn_table)
+            poses = jax.vmap(lambda k: self.world.spawn(k, walls))(keys)
+        render = jax.jit(lambda ps: jax.lax.map(lambda p: self._render(p, walls)[1], ps,
+                                                batch_size=256))
+        return poses, render(poses)
+
+    def _render(self, qpos, walls):
+        """(Data with kinematics, obs [32, 32, 1]) of a robot at rest at qpos among walls."""
+        d = mjx.kinematics(self.mjx_model, self.mjx_data(qpos, jnp.zeros(3), walls))
+        return d, self._obs(self._depth(d, qpos))
+
+    # --- API -----------------------------------------------------------------------------
+
+    def reset(self, key, pose=None):
+        """Start an episode. key: PRNG key; pose: optional [3] (x, y, yaw) instead of a spawn.
+
+        Returns (state, obs [32, 32, 1] float32 in [0, 1]).
+        """
+        k_state, k_world, k_spawn, k_map = jax.random.split(key, 4)
+        walls = self.world.walls(k_world)
+        d = None
+        if pose is None and self._spawns is not None:
+            idx = jax.random.randint(k_spawn, (), 0, self._spawns[0].shape[0])
+            qpos, obs = self._spawns[0][idx], self._spawns[1][idx]
+        else:
+            if pose is None:
+                pose = self.world.start if self.config.spawn == "start" else \
+                    self.world.spawn(k_spawn, walls)
+            pose = jnp.asarray(pose, jnp.float32)
+            if pose.shape != (3,):
+                raise ValueError(f"reset pose must have shape (3,) (x, y, yaw), got {pose.shape}")
+            qpos = pose.at[2].set(worlds.wrap_angle(pose[2]))
+            d, obs = self._render(qpos, walls)
+        map_state, entropy = (), jnp.float32(jnp.inf)
+        if self.mapper is not None:
+            if d is None:
+                d = mjx.kinematics(self.mjx_model, self.mjx_data(qpos, jnp.zeros(3), walls))
+            map_state = self.mapper.init(k_map, walls, qpos, self._lidar(d, qpos))
+            entropy = jnp.float32(1.0)  # an empty map: every cell unknown
+        state = EnvState(
+            qpos=qpos, qvel=jnp.zeros(3, jnp.float32), walls=walls, key=k_state, t=jnp.int32(0),
+            episode_return=jnp.float32(0.0),
+            turn_history=jnp.zeros(self.reward_preset.history_len, bool),
+            map_state=map_state, map_entropy=entropy,
+        )
+        return state, obs
+
+    def step(self, state: EnvState, action):
+        """One 0.1 s control step with auto-reset. action: int scalar in {0, 1, 2}.
+
+        Returns (state, obs [32, 32, 1], reward float32, done bool, info) — see CONVENTIONS for
+        the info keys; ``reward_terms`` holds every named reward term.
+        """
+        action = jnp.asarray(action, jnp.int32)
+        v, omega = robot.command_to_twist(*jnp.asarray(self._commands)[action])
+        d = self._physics(state.qpos, state.qvel, state.walls, v, omega)
+        qpos = d.qpos.at[2].set(worlds.wrap_angle(d.qpos[2]))
+        lidar = self._lidar(d, qpos)
+        depth = self._depth(d, qpos)
+        collision = jnp.min(lidar) < self.config.collision_distance
+
+        key, k_reset, k_map = jax.random.split(state.key, 3)
+        history = jnp.concatenate([state.turn_history[1:], (action != rewards.FORWARD)[None]]) \
+            if self.reward_preset.history_len else state.turn_history
+        map_state, entropy, map_metrics = state.map_state, state.map_entropy, {}
+        if self.mapper is not None:
+            map_state, entropy, map_metrics = self.mapper.update(k_map, map_state, qpos, lidar)
+        terms = self.reward_preset.terms(
+            rewards.RewardInputs(action, collision, lidar, history, entropy,
+                                 map_metrics.get("map_info_gain", jnp.float32(0.0))))
+        reward = rewards.total(terms)
+
+        t = state.t + 1
+        terminated = collision
+        truncated = (t >= self.config.max_steps) & ~terminated
+        done = terminated | truncated
+        episode_return = state.episode_return + reward
+        stepped = EnvState(qpos=qpos, qvel=d.qvel, walls=state.walls, key=key, t=t,
+                           episode_return=episode_return, turn_history=history,
+                           map_state=map_state, map_entropy=entropy)
+        obs = self._obs(depth)
+
+        fresh, fresh_obs = self.reset(k_reset)
+        new_state = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
+        info = {
+            "pose": qpos, "collision": collision, "depth": depth, "final_obs": obs,
+            "terminated": terminated, "truncated": truncated, "lidar": lidar,
+            "reward_terms": terms, "episode_return": episode_return, "episode_length": t,
+            **map_metrics,
+        }
+        return new_state, jnp.where(done, fresh_obs, obs), reward, done, info
+
+    def to_mujoco(self, state: EnvState) -> mujoco.MjData:
+        """A CPU ``mujoco.MjData`` of one (unbatched) state, mocap set, after ``mj_forward``."""
+        qpos = np.asarray(state.qpos)
+        if qpos.shape != (3,):
+            raise ValueError(f"to_mujoco takes one env's state; got qpos shape {qpos.shape}")
+        d = mujoco.MjData(self.mj_model)
+        d.qpos[:] = qpos
+        d.qvel[:] = np.asarray(state.qvel)
+        mocap_pos, mocap_quat = robot.walls_to_mocap(jnp.asarray(state.walls))
+        d.mocap_pos[:] = np.asarray(mocap_pos)
+        d.mocap_quat[:] = np.asarray(mocap_quat)
+        mujoco.mj_forward(self.mj_model, d)
+        return d
+
+
+def make(name: str, mapper=None, **overrides) -> Env:
+    """Build env ``name`` ("circuit2", "empty", "maze") with validated ``overrides``
+    (fields of ``EnvConfig``); ``mapper`` is the optional mapping hook (module docstring)."""
+    return Env(resolve_config(name, **overrides), mapper=mapper)
