@@ -1,0 +1,153 @@
+"""Losses for the Bayesian and deterministic A2C; each returns (loss, aux) with named scalars.
+
+Shapes: T is the flattened batch of transitions (rollout steps × envs), A the number of actions.
+Advantages are always held constant for the actor (``lax.stop_gradient`` inside).
+
+The KL term with negative advantages. The paper's Eq. 2 weights the whole ELBO term of each
+transition by its advantage, J = Σ_t (NLL_t + β·KL)·A_t. When advantages are negative that
+*maximises* the KL, pushing the posterior away from the prior for no reason. The default here
+(``kl_mode="once"``) applies the KL once, unweighted: J = mean_t(NLL_t·A_t) + β·KL.
+``kl_mode="literal"`` keeps Eq. 2 as written: J = mean_t((NLL_t + β·KL)·A_t).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+KL_MODES = ("once", "literal")
+LOG_EPS = 1e-8
+
+
+def _check_choice(name, value, choices):
+    if value not in choices:
+        raise ValueError(f"{name}: must be one of {choices}, got {value!r}")
+
+
+def gaussian_nll(y, mean, cov, jitter=1e-3, include_const=False):
+    """Negative log-likelihood of ``y`` under N(mean, cov + jitter·I), per row.
+
+    0.5·[(y − μ)ᵀ S⁻¹ (y − μ) + log det S] (+ 0.5·n·log 2π if include_const), S = cov + jitter·I,
+    by Cholesky (no pseudo-inverse). This is half the authors' "NLL" (they omit the 0.5). The
+    softmax covariance is singular (its rows sum to 0), hence the jitter.
+
+    Args:
+      y, mean: [..., n]. cov: [..., n, n]. jitter: > 0 (added to the diagonal).
+    Returns:
+      [...] nats.
+    """
+    n = mean.shape[-1]
+    s = cov + jitter * jnp.eye(n, dtype=cov.dtype)
+    s = 0.5 * (s + jnp.swapaxes(s, -1, -2))
+    chol = jnp.linalg.cholesky(s)
+    r = (y - mean)[..., None]
+    z = jax.scipy.linalg.solve_triangular(chol, r, lower=True)[..., 0]
+    maha = jnp.sum(z * z, axis=-1)
+    logdet = 2.0 * jnp.sum(jnp.log(jnp.diagonal(chol, axis1=-2, axis2=-1)), axis=-1)
+    out = 0.5 * (maha + logdet)
+    return out + 0.5 * n * jnp.log(2.0 * jnp.pi) if include_const else out
+
+
+def action_nll(probs_mean, probs_cov, actions, jitter=1e-3):
+    """Gaussian NLL of the one-hot action under (probs_mean, probs_cov): [T]."""
+    y = jax.nn.one_hot(actions, probs_mean.shape[-1], dtype=probs_mean.dtype)
+    return gaussian_nll(y, probs_mean, probs_cov, jitter)
+
+
+def log_prob(probs, actions):
+    """log π(a_t) from probabilities [T, A] and actions [T] (clipped away from 0)."""
+    p = jnp.take_along_axis(probs, actions[:, None].astype(jnp.int32), axis=-1)[:, 0]
+    return jnp.log(jnp.maximum(p, LOG_EPS))
+
+
+def entropy(probs):
+    """Categorical entropy per row [T] (nats)."""
+    return -jnp.sum(probs * jnp.log(jnp.maximum(probs, LOG_EPS)), axis=-1)
+
+
+def bayes_actor_loss(probs_mean, probs_cov, actions, advantages, kl, *, kl_weight=1e-3,
+                     kl_mode="once", jitter=1e-3):
+    """The paper's ELBO-weighted advantage loss (to minimise).
+
+    kl_mode="once" (default): mean_t(NLL_t · A_t) + kl_weight · KL.
+    kl_mode="literal" (Eq. 2): mean_t((NLL_t + kl_weight · KL) · A_t).
+    See the module docstring for why the default differs. A_t is stop-gradient.
+
+    Args:
+      probs_mean [T, A], probs_cov [T, A, A], actions [T] int, advantages [T], kl scalar.
+      kl_weight: β, e.g. 1/(number of transitions per epoch) for a per-datum ELBO, or the
+        authors' 1e-3.
+    """
+    _check_choice("kl_mode", kl_mode, KL_MODES)
+    adv = lax.stop_gradient(advantages)
+    nll = action_nll(probs_mean, probs_cov, actions, jitter)
+    if kl_mode == "once":
+        pg = jnp.mean(nll * adv)
+        loss = pg + kl_weight * kl
+    else:
+        pg = jnp.mean((nll + kl_weight * kl) * adv)
+        loss = pg
+    aux = {"loss": loss, "nll": jnp.mean(nll), "kl": kl, "kl_term": kl_weight * kl,
+           "pg": pg, "advantage": jnp.mean(adv), "entropy": jnp.mean(entropy(probs_mean))}
+    return loss, aux
+
+
+def authors_actor_loss(probs_mean, probs_cov, actions, advantages, kl, *, kl_weight=1e-3,
+                       jitter=1e-3):
+    """The authors' actor loss: 0.5·(NLL_authors + kl_weight·KL) + mean_t[A_t·(−log p(a_t))].
+
+    NLL_authors = (y − p)ᵀ S⁻¹ (y − p) + log det S averaged over t (= 2·``action_nll``); the
+    advantage does not weight the NLL. Use with ``variational.kl(form="authors")`` to match them.
+    """
+    adv = lax.stop_gradient(advantages)
+    nll = jnp.mean(action_nll(probs_mean, probs_cov, actions, jitter))  # = 0.5·NLL_authors
+    pg = jnp.mean(adv * -log_prob(probs_mean, actions))
+    loss = nll + 0.5 * kl_weight * kl + pg
+    aux = {"loss": loss, "nll": nll, "kl": kl, "kl_term": 0.5 * kl_weight * kl, "pg": pg,
+           "advantage": jnp.mean(adv), "entropy": jnp.mean(entropy(probs_mean))}
+    return loss, aux
+
+
+def det_actor_loss(probs, actions, advantages, *, entropy_coef=0.01):
+    """DET A2C actor loss: mean_t(−A_t log π(a_t)) − entropy_coef · mean entropy."""
+    adv = lax.stop_gradient(advantages)
+    pg = jnp.mean(-adv * log_prob(probs, actions))
+    ent = jnp.mean(entropy(probs))
+    loss = pg - entropy_coef * ent
+    return loss, {"loss": loss, "pg": pg, "entropy": ent, "advantage": jnp.mean(adv)}
+
+
+def det_critic_loss(values, returns):
+    """0.5·mean_t (R_t − V_t)² (returns held constant)."""
+    err = lax.stop_gradient(returns) - values
+    loss = 0.5 * jnp.mean(err * err)
+    return loss, {"loss": loss, "value_mse": 2.0 * loss, "value": jnp.mean(values)}
+
+
+def bayes_critic_loss(value_mean, value_var, returns, kl, *, kl_weight=1e-3, jitter=1e-3):
+    """Gaussian NLL of the return under N(value_mean, value_var + jitter) + kl_weight · KL.
+
+    NLL_t = 0.5·[(R_t − μ_t)² / s_t + log s_t], s_t = value_var + jitter (no 2π constant).
+    """
+    r = lax.stop_gradient(returns)
+    s = value_var + jitter
+    nll = 0.5 * ((r - value_mean) ** 2 / s + jnp.log(s))
+    loss = jnp.mean(nll) + kl_weight * kl
+    aux = {"loss": loss, "nll": jnp.mean(nll), "kl": kl, "kl_term": kl_weight * kl,
+           "value_mse": jnp.mean((r - value_mean) ** 2), "value_var": jnp.mean(value_var),
+           "value": jnp.mean(value_mean)}
+    return loss, aux
+
+
+def a2c_loss(probs, values, actions, returns, *, value_coef=0.5, entropy_coef=0.01):
+    """Combined DET A2C loss for a shared optimiser: actor + value_coef · 2·critic_loss − ent.
+
+    Advantages A_t = R_t − V_t (stop-gradient for the actor term).
+    """
+    adv = lax.stop_gradient(returns - values)
+    actor, a_aux = det_actor_loss(probs, actions, adv, entropy_coef=entropy_coef)
+    critic, c_aux = det_critic_loss(values, returns)
+    loss = actor + value_coef * 2.0 * critic
+    return loss, {"loss": loss, "pg": a_aux["pg"], "entropy": a_aux["entropy"],
+                  "value_mse": c_aux["value_mse"], "advantage": a_aux["advantage"]}

@@ -1,0 +1,342 @@
+"""The paper's actor and critic, Bayesian (moment-propagating) and deterministic.
+
+Layouts (``make_actor(layout=...)``), input [B, 32, 32, 1]:
+- "authors" (their TF code, DESIGN §5.2): 10 convs, channels [32,32,32,32,64,64,64,128,128,128],
+  kernels [5,3,3,3,3,3,3,3,3,1], no biases; conv1 VALID (32→28), the rest SAME; each conv is
+  followed by ELU then batch norm; 2×2/2 SAME max-pools after convs 1,3,5,7,9 (28→14→7→4→2→1);
+  dropout 0.2 after pools 2–5; conv10 gives 1×1×128; Bayesian FC 128→3; softmax.
+- "paper" (the paper's text): 3×32 5×5, 3×64 3×3, 3×128 1×1, FC. The text names no pooling;
+  we pool 2×2/2 SAME after each group (after convs 3, 6, 9: 28→14→7→4), conv1 VALID, ELU + batch
+  norm after every conv, dropout 0.2 after pools 2 and 3, FC 4·4·128 → 3.
+
+Actors return (probs_mean [B, 3], probs_cov [B, 3, 3]); the deterministic actor is the same
+layout with plain weights and returns a zero covariance. Batch norm always uses the batch's own
+statistics (as the authors), so outputs depend on the whole batch.
+
+Critics return (value_mean [B], value_var [B]): "det" is the authors' critic (32 4×4/2, 64 4×4/2,
+64 3×3/2 convs, 2×2 max-pool, dense 400, 200, 1; ReLU; biases; VALID padding as Keras'
+default: 32→15→6→2→1); "bayes" is the same layout with Bayesian weights (per-unit variance) and
+deterministic biases.
+
+Parameters: Bayesian layers are ``{"mean", "rho"}`` (see ``bac.variational``), deterministic
+layers ``{"w"}`` (critic: also ``"b"``); ``variational.sample(key, bayes_params)`` gives valid
+parameters for the deterministic network of the same config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from bac import gaussian, variational
+
+OBS_SHAPE = (32, 32, 1)
+_DIMS = ("NHWC", "HWIO", "NHWC")
+
+
+@dataclass(frozen=True)
+class ConvSpec:
+    """One conv layer: features, square kernel, stride, padding; then optional pool / dropout."""
+
+    features: int
+    kernel: int
+    stride: int = 1
+    padding: str = "SAME"
+    pool: bool = False
+    dropout: float = 0.0
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    """Static configuration of an actor (hashable; all sizes are Python ints)."""
+
+    convs: tuple[ConvSpec, ...]
+    num_actions: int = 3
+    activation: str = "elu"
+    batch_norm: bool = True
+    bn_eps: float = 1e-4
+    variance: str = "kernel"  # "kernel" (per output kernel/unit) | "weight"
+    mean_std: float = 0.05
+    rho_init: float = -6.9
+    fuse: bool = False  # True: one grouped conv for the mean and the W̄² variance term
+    obs_shape: tuple[int, int, int] = OBS_SHAPE
+
+
+@dataclass(frozen=True)
+class CriticConfig:
+    """Static configuration of a critic."""
+
+    convs: tuple[ConvSpec, ...]
+    hidden: tuple[int, ...] = (400, 200)
+    pool: int = 2
+    activation: str = "relu"
+    variance: str = "kernel"
+    mean_std: float = 0.05
+    rho_init: float = -6.9
+    fuse: bool = False
+    obs_shape: tuple[int, int, int] = OBS_SHAPE
+
+
+@dataclass(frozen=True)
+class Network:
+    """``init(key) -> params``; ``apply(params, obs, *, key=None, train=False) -> (mean, var)``."""
+
+    kind: str
+    config: Any
+    init: Callable = field(repr=False)
+    apply: Callable = field(repr=False)
+
+
+def _layout(name: str, channels=None) -> tuple[ConvSpec, ...]:
+    if name == "authors":
+        feats = [32, 32, 32, 32, 64, 64, 64, 128, 128, 128]
+        kernels = [5, 3, 3, 3, 3, 3, 3, 3, 3, 1]
+        pools = {0, 2, 4, 6, 8}
+        drops = {2, 4, 6, 8}
+    elif name == "paper":
+        feats = [32, 32, 32, 64, 64, 64, 128, 128, 128]
+        kernels = [5, 5, 5, 3, 3, 3, 1, 1, 1]
+        pools = {2, 5, 8}
+        drops = {5, 8}
+    else:
+        raise ValueError(f"layout: must be 'authors' or 'paper', got {name!r}")
+    if channels is not None:
+        if len(channels) != len(feats):
+            raise ValueError(f"channels: layout {name!r} needs {len(feats)} entries")
+        feats = [int(c) for c in channels]
+    return tuple(
+        ConvSpec(f, k, 1, "VALID" if i == 0 else "SAME", i in pools, 0.2 if i in drops else 0.0)
+        for i, (f, k) in enumerate(zip(feats, kernels, strict=True))
+    )
+
+
+def _replace(cfg, opts: dict, what: str):
+    names = {f.name for f in dataclasses.fields(cfg)}
+    for k in opts:
+        if k not in names:
+            raise ValueError(f"{what}: unknown option {k!r}")
+    return dataclasses.replace(cfg, **opts)
+
+
+def _spatial_out(cfg) -> tuple[int, int]:
+    """Spatial size after the conv stack (static shape arithmetic)."""
+    h, w = cfg.obs_shape[:2]
+    for s in cfg.convs:
+        if s.padding == "VALID":
+            h, w = (h - s.kernel) // s.stride + 1, (w - s.kernel) // s.stride + 1
+        else:
+            h, w = -(-h // s.stride), -(-w // s.stride)
+        if getattr(s, "pool", False):
+            h, w = -(-h // 2), -(-w // 2)
+    if isinstance(cfg, CriticConfig) and cfg.pool:
+        h, w = h // cfg.pool, w // cfg.pool
+    return h, w
+
+
+def _check_obs(obs, cfg):
+    if obs.ndim != 4 or tuple(obs.shape[1:]) != tuple(cfg.obs_shape):
+        raise ValueError(f"obs: expected shape [B, {', '.join(map(str, cfg.obs_shape))}], "
+                         f"got {tuple(obs.shape)}")
+
+
+def _layer_keys(key, train, n):
+    if not train:
+        return [None] * n
+    if key is None:
+        raise ValueError("key: required when train=True (it drives dropout)")
+    return list(jax.random.split(key, n))
+
+
+# ----------------------------------------------------------------------------- actor
+
+
+def _init_actor(cfg: ActorConfig, bayes: bool, key):
+    keys = jax.random.split(key, len(cfg.convs) + 1)
+    shapes, c_in = [], cfg.obs_shape[-1]
+    for s in cfg.convs:
+        shapes.append((s.kernel, s.kernel, c_in, s.features))
+        c_in = s.features
+    h, w = _spatial_out(cfg)
+    shapes.append((h * w * c_in, cfg.num_actions))
+    names = [f"conv{i + 1}" for i in range(len(cfg.convs))] + ["fc"]
+    params = {}
+    for name, shape, k in zip(names, shapes, keys, strict=True):
+        lay = variational.init(k, shape, variance=cfg.variance, mean_std=cfg.mean_std,
+                               rho_init=cfg.rho_init)
+        params[name] = lay if bayes else {"w": lay["mean"]}
+    return params
+
+
+def _det_pool(x):
+    return lax.reduce_window(x, np.array(-np.inf, x.dtype), lax.max, (1, 2, 2, 1),
+                             (1, 2, 2, 1), "SAME")
+
+
+def actor_forward(cfg: ActorConfig, params, obs, *, bayes: bool, key=None, train=False,
+                  bn_stats=None, return_bn_stats=False):
+    """Actor forward pass (the function behind ``Network.apply``).
+
+    Args:
+      cfg: ActorConfig. params: Bayesian (``bayes=True``) or deterministic parameters.
+      obs: [B, 32, 32, 1]. key: dropout key (needed when train=True).
+      bn_stats: optional list of per-conv (μ_b, σ_b²) to use instead of batch statistics
+        (e.g. to freeze them when comparing against Monte Carlo over sampled weights).
+      return_bn_stats: also return the list of batch statistics used.
+    Returns:
+      (probs_mean [B, A], probs_cov [B, A, A]) [, bn_stats].
+    """
+    _check_obs(obs, cfg)
+    keys = _layer_keys(key, train, len(cfg.convs))
+    m, v = obs.astype(params["conv1"]["mean" if bayes else "w"].dtype), None
+    used = []
+    for i, s in enumerate(cfg.convs):
+        lay = params[f"conv{i + 1}"]
+        if bayes:
+            m, v = gaussian.conv2d(m, v, lay["mean"], variational.variance(lay), s.stride,
+                                   s.padding, fuse=cfg.fuse)
+            m, v = gaussian.activation(cfg.activation, m, v)
+        else:
+            m = lax.conv_general_dilated(m, lay["w"], (s.stride,) * 2, s.padding,
+                                         dimension_numbers=_DIMS)
+            m, _ = gaussian.activation(cfg.activation, m, None)
+        if cfg.batch_norm:
+            stats = gaussian.batch_stats(m) if bn_stats is None else bn_stats[i]
+            used.append(stats)
+            m, v = gaussian.batch_norm(m, v, cfg.bn_eps, stats=stats)
+        if s.pool:
+            m, v = gaussian.max_pool(m, v, 2, 2, "SAME") if bayes else (_det_pool(m), None)
+        if train and s.dropout > 0:
+            m, v = gaussian.dropout(keys[i], m, v, s.dropout)
+    m = m.reshape(m.shape[0], -1)
+    fc = params["fc"]
+    if bayes:
+        v = v.reshape(v.shape[0], -1)
+        logit_m, logit_cov = gaussian.dense_cov(m, v, fc["mean"], variational.variance(fc))
+        out = gaussian.softmax(logit_m, logit_cov)
+    else:
+        p = jax.nn.softmax(m @ fc["w"], axis=-1)
+        out = (p, jnp.zeros(p.shape + p.shape[-1:], p.dtype))
+    return (*out, used) if return_bn_stats else out
+
+
+def make_actor(kind="bayes", layout="authors", **opts) -> Network:
+    """Build an actor.
+
+    Args:
+      kind: "bayes" (moment propagation) or "det" (plain weights, zero covariance).
+      layout: "authors" or "paper" (module docstring).
+      **opts: ActorConfig fields (activation, batch_norm, bn_eps, variance, mean_std, rho_init,
+        fuse, num_actions), plus ``channels`` (per-conv widths, e.g. narrower for tests).
+    """
+    if kind not in ("bayes", "det"):
+        raise ValueError(f"kind: must be 'bayes' or 'det', got {kind!r}")
+    opts = dict(opts)
+    convs = _layout(layout, opts.pop("channels", None))
+    cfg = _replace(ActorConfig(convs=convs), opts, "make_actor")
+    if cfg.variance not in variational.VARIANCE_MODES:
+        raise ValueError(f"variance: must be one of {variational.VARIANCE_MODES}")
+    bayes = kind == "bayes"
+
+    def init(key):
+        return _init_actor(cfg, bayes, key)
+
+    def apply(params, obs, *, key=None, train=False):
+        return actor_forward(cfg, params, obs, bayes=bayes, key=key, train=train)
+
+    return Network(kind, cfg, init, apply)
+
+
+# ----------------------------------------------------------------------------- critic
+
+
+def _critic_shapes(cfg: CriticConfig):
+    shapes, c_in = [], cfg.obs_shape[-1]
+    for s in cfg.convs:
+        shapes.append((f"conv{len(shapes) + 1}", (s.kernel, s.kernel, c_in, s.features)))
+        c_in = s.features
+    h, w = _spatial_out(cfg)
+    n_in = h * w * c_in
+    for i, n in enumerate((*cfg.hidden, 1)):
+        shapes.append((f"dense{i + 1}", (n_in, n)))
+        n_in = n
+    return shapes
+
+
+def _init_critic(cfg: CriticConfig, bayes: bool, key):
+    shapes = _critic_shapes(cfg)
+    keys = jax.random.split(key, len(shapes))
+    params = {}
+    for (name, shape), k in zip(shapes, keys, strict=True):
+        bias = jnp.zeros((shape[-1],), jnp.float32)
+        if bayes:
+            lay = variational.init(k, shape, variance=cfg.variance, mean_std=cfg.mean_std,
+                                   rho_init=cfg.rho_init)
+            params[name] = {**lay, "b": bias}
+        else:
+            # Glorot-uniform (Keras' default) for the deterministic critic.
+            receptive = int(np.prod(shape[:-2]))
+            limit = (6.0 / (receptive * (shape[-2] + shape[-1]))) ** 0.5
+            w = jax.random.uniform(k, shape, jnp.float32, -limit, limit)
+            params[name] = {"w": w, "b": bias}
+    return params
+
+
+def critic_forward(cfg: CriticConfig, params, obs, *, bayes: bool):
+    """Critic forward pass: (value_mean [B], value_var [B]) (deterministic: var zeros)."""
+    _check_obs(obs, cfg)
+    first = params["conv1"]
+    m, v = obs.astype(first["mean" if bayes else "w"].dtype), None
+    for i, s in enumerate(cfg.convs):
+        lay = params[f"conv{i + 1}"]
+        if bayes:
+            m, v = gaussian.conv2d(m, v, lay["mean"], variational.variance(lay), s.stride,
+                                   s.padding, fuse=cfg.fuse)
+        else:
+            m = lax.conv_general_dilated(m, lay["w"], (s.stride,) * 2, s.padding,
+                                         dimension_numbers=_DIMS)
+        m, v = gaussian.activation(cfg.activation, m + lay["b"], v)
+    if cfg.pool:
+        m, v = gaussian.max_pool(m, v, cfg.pool, cfg.pool, "VALID")
+    m = m.reshape(m.shape[0], -1)
+    v = None if v is None else v.reshape(v.shape[0], -1)
+    n_dense = len(cfg.hidden) + 1
+    for i in range(n_dense):
+        lay = params[f"dense{i + 1}"]
+        if bayes:
+            m, v = gaussian.dense(m, v, lay["mean"], variational.variance(lay))
+        else:
+            m = m @ lay["w"]
+        m = m + lay["b"]
+        if i < n_dense - 1:
+            m, v = gaussian.activation(cfg.activation, m, v)
+    value = m[:, 0]
+    return value, (jnp.zeros_like(value) if v is None else v[:, 0])
+
+
+def make_critic(kind="det", **opts) -> Network:
+    """Build a critic: "det" (the authors' CNN) or "bayes" (same layout, Bayesian weights).
+
+    Args:
+      **opts: CriticConfig fields (hidden, pool, activation, variance, mean_std, rho_init, fuse).
+    """
+    if kind not in ("bayes", "det"):
+        raise ValueError(f"kind: must be 'bayes' or 'det', got {kind!r}")
+    convs = (ConvSpec(32, 4, 2, "VALID"), ConvSpec(64, 4, 2, "VALID"), ConvSpec(64, 3, 2, "VALID"))
+    cfg = _replace(CriticConfig(convs=convs), dict(opts), "make_critic")
+    bayes = kind == "bayes"
+
+    def init(key):
+        return _init_critic(cfg, bayes, key)
+
+    def apply(params, obs, *, key=None, train=False):
+        del key, train  # the critic has no dropout
+        return critic_forward(cfg, params, obs, bayes=bayes)
+
+    return Network(kind, cfg, init, apply)

@@ -1,0 +1,47 @@
+"""Action selection from the actor's predictive moments."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+MODES = ("sample", "greedy")
+PROB_FLOOR = 1e-8
+
+
+def normalise(probs_mean):
+    """Clip the mean probabilities to >= PROB_FLOOR and renormalise each row to sum 1."""
+    p = jnp.maximum(probs_mean, PROB_FLOOR)
+    return p / jnp.sum(p, axis=-1, keepdims=True)
+
+
+def select_action(key, probs_mean, probs_cov, mode="sample", uncertainty_override=False,
+                  threshold=0.3):
+    """Pick one action per row.
+
+    Args:
+      key: PRNG key (used by mode="sample").
+      probs_mean: [B, A]; probs_cov: [B, A, A] (its diagonal is each action's variance).
+      mode: "sample" (categorical draw from the clipped, renormalised mean probabilities) or
+        "greedy" (argmax of the mean).
+      uncertainty_override: the authors' rule: if the chosen action's variance > threshold and
+        the least-uncertain action's variance < threshold, take the least-uncertain action.
+      threshold: variance threshold (the authors' 0.3).
+    Returns:
+      (action [B] int32, overridden [B] bool).
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode: must be one of {MODES}, got {mode!r}")
+    if mode == "sample":
+        action = jax.random.categorical(key, jnp.log(normalise(probs_mean)), axis=-1)
+    else:
+        action = jnp.argmax(probs_mean, axis=-1)
+    action = action.astype(jnp.int32)
+    if not uncertainty_override:
+        return action, jnp.zeros(action.shape, bool)
+    var = jnp.diagonal(probs_cov, axis1=-2, axis2=-1)
+    chosen_var = jnp.take_along_axis(var, action[:, None], axis=-1)[:, 0]
+    safest = jnp.argmin(var, axis=-1).astype(jnp.int32)
+    safest_var = jnp.min(var, axis=-1)
+    overridden = (chosen_var > threshold) & (safest_var < threshold)
+    return jnp.where(overridden, safest, action), overridden

@@ -1,0 +1,133 @@
+"""How good is the propagated uncertainty? Moment propagation vs Monte Carlo over sampled weights.
+
+    python experiments/check_uncertainty.py                 # authors' layout, 10k samples
+    python experiments/check_uncertainty.py --samples 2000 --levels 1e-3
+
+For a batch of observations, the actor's propagated predictive mean and variance of the action
+probabilities are compared with Monte Carlo over posterior weight samples (each sample is a
+deterministic network). Batch norm: "frozen" uses, for every weight sample, the batch statistics
+of the mean pass (the model that moment propagation assumes, isolating the first-order Taylor and
+mean-field errors); "live" lets every weight sample use its own batch statistics (the stochastic
+network the posterior actually defines). Levels are posterior variances σ² (ρ = softplus⁻¹(σ²));
+"authors" means ρ = −6.9 (σ² ≈ 1e-3).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bac import networks, variational
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--layout", default="authors", choices=("authors", "paper"))
+    p.add_argument("--samples", type=int, default=10_000)
+    p.add_argument("--batch", type=int, default=16)
+    p.add_argument("--chunk", type=int, default=250, help="weight samples per jitted chunk")
+    p.add_argument("--levels", default="1e-5,authors,1e-2",
+                   help="comma-separated posterior variances, or 'authors' (rho = -6.9)")
+    p.add_argument("--bn", default="frozen,live", help="comma-separated: frozen, live")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rows", type=int, default=6, help="observations shown in detail")
+    args = p.parse_args(argv)
+    for mode in args.bn.split(","):
+        if mode not in ("frozen", "live"):
+            raise SystemExit(f"--bn: unknown mode {mode!r} (frozen, live)")
+    return args
+
+
+def observations(key, batch):
+    """Depth-like images in [0, 1]: a random horizontal ramp, a random 'wall' band, noise."""
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    cols = jnp.linspace(0.0, 1.0, 32)
+    slope = jax.random.uniform(k1, (batch, 1, 1), minval=-1, maxval=1)
+    base = 0.5 + 0.4 * slope * (cols[None, None, :] - 0.5)
+    start = jax.random.randint(k2, (batch, 1, 1), 0, 24)
+    band = (cols[None, None, :] * 31 >= start) & (cols[None, None, :] * 31 < start + 8)
+    near = jax.random.uniform(k3, (batch, 1, 1), minval=0.05, maxval=0.3)
+    img = jnp.where(band, near, base) * jnp.ones((batch, 32, 32))
+    img = img + 0.02 * jax.random.normal(k4, img.shape)
+    return jnp.clip(img, 0.0, 1.0)[..., None]
+
+
+def monte_carlo(cfg, params, obs, key, samples, chunk, bn_stats):
+    """Mean and variance over weight samples of the action probabilities: ([B, A], [B, A])."""
+
+    @jax.jit
+    def chunk_moments(keys):
+        def one(k):
+            w = variational.sample(k, params)
+            return networks.actor_forward(cfg, w, obs, bayes=False, bn_stats=bn_stats)[0]
+
+        probs = jax.lax.map(one, keys)  # sequential: vmap over weights makes grouped convs
+        return probs.sum(0), (probs * probs).sum(0)
+
+    keys = jax.random.split(key, samples).reshape(-1, chunk, 2)
+    s1 = s2 = 0.0
+    for ks in keys:
+        a, b = chunk_moments(ks)
+        s1, s2 = s1 + np.asarray(a, np.float64), s2 + np.asarray(b, np.float64)
+    mean = s1 / samples
+    return mean, (s2 / samples - mean * mean) * samples / (samples - 1)
+
+
+def rel(a, b):
+    return np.abs(a - b) / np.maximum(np.abs(b), 1e-12)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.samples % args.chunk:
+        raise SystemExit("--samples: must be a multiple of --chunk")
+    jax.config.update("jax_enable_x64", False)
+    key = jax.random.PRNGKey(args.seed)
+    k_obs, k_init, k_mc = jax.random.split(key, 3)
+    obs = observations(k_obs, args.batch)
+    print(f"layout={args.layout} samples={args.samples} batch={args.batch} "
+          f"device={jax.devices()[0].platform}")
+    summary = []
+    for level in args.levels.split(","):
+        rho = -6.9 if level == "authors" else variational.softplus_inverse(float(level))
+        net = networks.make_actor("bayes", args.layout, rho_init=rho)
+        params = net.init(k_init)
+        var_w = float(jax.nn.softplus(rho))
+        p, cov, stats = networks.actor_forward(net.config, params, obs, bayes=True,
+                                               return_bn_stats=True)
+        p = np.asarray(p, np.float64)
+        v = np.asarray(jnp.diagonal(cov, axis1=1, axis2=2), np.float64)
+        for mode in args.bn.split(","):
+            t0 = time.time()
+            mc_p, mc_v = monte_carlo(net.config, params, obs, k_mc, args.samples, args.chunk,
+                                     stats if mode == "frozen" else None)
+            dt = time.time() - t0
+            e_mean, ratio = rel(p, mc_p), v / np.maximum(mc_v, 1e-30)
+            # Standard error of the MC mean: sqrt(var / n).
+            se = np.sqrt(mc_v / args.samples)
+            print(f"\nσ²_w = {var_w:.3g} (rho {rho:.2f}), batch norm {mode}, MC {dt:.0f} s")
+            print(f"{'obs':>3} {'act':>3} | {'p prop':>8} {'p MC':>8} {'rel err':>8} | "
+                  f"{'var prop':>10} {'var MC':>10} {'prop/MC':>8}")
+            for i in range(min(args.rows, args.batch)):
+                for a in range(p.shape[1]):
+                    print(f"{i:>3} {a:>3} | {p[i, a]:>8.4f} {mc_p[i, a]:>8.4f} "
+                          f"{e_mean[i, a]:>8.3f} | {v[i, a]:>10.3e} {mc_v[i, a]:>10.3e} "
+                          f"{ratio[i, a]:>8.3g}")
+            summary.append((var_w, mode, np.median(e_mean), np.max(e_mean),
+                            np.median(ratio), np.min(ratio), np.max(ratio),
+                            np.median(v), np.median(mc_v), np.max(se)))
+    print("\nsummary over all observations × actions")
+    print(f"{'σ²_w':>8} {'BN':>6} | {'mean rel err med':>16} {'max':>7} | {'var prop/MC med':>15} "
+          f"{'min':>8} {'max':>8} | {'var prop med':>12} {'var MC med':>10} | {'MC se(p)':>8}")
+    for row in summary:
+        print(f"{row[0]:>8.3g} {row[1]:>6} | {row[2]:>16.3g} {row[3]:>7.3g} | {row[4]:>15.3g} "
+              f"{row[5]:>8.3g} {row[6]:>8.3g} | {row[7]:>12.3e} {row[8]:>10.3e} | {row[9]:>8.2e}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,49 @@
+"""bac.policy.select_action: sampling frequencies, greedy, the authors' uncertainty override."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bac import policy
+
+
+def _cov(var):
+    return jax.vmap(jnp.diag)(jnp.asarray(var, jnp.float32))
+
+
+def test_sample_frequencies_and_clipping():
+    n = 50_000
+    p = jnp.tile(jnp.array([[0.2, 0.5, 0.3]]), (n, 1))
+    a, over = policy.select_action(jax.random.PRNGKey(0), p, jnp.zeros((n, 3, 3)))
+    assert a.dtype == jnp.int32 and a.shape == (n,) and not bool(over.any())
+    np.testing.assert_allclose(np.bincount(np.asarray(a), minlength=3) / n, [0.2, 0.5, 0.3],
+                               atol=0.01)
+    # Slightly negative / unnormalised means still give valid actions.
+    bad = jnp.tile(jnp.array([[-1e-6, 0.9, 0.2]]), (1000, 1))
+    a, _ = policy.select_action(jax.random.PRNGKey(1), bad, jnp.zeros((1000, 3, 3)))
+    assert not np.any(np.asarray(a) == 0)
+
+
+def test_greedy_and_override():
+    p = jnp.array([[0.6, 0.3, 0.1], [0.6, 0.3, 0.1], [0.6, 0.3, 0.1], [0.2, 0.7, 0.1]])
+    var = [[0.5, 0.1, 0.2],   # chosen too uncertain, safest below -> action 1
+           [0.5, 0.4, 0.35],  # nothing below threshold -> keep 0
+           [0.2, 0.1, 0.05],  # chosen is confident -> keep 0
+           [0.1, 0.31, 0.2]]  # chosen 1 uncertain -> action 0
+    a, over = policy.select_action(None, p, _cov(var), mode="greedy")
+    np.testing.assert_array_equal(a, [0, 0, 0, 1])
+    a, over = policy.select_action(None, p, _cov(var), mode="greedy", uncertainty_override=True)
+    np.testing.assert_array_equal(a, [1, 0, 0, 0])
+    np.testing.assert_array_equal(over, [True, False, False, True])
+    a, over = policy.select_action(None, p, _cov(var), mode="greedy", uncertainty_override=True,
+                                   threshold=0.6)
+    assert not bool(over.any())
+
+
+def test_jit_and_bad_mode():
+    f = jax.jit(lambda k, p, c: policy.select_action(k, p, c, uncertainty_override=True))
+    a, over = f(jax.random.PRNGKey(0), jnp.full((4, 3), 1 / 3), jnp.zeros((4, 3, 3)))
+    assert a.shape == (4,) and over.dtype == jnp.bool_
+    with pytest.raises(ValueError, match="mode"):
+        policy.select_action(None, jnp.ones((1, 3)), jnp.zeros((1, 3, 3)), mode="thompson")
