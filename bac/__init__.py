@@ -1,3 +1,23 @@
 """bac: Bayesian Actor-Critic for robust active SLAM, in pure JAX."""
 
 __version__ = "0.1.0"
+
+
+def load(run_dir, step=None):
+    """Load a trained agent from a run directory: ``bac.load(d).act(key, obs)``.
+
+    Returns a ``bac.agent.Agent`` (see there); raises ``bac.errors.UserError`` on a bad dir.
+    """
+    from bac.agent import load as _load
+
+    return _load(run_dir, step)
+
+
+def train(config=None, out_dir=None, *, resume=False, quiet=True, overrides=()):
+    """Train from a Config, a TOML path, or None (defaults); returns the run directory."""
+    from bac import config as _config
+    from bac.runner import train as _train
+
+    if config is None or not isinstance(config, _config.Config):
+        config = _config.load(config, list(overrides))
+    return _train(config, out_dir, resume=resume, quiet=quiet)

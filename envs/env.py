@@ -61,9 +61,12 @@ class EnvConfig:
     mapping: keep an occupancy map per env (``envs.mapping``; its entropy is the paper reward's
     H and ``info`` gains map_entropy, explored_fraction, map_accuracy, pose_error,
     map_info_gain); False drops the map state, those keys, and the cost.
-    map_cell_size: map cell side (m); the grid covers the world's extent (circuit2 at 0.05 m:
-    188 x 191 cells, one byte each per env). odometry_noise: relative std of the odometry
-    increments the map is built at (0 = the true pose).
+    map_cell_size: map cell side (m); the grid covers the world's extent, one byte per cell per
+    env. Default 0.1 m (circuit2: 94 x 96 cells), not envs.mapping's 0.05 m: the dense update
+    costs O(cells) per step, and at 0.05 m (188 x 191) it is several times the physics + sensor
+    step on CPU (experiments/bench_mapping.py measures both). 0.1 m still resolves the 0.15 m
+    walls and the ~1.6 m corridors. odometry_noise: relative std of the odometry increments the
+    map is built at (0 = the true pose).
     """
 
     world: str
@@ -81,7 +84,7 @@ class EnvConfig:
     maze_cells: int = 4
     maze_cell: float = 1.5
     mapping: bool = True
-    map_cell_size: float = 0.05
+    map_cell_size: float = 0.1
     odometry_noise: float = 0.05
 
 

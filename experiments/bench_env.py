@@ -15,6 +15,7 @@ final and the new episode's observation).
 
     python experiments/bench_env.py                       # CPU-sized defaults
     python experiments/bench_env.py --batches 1024,4096,16384 --steps 100   # on a GPU
+    python experiments/bench_env.py --mapping        # include the occupancy map (envs.mapping)
 """
 
 from __future__ import annotations
@@ -97,12 +98,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batches", default="1,16,256" if on_cpu else "1,64,1024,4096,16384")
     parser.add_argument("--steps", type=int, default=20 if on_cpu else 100)
     parser.add_argument("--substeps", type=int, default=None, help="env override")
+    parser.add_argument("--mapping", action="store_true",
+                        help="keep the occupancy map too (off: physics + depth + lidar only)")
     args = parser.parse_args(argv)
     try:
         batches = _parse_batches(args.batches)
         if args.steps < 1:
             raise ValueError(f"--steps must be >= 1, got {args.steps}")
-        overrides = {} if args.substeps is None else {"substeps": args.substeps}
+        overrides = {"mapping": args.mapping}
+        if args.substeps is not None:
+            overrides["substeps"] = args.substeps
         env = envs.make(args.world, **overrides)
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
@@ -111,7 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     device = jax.devices()[0]
     print(f"# {args.world}: {env.num_walls} walls, {env.mj_model.ngeom} geoms, "
           f"{env.config.substeps} substeps, {len(env.lidar_angles)} lidar beams, "
-          f"{env.observation_shape[0]}x{env.observation_shape[1]} depth; "
+          f"{env.observation_shape[0]}x{env.observation_shape[1]} depth, "
+          f"mapping {'on' if args.mapping else 'off'}; "
           f"device {device.device_kind} ({jax.default_backend()}); {args.steps} steps per timing")
     print("| batch | env steps/s | bare mjx.step env-steps/s | sensors frames/s | depth frames/s "
           "| env / physics | env / sensors |")

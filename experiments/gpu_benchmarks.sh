@@ -17,8 +17,8 @@ stage() {  # stage NAME SECONDS CMD...
   timeout "$secs" "$@" 2>&1 | grep -v -i "warp" | tee "$out/$name.log"
   echo "=== $name done in $((SECONDS - t0))s ==="
 }
-stage env 150 python3 experiments/bench_env.py --world circuit2 --batches 1024,4096,16384 --steps 50
-stage networks 150 python3 experiments/bench_networks.py
-stage mapping 90 python3 experiments/bench_mapping.py --out "$out/mapping.json"
-stage train 180 python3 experiments/bench_train.py --json "$out/train.json"
-stage eval 300 python3 experiments/bench_eval.py --out "$out/eval"
+stage env ${CAP_ENV:-150} python3 experiments/bench_env.py --world circuit2 --batches ${ENV_BATCHES:-1024,4096,16384} --steps ${ENV_STEPS:-50}
+stage train ${CAP_TRAIN:-180} python3 experiments/bench_train.py --json "$out/train.json" ${TRAIN_ARGS:-}
+stage networks ${CAP_NET:-150} python3 experiments/bench_networks.py ${NET_ARGS:-}
+stage mapping ${CAP_MAP:-90} python3 experiments/bench_mapping.py --out "$out/mapping.json" ${MAP_ARGS:-}
+stage eval ${CAP_EVAL:-300} python3 experiments/bench_eval.py --out "$out/eval"

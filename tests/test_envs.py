@@ -21,10 +21,11 @@ WORLDS = ("circuit2", "empty", "maze")
 
 
 class Compiled:
-    """One env with its jitted functions (compiled lazily, once)."""
+    """One env with its jitted functions (compiled lazily, once). Mapping is off: these tests
+    are about physics, sensors and episodes (the map has its own tests), and it keeps them fast."""
 
     def __init__(self, name, **overrides):
-        self.env = envs.make(name, **overrides)
+        self.env = envs.make(name, mapping=False, **overrides)
         self.reset = jax.jit(self.env.reset)
         self.reset_at = jax.jit(self.env.reset)  # separate cache entry for the pose path
         self.step = jax.jit(self.env.step)
@@ -330,7 +331,7 @@ def test_circuit2_spawns_in_corridors(compiled):
 
 
 def test_circuit2_start_is_origin_in_a_corridor():
-    env = envs.make("circuit2", spawn="start")
+    env = envs.make("circuit2", spawn="start", mapping=False)
     state, _ = env.reset(jax.random.key(0))
     np.testing.assert_allclose(np.asarray(state.qpos), 0.0)
     assert 0.6 < distance_to_walls((0.0, 0.0), env.walls) < 0.8  # a ~1.6 m wide corridor

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +18,7 @@ from envs import rewards, robot, worlds
 
 @pytest.fixture(scope="module")
 def empty_env():
-    return envs.make("empty", spawn_table=0)
+    return envs.make("empty", spawn_table=0, mapping=False)
 
 
 # --- overrides -------------------------------------------------------------------------------
@@ -41,6 +42,7 @@ def empty_env():
         ("empty", {"clearance": 0.1}, "'clearance'"),
         ("maze", {"maze_cell": 0.9}, "'maze_cell'"),
         ("circuit3", {}, "'circuit3'"),
+        ("circuit2", {"mapping": "yes"}, "'mapping'"),
     ],
 )
 def test_bad_overrides_raise_naming_the_key(name, overrides, needle):
@@ -94,7 +96,8 @@ def test_only_robot_wall_contacts(empty_env):
 
 def test_walls_as_mocap_follow_the_table(empty_env):
     env = empty_env
-    d = env.to_mujoco(env.reset(jax.random.key(0), pose=jnp.zeros(3))[0])
+    state = SimpleNamespace(qpos=np.zeros(3), qvel=np.zeros(3), walls=env.walls)  # no jit needed
+    d = env.to_mujoco(state)
     for k, (x, y, yaw, length, thick) in enumerate(env.walls):
         g = env.mj_model.geom(f"wall{k}").id
         np.testing.assert_allclose(d.geom_xpos[g], [x, y, 0.5], atol=1e-6)

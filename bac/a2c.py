@@ -1,0 +1,345 @@
+"""Advantage actor-critic (Bayesian or deterministic) as pure, jit-able functions.
+
+``make_train(cfg, env, actor, critic)`` returns a ``Trainer`` whose functions are pure in
+(state, key): ``init(key) -> TrainState``; ``update(state) -> (state, metrics, trace)`` does one
+rollout of T steps over N vmapped envs (``lax.scan``) and one Adam step of actor and critic;
+``run(state, n)`` scans ``n`` updates; ``train(key)`` is a whole run, so
+``jax.vmap(trainer.train)(keys)`` trains several seeds in one program.
+
+Shapes: N = train.num_envs, T = agent.rollout_steps, obs [N, 32, 32, 1], 3 actions.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from bac import losses, policy, returns, variational
+from bac.config import Config
+
+
+class TrainState(NamedTuple):
+    """Everything a run needs to continue; all leaves are jax arrays (checkpointed as is)."""
+
+    actor_params: Any
+    critic_params: Any
+    actor_opt: Any
+    critic_opt: Any
+    env_state: Any
+    obs: jax.Array  # [N, 32, 32, 1]
+    key: jax.Array  # raw uint32 PRNG key [2]
+    update: jax.Array  # int32 scalar: updates done
+    stats: dict  # running episode statistics (see _init_stats)
+
+
+class Trainer(NamedTuple):
+    init: Any
+    update: Any
+    run: Any
+    train: Any
+    actor_tx: Any
+    critic_tx: Any
+
+
+# --------------------------------------------------------------------------------------------
+# optimisers
+
+
+def make_schedule(base_lr: float, cfg: Config) -> optax.Schedule:
+    """Step size per update: optional linear warm-up, then constant / linear / cosine decay."""
+    n = cfg.num_updates
+    warm = min(cfg.agent.warmup_updates, n - 1) if n > 1 else 0
+    decay_steps = max(1, n - warm)
+    kind = cfg.agent.lr_schedule
+    if kind == "constant":
+        main = optax.constant_schedule(base_lr)
+    elif kind == "linear":
+        main = optax.linear_schedule(base_lr, 0.0, decay_steps)
+    else:
+        main = optax.cosine_decay_schedule(base_lr, decay_steps)
+    if warm == 0:
+        return main
+    return optax.join_schedules([optax.linear_schedule(0.0, base_lr, warm), main], [warm])
+
+
+def make_optimizer(base_lr: float, cfg: Config) -> optax.GradientTransformation:
+    """Adam (configurable schedule) after optional global-norm clipping."""
+    adam = optax.adam(make_schedule(base_lr, cfg), eps=cfg.agent.adam_eps)
+    if cfg.agent.max_grad_norm > 0:
+        return optax.chain(optax.clip_by_global_norm(cfg.agent.max_grad_norm), adam)
+    return adam
+
+
+# --------------------------------------------------------------------------------------------
+# rollout
+
+
+def _init_stats() -> dict:
+    f = jnp.float32
+    return {"episodes": jnp.int32(0), "last_episode_reward": f(0.0),
+            "moving_average_reward": f(0.0), "cumulative_reward": f(0.0),
+            "has_episode": jnp.bool_(False)}
+
+
+class Transition(NamedTuple):
+    """One env step of all N envs (scan output, stacked to [T, N, ...])."""
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    next_value: jax.Array  # V(final_obs), no gradient
+    chosen_var: jax.Array
+    overridden: jax.Array
+    done: jax.Array
+    episode_return: jax.Array
+    collision: jax.Array
+    reward_terms: dict
+    probs: jax.Array  # [N, 3]
+    cov: jax.Array  # [N, 3, 3]
+    pose: jax.Array  # [N, 3]
+
+
+def _critic_mean(critic, params, obs):
+    return critic.apply(params, obs)[0]
+
+
+def make_rollout(cfg: Config, env, actor, critic):
+    """rollout(actor_params, critic_params, env_state, obs, key) -> (env_state, obs, Transition)."""
+    a = cfg.agent
+    step_envs = jax.vmap(env.step)
+
+    def one_step(carry, key):
+        actor_params, critic_params, env_state, obs = carry
+        probs, cov = actor.apply(actor_params, obs)
+        action, overridden = policy.select_action(
+            key, probs, cov, mode=a.action_mode, uncertainty_override=a.uncertainty_override,
+            threshold=a.override_threshold)
+        action = action.astype(jnp.int32)
+        env_state, next_obs, reward, done, info = step_envs(env_state, action)
+        next_value = _critic_mean(critic, critic_params, info["final_obs"])
+        chosen_var = jnp.take_along_axis(jnp.diagonal(cov, axis1=-2, axis2=-1),
+                                         action[:, None], axis=-1)[:, 0]
+        tr = Transition(obs=obs, action=action, reward=reward.astype(jnp.float32),
+                        terminated=info["terminated"], truncated=info["truncated"],
+                        next_value=jax.lax.stop_gradient(next_value), chosen_var=chosen_var,
+                        overridden=overridden, done=done, episode_return=info["episode_return"],
+                        collision=info["collision"], reward_terms=info["reward_terms"],
+                        probs=probs, cov=cov, pose=info["pose"])
+        return (actor_params, critic_params, env_state, next_obs), tr
+
+    def rollout(actor_params, critic_params, env_state, obs, key):
+        keys = jax.random.split(key, a.rollout_steps)
+        carry = (actor_params, critic_params, env_state, obs)
+        (_, _, env_state, obs), traj = jax.lax.scan(one_step, carry, keys)
+        return env_state, obs, traj
+
+    return rollout
+
+
+# --------------------------------------------------------------------------------------------
+# losses
+
+
+def _flat(x):
+    """[T, N, ...] -> [T*N, ...]."""
+    return x.reshape((-1,) + x.shape[2:])
+
+
+def critic_loss(cfg: Config, critic, params, obs, targets):
+    """Critic loss on the flattened batch; returns (loss, values [B]).
+
+    det: 0.5 * mean (target - V)^2. bayes: Gaussian NLL of the target under the predictive
+    (mean, var) plus kl_weight * KL of the critic posterior.
+    """
+    mean, var = critic.apply(params, obs)
+    if cfg.agent.critic_kind == "det":
+        loss, _ = losses.det_critic_loss(mean, targets)
+    else:
+        kl = variational.kl(params, form=cfg.agent.kl_form)
+        loss, _ = losses.bayes_critic_loss(mean, var, targets, kl, kl_weight=cfg.agent.kl_weight)
+    return loss, mean
+
+
+def actor_objective(cfg: Config, actor, params, obs, action, adv, key):
+    """Actor loss of the configured agent (terms from bac.losses); returns (loss, aux).
+
+    obs [B, 32, 32, 1], action [B] int32, adv [B] (held constant). aux: nll, kl, entropy.
+    """
+    a = cfg.agent
+    probs, cov = actor.apply(params, obs, key=key, train=True)
+    if a.kind == "det":
+        loss, aux = losses.det_actor_loss(probs, action, adv, entropy_coef=a.entropy_coef)
+        nll = -jnp.mean(losses.log_prob(probs, action))
+        return loss, {"nll": nll, "kl": jnp.float32(0.0), "entropy": aux["entropy"]}
+    kl = variational.kl(params, form=a.kl_form)
+    if a.loss == "paper":
+        loss, aux = losses.bayes_actor_loss(probs, cov, action, adv, kl, kl_weight=a.kl_weight,
+                                            kl_mode=a.kl_mode)
+    else:
+        loss, aux = losses.authors_actor_loss(probs, cov, action, adv, kl, kl_weight=a.kl_weight)
+    loss = loss - a.entropy_coef * aux["entropy"]
+    return loss, {"nll": aux["nll"], "kl": kl, "entropy": aux["entropy"]}
+
+
+# --------------------------------------------------------------------------------------------
+# update
+
+
+def actor_grads(cfg: Config, actor, params, obs, action, adv, key):
+    """((loss, aux), grads) of ``actor_objective`` over the batch [B, ...].
+
+    With ``agent.actor_microbatches = M > 1`` the batch is split into M equal parts whose
+    gradients are averaged (lax.scan: 1/M of the activation memory); batch-norm statistics are
+    then per part.
+    """
+    m = cfg.agent.actor_microbatches
+
+    def grad_of(obs, action, adv, key):
+        return jax.value_and_grad(
+            lambda p: actor_objective(cfg, actor, p, obs, action, adv, key), has_aux=True)(params)
+
+    if m == 1:
+        return grad_of(obs, action, adv, key)
+    split = lambda x: x.reshape((m, x.shape[0] // m) + x.shape[1:])  # noqa: E731
+    parts = (split(obs), split(action), split(adv), jax.random.split(key, m))
+    shapes = jax.eval_shape(grad_of, *(x[0] for x in parts))
+    zero = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+    def body(acc, part):
+        out = grad_of(*part)
+        return jax.tree.map(lambda a, b: a + b / m, acc, out), None
+
+    return jax.lax.scan(body, zero, parts)[0]
+
+
+def _episode_stats(stats: dict, traj: Transition, ema: float, num_envs: int):
+    """Fold the episodes that ended in this rollout into the running statistics."""
+    done = traj.done.astype(jnp.float32)
+    n_done = jnp.sum(done)
+    mean_ret = jnp.sum(traj.episode_return * done) / jnp.maximum(n_done, 1.0)
+    has = n_done > 0
+    last = jnp.where(has, mean_ret, stats["last_episode_reward"])
+    first = has & ~stats["has_episode"]
+    ma = jnp.where(first, mean_ret,
+                   jnp.where(has, (1 - ema) * stats["moving_average_reward"] + ema * mean_ret,
+                             stats["moving_average_reward"]))
+    return {"episodes": stats["episodes"] + n_done.astype(jnp.int32),
+            "last_episode_reward": last, "moving_average_reward": ma,
+            "cumulative_reward": stats["cumulative_reward"] + jnp.sum(traj.reward) / num_envs,
+            "has_episode": stats["has_episode"] | has}
+
+
+def _targets(cfg: Config, traj: Transition):
+    """Critic targets [T, N] from rewards and V(final_obs) (independent of V(s_t))."""
+    a = cfg.agent
+    if a.advantage == "nstep":
+        return returns.nstep_returns(traj.reward, traj.next_value, traj.terminated,
+                                     traj.truncated, a.gamma)
+    return returns.td_targets(traj.reward, traj.next_value, traj.terminated, a.gamma)
+
+
+def _trace(traj: Transition) -> dict:
+    """What the host logs of env 0: poses and dones of every step, last frame and policy."""
+    return {"pose": traj.pose[:, 0], "done": traj.done[:, 0], "depth": traj.obs[-1, 0],
+            "action": traj.action[-1, 0], "probs": traj.probs[-1, 0], "cov": traj.cov[-1, 0]}
+
+
+def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx):
+    """update(ts) -> (ts, metrics {name: scalar}, trace {env-0 arrays}); pure and jit-able."""
+    a = cfg.agent
+    rollout = make_rollout(cfg, env, actor, critic)
+
+    def update(ts: TrainState):
+        key, k_roll, k_loss = jax.random.split(ts.key, 3)
+        env_state, obs, traj = rollout(ts.actor_params, ts.critic_params, ts.env_state,
+                                       ts.obs, k_roll)
+        flat_obs = _flat(traj.obs)
+        targets = _flat(_targets(cfg, traj))
+
+        # Critic first: its forward pass also gives V(s_t) for the advantages.
+        (c_loss, values), c_grads = jax.value_and_grad(
+            lambda p: critic_loss(cfg, critic, p, flat_obs, targets), has_aux=True
+        )(ts.critic_params)
+        adv = targets - jax.lax.stop_gradient(values)
+        if a.normalize_advantages:
+            adv = returns.standardise(adv)
+        (a_loss, aux), a_grads = actor_grads(cfg, actor, ts.actor_params, flat_obs,
+                                             _flat(traj.action), adv, k_loss)
+
+        a_upd, actor_opt = actor_tx.update(a_grads, ts.actor_opt, ts.actor_params)
+        c_upd, critic_opt = critic_tx.update(c_grads, ts.critic_opt, ts.critic_params)
+        stats = _episode_stats(ts.stats, traj, cfg.log.moving_average, cfg.train.num_envs)
+        new = TrainState(actor_params=optax.apply_updates(ts.actor_params, a_upd),
+                         critic_params=optax.apply_updates(ts.critic_params, c_upd),
+                         actor_opt=actor_opt, critic_opt=critic_opt, env_state=env_state,
+                         obs=obs, key=key, update=ts.update + 1, stats=stats)
+        metrics = {
+            "update": new.update.astype(jnp.float32),
+            "env_steps": new.update.astype(jnp.float32) * cfg.steps_per_update,
+            "episode_reward_mean": stats["last_episode_reward"],
+            "moving_average_reward": stats["moving_average_reward"],
+            "cumulative_reward": stats["cumulative_reward"],
+            "episodes": stats["episodes"].astype(jnp.float32),
+            "reward_per_step": jnp.mean(traj.reward),
+            "actor_loss": a_loss, "critic_loss": c_loss, "nll": aux["nll"], "kl": aux["kl"],
+            "entropy": aux["entropy"], "action_variance": jnp.mean(traj.chosen_var),
+            "override_rate": jnp.mean(traj.overridden.astype(jnp.float32)),
+            "collision_rate": jnp.mean(traj.collision.astype(jnp.float32)),
+            "value_mean": jnp.mean(values), "advantage_mean": jnp.mean(adv),
+            "actor_grad_norm": optax.tree.norm(a_grads),
+            "critic_grad_norm": optax.tree.norm(c_grads),
+        }
+        for name, term in traj.reward_terms.items():
+            metrics[f"reward_{name}"] = jnp.mean(term)
+        trace = _trace(traj)
+        mapper = getattr(env, "mapper", None)
+        if mapper is not None and hasattr(mapper, "grid"):  # env 0's map after the rollout
+            trace["map_grid"] = mapper.grid(env_state.map_state)[0]
+        return new, metrics, trace
+
+    return update
+
+
+def make_init(cfg: Config, env, actor, critic, actor_tx, critic_tx):
+    """init(key) -> TrainState: fresh params, optimiser states and N reset envs."""
+
+    def init(key):
+        k_actor, k_critic, k_env, k_run = jax.random.split(key, 4)
+        actor_params = actor.init(k_actor)
+        critic_params = critic.init(k_critic)
+        env_state, obs = jax.vmap(env.reset)(jax.random.split(k_env, cfg.train.num_envs))
+        return TrainState(actor_params=actor_params, critic_params=critic_params,
+                          actor_opt=actor_tx.init(actor_params),
+                          critic_opt=critic_tx.init(critic_params), env_state=env_state,
+                          obs=obs, key=k_run, update=jnp.int32(0), stats=_init_stats())
+
+    return init
+
+
+def make_train(cfg: Config, env, actor, critic) -> Trainer:
+    """All pure functions of a run (see module docstring)."""
+    actor_tx = make_optimizer(cfg.agent.learning_rate, cfg)
+    critic_tx = make_optimizer(cfg.agent.critic_learning_rate, cfg)
+    init = make_init(cfg, env, actor, critic, actor_tx, critic_tx)
+    update = make_update(cfg, env, actor, critic, actor_tx, critic_tx)
+
+    def run(ts: TrainState, num_updates: int):
+        """Scan ``num_updates`` updates (static); metrics and traces stacked on axis 0."""
+        def body(ts, _):
+            ts, metrics, trace = update(ts)
+            return ts, (metrics, trace)
+        ts, (metrics, trace) = jax.lax.scan(body, ts, None, length=num_updates)
+        return ts, metrics, trace
+
+    def train(key):
+        """A whole run from a key: (final TrainState, metrics [num_updates])."""
+        ts, metrics, _ = run(init(key), cfg.num_updates)
+        return ts, metrics
+
+    return Trainer(init=init, update=update, run=run, train=train, actor_tx=actor_tx,
+                   critic_tx=critic_tx)

@@ -1,0 +1,359 @@
+"""Run configuration: frozen dataclasses loaded from TOML and validated on load.
+
+A config file has the sections ``[env]``, ``[agent]``, ``[train]``, ``[log]`` and ``[eval]``; every
+key is optional and falls back to the defaults below. ``[env]`` holds ``name`` plus any override
+accepted by ``envs.make(name, **overrides)`` (those are checked by the env itself when it is built).
+Overrides from the command line (``--set agent.learning_rate=3e-4``) are parsed as TOML values.
+Any unknown key, wrong type or out-of-range value raises ``bac.errors.UserError`` naming the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from bac.errors import UserError
+
+SECTIONS = ("env", "agent", "train", "log", "eval")
+
+
+def _spec(default, *, lo=None, hi=None, lo_open=False, choices=None, ints=False, doc=""):
+    """A dataclass field carrying its validation rule (range / choices) as metadata."""
+    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices, "ints": ints,
+            "doc": doc}
+    if isinstance(default, list | tuple):
+        return field(default=tuple(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Which world to train in; ``overrides`` go to ``envs.make`` verbatim."""
+
+    name: str = _spec("empty", choices=("circuit2", "empty", "maze"), doc="world name")
+    overrides: tuple = ()  # ((key, value), ...) sorted; see env_overrides()
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    kind: str = _spec("bayes", choices=("bayes", "det"), doc="Bayesian or deterministic actor")
+    loss: str = _spec("paper", choices=("paper", "authors"),
+                      doc="Bayes actor loss: paper (NLL*A) or authors' variant")
+    actor_layout: str = _spec("authors", choices=("authors", "paper"), doc="actor CNN layout")
+    critic_kind: str = _spec("det", choices=("det", "bayes"), doc="critic network kind")
+    learning_rate: float = _spec(1e-3, lo=0.0, lo_open=True, hi=1.0, doc="actor Adam step size")
+    critic_learning_rate: float = _spec(1e-3, lo=0.0, lo_open=True, hi=1.0,
+                                        doc="critic Adam step size")
+    lr_schedule: str = _spec("constant", choices=("constant", "linear", "cosine"),
+                             doc="decay of both step sizes over the run")
+    warmup_updates: int = _spec(0, lo=0, doc="linear warm-up length (updates)")
+    adam_eps: float = _spec(1e-7, lo=0.0, lo_open=True, hi=1.0, doc="Adam epsilon")
+    max_grad_norm: float = _spec(0.5, lo=0.0, doc="global-norm gradient clip; 0 disables")
+    gamma: float = _spec(0.99, lo=0.0, hi=1.0, doc="discount")
+    rollout_steps: int = _spec(16, lo=1, hi=4096, doc="T: env steps per update (n of n-step)")
+    advantage: str = _spec("nstep", choices=("nstep", "td"),
+                           doc="n-step return minus V, or the one-step TD error")
+    normalize_advantages: bool = _spec(False, doc="standardise advantages per batch")
+    actor_channels: tuple = _spec([], lo=1, ints=True,
+                                  doc="per-conv actor widths; [] = the layout's own")
+    actor_batch_norm: bool = _spec(True, doc="batch norm after every actor conv (authors)")
+    actor_init_std: float = _spec(0.05, lo=0.0, lo_open=True, doc="std of the weight-mean init")
+    actor_rho_init: float = _spec(-6.9, doc="initial rho (variance softplus(rho)) of Bayes layers")
+    actor_microbatches: int = _spec(1, lo=1, doc="split the actor's T*N batch into this many "
+                                    "gradient-accumulated parts (memory; batch-norm per part)")
+    kl_weight: float = _spec(1e-3, lo=0.0, doc="weight of the KL term (Bayes)")
+    kl_mode: str = _spec("once", choices=("once", "literal"),
+                         doc="paper loss: KL once, or inside the advantage weight (Eq. 2)")
+    kl_form: str = _spec("closed", choices=("closed", "authors"),
+                         doc="exact KL to N(0,1), or the authors' regulariser")
+    entropy_coef: float = _spec(0.0, lo=0.0, doc="entropy bonus weight")
+    action_mode: str = _spec("sample", choices=("sample", "greedy"),
+                             doc="action selection during training")
+    uncertainty_override: bool = _spec(False, doc="authors' least-uncertain-action override")
+    override_threshold: float = _spec(0.3, lo=0.0, doc="variance threshold of the override")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    num_envs: int = _spec(16, lo=1, hi=1 << 20, doc="parallel environments")
+    total_env_steps: int = _spec(200_000, lo=1, doc="env steps of the run (all envs together)")
+    seed: int = _spec(0, lo=0, hi=2**31 - 1, doc="PRNG seed (first seed when seeds > 1)")
+    seeds: int = _spec(1, lo=1, hi=1024, doc="seeds trained together by jax.vmap")
+    checkpoint_every_updates: int = _spec(200, lo=1, doc="periodic checkpoint interval (updates)")
+    keep_checkpoints: int = _spec(3, lo=1, doc="periodic checkpoints kept (the final one always)")
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    every_updates: int = _spec(10, lo=1, doc="updates per host chunk: MCAP frames, progress, CSV")
+    mcap: bool = _spec(True, doc="write MCAP logs")
+    image_every_updates: int = _spec(1, lo=1, doc="env-0 depth frame + trajectory every K updates")
+    segment_updates: int = _spec(2000, lo=1, doc="updates per MCAP segment file")
+    trajectory_points: int = _spec(400, lo=2, hi=100_000, doc="points kept in /robot/trajectory")
+    moving_average: float = _spec(0.05, lo=0.0, lo_open=True, hi=1.0,
+                                  doc="EMA rate of moving_average_reward (per update)")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Noise-robustness evaluation (authors' defaults, DESIGN section 5.2)."""
+
+    episodes: int = _spec(200, lo=1, doc="episodes per noise level")
+    max_steps: int = _spec(1000, lo=1, doc="step cap per episode")
+    gaussian_sigmas: tuple = _spec([1e-4, 1e-3, 0.1, 0.2, 0.3, 0.4, 0.5], lo=0.0,
+                                   doc="std of additive Gaussian observation noise")
+    fgsm_epsilons: tuple = _spec([1e-4, 1e-3, 0.01, 0.05, 0.1, 0.2], lo=0.0,
+                                 doc="FGSM L-inf budgets")
+    pgd_epsilons: tuple = _spec([1e-3, 0.01, 0.05, 0.1], lo=0.0, doc="PGD L-inf budgets")
+    pgd_steps: int = _spec(10, lo=1, doc="PGD iterations")
+    pgd_step_size: float = _spec(0.25, lo=0.0, lo_open=True,
+                                 doc="PGD step as a fraction of epsilon")
+    seeds: int = _spec(5, lo=1, hi=1024, doc="evaluation seeds (held out from training)")
+    clip: bool = _spec(True, doc="clip perturbed observations to [0, 1]")
+    attack_loss: str = _spec("ce", choices=("ce", "nll"),
+                             doc="attack objective: -log p(a*) or Gaussian NLL")
+    pgd_random_start: bool = _spec(True, doc="PGD starts from a random point in the ball")
+    batch_stats: str = _spec("across_envs", choices=("per_env", "across_envs"),
+                             doc="batch-norm statistics per observation or over all envs")
+    levels_per_batch: int = _spec(0, lo=0, doc="noise levels per vmapped batch; 0 = all")
+    ma_window: int = _spec(20, lo=1, doc="moving-average window (episodes) for Fig. 3")
+    fig3_sigma: float = _spec(0.5, lo=0.0, doc="noise sigma of the noisy Fig. 3 curve")
+
+
+@dataclass(frozen=True)
+class Config:
+    env: EnvConfig = EnvConfig()
+    agent: AgentConfig = AgentConfig()
+    train: TrainConfig = TrainConfig()
+    log: LogConfig = LogConfig()
+    eval: EvalConfig = EvalConfig()
+
+    @property
+    def steps_per_update(self) -> int:
+        """Env steps consumed by one update (all envs)."""
+        return self.train.num_envs * self.agent.rollout_steps
+
+    @property
+    def num_updates(self) -> int:
+        return max(1, math.ceil(self.train.total_env_steps / self.steps_per_update))
+
+
+_SECTION_TYPES = {"env": EnvConfig, "agent": AgentConfig, "train": TrainConfig,
+                  "log": LogConfig, "eval": EvalConfig}
+
+
+def env_overrides(cfg: Config) -> dict:
+    """The ``[env]`` keys other than ``name``, as keyword arguments for ``envs.make``."""
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.env.overrides}
+
+
+# --------------------------------------------------------------------------------------------
+# validation
+
+
+def _type_name(t) -> str:
+    return {str: "a string", int: "an integer", float: "a number", bool: "true/false",
+            tuple: "a list of numbers"}[t]
+
+
+def _coerce(key: str, ftype, value, ints: bool = False):
+    """Check ``value`` against the field type; ints are accepted for floats."""
+    if ftype is tuple and ints:
+        ok = isinstance(value, list | tuple) and all(
+            isinstance(v, int) and not isinstance(v, bool) for v in value)
+        if not ok:
+            raise UserError(f"{key}: expected a list of integers, got {value!r}")
+        return tuple(value)
+    if ftype is bool:
+        ok = isinstance(value, bool)
+    elif ftype is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif ftype is float:
+        ok = isinstance(value, int | float) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif ftype is str:
+        ok = isinstance(value, str)
+    elif ftype is tuple:
+        ok = isinstance(value, list | tuple) and all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value)
+        value = tuple(float(v) for v in value) if ok else value
+    else:  # pragma: no cover - programming error
+        raise TypeError(ftype)
+    if not ok:
+        raise UserError(f"{key}: expected {_type_name(ftype)}, got {value!r}")
+    return value
+
+
+def _check_range(key: str, meta: dict, value) -> None:
+    items = value if isinstance(value, tuple) else (value,)
+    for v in items:
+        if isinstance(v, float) and not math.isfinite(v):
+            raise UserError(f"{key}: must be finite, got {v!r}")
+        lo, hi = meta.get("lo"), meta.get("hi")
+        if lo is not None and (v <= lo if meta.get("lo_open") else v < lo):
+            rel = ">" if meta.get("lo_open") else ">="
+            raise UserError(f"{key}: must be {rel} {lo}, got {v!r}")
+        if hi is not None and v > hi:
+            raise UserError(f"{key}: must be <= {hi}, got {v!r}")
+    choices = meta.get("choices")
+    if choices is not None and value not in choices:
+        raise UserError(f"{key}: must be one of {', '.join(choices)}; got {value!r}")
+
+
+_FIELD_TYPES = {"str": str, "int": int, "float": float, "bool": bool, "tuple": tuple}
+
+
+def _section(name: str, cls, table: Any):
+    if not isinstance(table, dict):
+        raise UserError(f"{name}: expected a table of keys, got {table!r}")
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    if name == "env":
+        extra = {k: v for k, v in table.items() if k not in known or k == "overrides"}
+        table = {k: v for k, v in table.items() if k not in extra}
+        for k, v in extra.items():
+            if isinstance(v, dict):
+                raise UserError(f"env.{k}: nested tables are not supported as env overrides")
+        kwargs["overrides"] = tuple(sorted(
+            (k, tuple(v) if isinstance(v, list) else v) for k, v in extra.items()))
+    for key, value in table.items():
+        if key not in known:
+            close = ", ".join(sorted(known))
+            raise UserError(f"{name}.{key}: unknown key (known: {close})")
+        f = known[key]
+        ftype = _FIELD_TYPES[f.type] if isinstance(f.type, str) else f.type
+        value = _coerce(f"{name}.{key}", ftype, value, f.metadata.get("ints", False))
+        _check_range(f"{name}.{key}", dict(f.metadata), value)
+        kwargs[key] = value
+    return cls(**kwargs)
+
+
+def from_dict(data: dict) -> Config:
+    """Build and validate a Config from a parsed TOML document."""
+    for key in data:
+        if key not in SECTIONS:
+            raise UserError(f"{key}: unknown section (known: {', '.join(SECTIONS)})")
+    sections = {name: _section(name, cls, data.get(name, {}))
+                for name, cls in _SECTION_TYPES.items()}
+    cfg = Config(**sections)
+    batch = cfg.train.num_envs * cfg.agent.rollout_steps
+    if batch % cfg.agent.actor_microbatches:
+        raise UserError(f"agent.actor_microbatches: must divide num_envs * rollout_steps "
+                        f"({batch}), got {cfg.agent.actor_microbatches}")
+    if cfg.log.segment_updates < cfg.log.every_updates:
+        raise UserError("log.segment_updates: must be >= log.every_updates "
+                        f"({cfg.log.every_updates}), got {cfg.log.segment_updates}")
+    return cfg
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """Parse ``section.key=VALUE`` with VALUE as a TOML value (bare words become strings)."""
+    if "=" not in text:
+        raise UserError(f"--set {text}: expected section.key=VALUE")
+    dotted, raw = text.split("=", 1)
+    path = dotted.strip().split(".")
+    if len(path) != 2 or not all(path):
+        raise UserError(f"--set {text}: key must be section.key (e.g. agent.learning_rate)")
+    if path[0] not in SECTIONS:
+        raise UserError(f"--set {text}: unknown section {path[0]!r} "
+                        f"(known: {', '.join(SECTIONS)})")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        if not raw.strip() or not raw.strip().replace("_", "").replace("-", "").isalnum():
+            raise UserError(f"--set {text}: {raw!r} is not a TOML value") from None
+        value = raw.strip()  # bare word, e.g. env.name=maze
+    return path, value
+
+
+def load_dict(path: str | Path) -> dict:
+    """Read a TOML file into a dict; every failure is a one-line UserError."""
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"{p}: config file not found")
+    try:
+        return tomllib.loads(p.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise UserError(f"{p}: not valid TOML ({str(e).splitlines()[0]})") from None
+
+
+def load(path: str | Path | None = None, overrides: list[str] = ()) -> Config:
+    """Load a config file (or the defaults when ``path`` is None) and apply ``--set`` overrides."""
+    data = load_dict(path) if path is not None else {}
+    for text in overrides:
+        (section, key), value = parse_override(text)
+        table = data.setdefault(section, {})
+        if not isinstance(table, dict):
+            raise UserError(f"{section}: expected a table of keys")
+        table[key] = value
+    return from_dict(data)
+
+
+# --------------------------------------------------------------------------------------------
+# serialisation
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def to_dict(cfg: Config) -> dict:
+    """Plain nested dict (TOML-shaped; env overrides flattened into [env])."""
+    out = {}
+    for name in SECTIONS:
+        sec = getattr(cfg, name)
+        d = {f.name: getattr(sec, f.name) for f in dataclasses.fields(sec) if f.name != "overrides"}
+        if name == "env":
+            d.update(dict(sec.overrides))
+        out[name] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+    return out
+
+
+def to_toml(cfg: Config) -> str:
+    """The resolved config as TOML text; ``from_dict(tomllib.loads(to_toml(c))) == c``."""
+    lines = ["# resolved bac config (every key explicit)"]
+    for name, table in to_dict(cfg).items():
+        lines.append(f"\n[{name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+    return "\n".join(lines) + "\n"
+
+
+def config_hash(cfg: Config) -> str:
+    """sha256 of the resolved TOML, first 16 hex digits."""
+    return hashlib.sha256(to_toml(cfg).encode()).hexdigest()[:16]
+
+
+def with_seed(cfg: Config, seed: int) -> Config:
+    """The single-seed config of one member of a ``train.seeds = N`` run."""
+    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed, seeds=1))
+
+
+def describe_fields() -> str:
+    """Help text listing every key with its default, for ``--help``."""
+    lines = []
+    for name, cls in _SECTION_TYPES.items():
+        for f in dataclasses.fields(cls):
+            if f.name == "overrides":
+                continue
+            d = f.default
+            doc = f.metadata.get("doc", "")
+            lines.append(f"  {name}.{f.name} = {_toml_value(d)}  {doc}".rstrip())
+        if name == "env":
+            lines.append("  env.<key> = ...  any envs.make override (max_steps, size, spawn, "
+                         "actions, rewards, ...)")
+    return "\n".join(lines)

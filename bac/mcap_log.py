@@ -1,0 +1,299 @@
+"""MCAP logs for Foxglove: JSON messages with JSON Schemas, written in finished segments.
+
+One function per message (``*_msg``) builds a plain dict; ``TOPICS`` maps each topic to its schema
+name and JSON Schema. To add a topic (e.g. ``/map`` as ``foxglove.Grid``), add a schema to
+``TOPICS`` and a builder, then call ``logger.write(topic, msg, log_time_ns)``.
+
+The schemas below are written for the fields we emit, under Foxglove's well-known names, so the app
+renders them natively (tests validate the messages against Foxglove's published schemas). Bytes are
+base64 strings, times ``{sec, nsec}``; NaN/Inf are replaced (Foxglove rejects them).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+# --------------------------------------------------------------------------------------------
+# schemas
+
+
+def _num():
+    return {"type": "number"}
+
+
+def _obj(**props):
+    return {"type": "object", "properties": props}
+
+
+_TIME = _obj(sec={"type": "integer", "minimum": 0}, nsec={"type": "integer", "minimum": 0})
+_VEC3 = _obj(x=_num(), y=_num(), z=_num())
+_QUAT = _obj(x=_num(), y=_num(), z=_num(), w=_num())
+_COLOR = _obj(r=_num(), g=_num(), b=_num(), a=_num())
+_POSE = _obj(position=_VEC3, orientation=_QUAT)
+_CUBE = _obj(pose=_POSE, size=_VEC3, color=_COLOR)
+_LINE_TYPES = [{"title": n, "const": i} for i, n in enumerate(["LINE_STRIP", "LINE_LOOP",
+                                                                 "LINE_LIST"])]
+_LINE = _obj(type={"oneOf": _LINE_TYPES},
+             pose=_POSE, thickness=_num(), scale_invariant={"type": "boolean"},
+             points={"type": "array", "items": _VEC3}, color=_COLOR,
+             colors={"type": "array", "items": _COLOR},
+             indices={"type": "array", "items": {"type": "integer"}})
+_EMPTY_ARRAY = {"type": "array", "items": _obj()}
+_ENTITY = _obj(timestamp=_TIME, frame_id={"type": "string"}, id={"type": "string"},
+               lifetime=_TIME, frame_locked={"type": "boolean"},
+               metadata={"type": "array", "items": _obj(key={"type": "string"},
+                                                        value={"type": "string"})},
+               arrows=_EMPTY_ARRAY, cubes={"type": "array", "items": _CUBE},
+               spheres=_EMPTY_ARRAY, cylinders=_EMPTY_ARRAY,
+               lines={"type": "array", "items": _LINE}, triangles=_EMPTY_ARRAY,
+               texts=_EMPTY_ARRAY, models=_EMPTY_ARRAY)
+
+SCHEMAS: dict[str, dict] = {
+    "foxglove.RawImage": _obj(timestamp=_TIME, frame_id={"type": "string"},
+                              width={"type": "integer"}, height={"type": "integer"},
+                              encoding={"type": "string"}, step={"type": "integer"},
+                              data={"type": "string", "contentEncoding": "base64"}),
+    "foxglove.FrameTransform": _obj(timestamp=_TIME, parent_frame_id={"type": "string"},
+                                    child_frame_id={"type": "string"}, translation=_VEC3,
+                                    rotation=_QUAT),
+    "foxglove.SceneUpdate": _obj(
+        deletions={"type": "array", "items": _obj(timestamp=_TIME, type={"oneOf": [
+            {"title": "MATCHING_ID", "const": 0}, {"title": "ALL", "const": 1}]},
+            id={"type": "string"})},
+        entities={"type": "array", "items": _ENTITY}),
+    "foxglove.Log": _obj(timestamp=_TIME, level={"oneOf": [
+        {"title": n, "const": i} for i, n in enumerate(
+            ["UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"])]},
+        message={"type": "string"}, name={"type": "string"}, file={"type": "string"},
+        line={"type": "integer"}),
+    "foxglove.Grid": _obj(timestamp=_TIME, frame_id={"type": "string"}, pose=_POSE,
+                          column_count={"type": "integer"},
+                          cell_size=_obj(x=_num(), y=_num()), row_stride={"type": "integer"},
+                          cell_stride={"type": "integer"},
+                          fields={"type": "array", "items": _obj(
+                              name={"type": "string"}, offset={"type": "integer"},
+                              type={"type": "integer"})},
+                          data={"type": "string", "contentEncoding": "base64"}),
+    "bac.PolicyAction": _obj(update={"type": "integer"}, env_steps={"type": "integer"},
+                             action={"type": "integer"},
+                             probs={"type": "array", "items": _num()},
+                             variance={"type": "array", "items": _num()},
+                             covariance={"type": "array", "items": _num()},
+                             chosen_variance=_num()),
+}
+
+
+def metrics_schema(names) -> dict:
+    """Custom flat schema for /train/metrics: every field a number."""
+    return {"title": "bac.TrainMetrics", **_obj(**{n: _num() for n in names})}
+
+
+# topic -> schema name; /train/metrics gets its schema from the metric names at open time.
+TOPICS: dict[str, str] = {
+    "/train/metrics": "bac.TrainMetrics",
+    "/robot/depth": "foxglove.RawImage",
+    "/tf": "foxglove.FrameTransform",
+    "/world/walls": "foxglove.SceneUpdate",
+    "/robot/trajectory": "foxglove.SceneUpdate",
+    "/policy/action": "bac.PolicyAction",
+    "/log": "foxglove.Log",
+    "/map": "foxglove.Grid",  # env 0's occupancy map (bac.mcap_grid.grid_msg), once per chunk
+}
+
+# --------------------------------------------------------------------------------------------
+# message builders (pure: numpy/py values in, JSON-able dict out)
+
+
+def stamp(ns: int) -> dict:
+    return {"sec": int(ns) // 1_000_000_000, "nsec": int(ns) % 1_000_000_000}
+
+
+def finite(x: float) -> float:
+    """JSON-safe float: NaN -> 0, +-Inf -> +-1e30."""
+    x = float(x)
+    if math.isnan(x):
+        return 0.0
+    return max(-1e30, min(1e30, x))
+
+
+def _yaw_quat(yaw: float) -> dict:
+    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2), "w": math.cos(yaw / 2)}
+
+
+def _pose(x: float, y: float, z: float, yaw: float) -> dict:
+    return {"position": {"x": finite(x), "y": finite(y), "z": finite(z)},
+            "orientation": _yaw_quat(finite(yaw))}
+
+
+def metrics_msg(metrics: dict) -> dict:
+    return {k: finite(v) for k, v in metrics.items()}
+
+
+def depth_image_msg(ns: int, depth01: np.ndarray, frame_id: str = "camera") -> dict:
+    """mono8 image of a depth map already normalised to [0, 1] ([H, W] or [H, W, 1])."""
+    img = np.nan_to_num(np.asarray(depth01, np.float32).squeeze(-1) if np.ndim(depth01) == 3
+                        else np.asarray(depth01, np.float32), nan=0.0)
+    px = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
+    h, w = px.shape
+    return {"timestamp": stamp(ns), "frame_id": frame_id, "width": int(w), "height": int(h),
+            "encoding": "mono8", "step": int(w),
+            "data": base64.b64encode(px.tobytes()).decode("ascii")}
+
+
+def frame_transform_msg(ns: int, pose: np.ndarray, parent: str = "world",
+                        child: str = "base_link") -> dict:
+    """world -> base_link from pose [x, y, yaw] (metres, rad)."""
+    x, y, yaw = (float(v) for v in pose)
+    return {"timestamp": stamp(ns), "parent_frame_id": parent, "child_frame_id": child,
+            "translation": {"x": finite(x), "y": finite(y), "z": 0.0},
+            "rotation": _yaw_quat(finite(yaw))}
+
+
+def _entity(ns: int, eid: str, frame: str, cubes=(), lines=()) -> dict:
+    return {"timestamp": stamp(ns), "frame_id": frame, "id": eid, "lifetime": stamp(0),
+            "frame_locked": True, "metadata": [], "arrows": [], "cubes": list(cubes),
+            "spheres": [], "cylinders": [], "lines": list(lines), "triangles": [], "texts": [],
+            "models": []}
+
+
+def walls_msg(ns: int, walls: np.ndarray, height: float = 1.0) -> dict:
+    """SceneUpdate of wall cubes from rows (x, y, yaw, length, thickness), plus a robot marker."""
+    grey = {"r": 0.62, "g": 0.64, "b": 0.70, "a": 1.0}
+    cubes = [{"pose": _pose(x, y, height / 2, yaw),
+              "size": {"x": finite(length), "y": finite(thick), "z": height}, "color": grey}
+             for x, y, yaw, length, thick in np.asarray(walls, np.float64)]
+    robot = {"pose": _pose(0.0, 0.0, 0.1, 0.0), "size": {"x": 0.34, "y": 0.34, "z": 0.2},
+             "color": {"r": 0.95, "g": 0.35, "b": 0.15, "a": 1.0}}
+    return {"deletions": [], "entities": [_entity(ns, "walls", "world", cubes=cubes),
+                                          _entity(ns, "robot", "base_link", cubes=[robot])]}
+
+
+def trajectory_msg(ns: int, xy: np.ndarray) -> dict:
+    """SceneUpdate with one line strip through the points [P, 2] (world frame, metres)."""
+    pts = [{"x": finite(x), "y": finite(y), "z": 0.05} for x, y in np.asarray(xy, np.float64)]
+    if len(pts) == 1:
+        pts = pts * 2
+    line = {"type": 0, "pose": _pose(0.0, 0.0, 0.0, 0.0), "thickness": 0.08,
+            "scale_invariant": False, "points": pts,
+            "color": {"r": 0.1, "g": 0.8, "b": 0.3, "a": 1.0}, "colors": [], "indices": []}
+    return {"deletions": [], "entities": [_entity(ns, "trajectory", "world", lines=[line])]}
+
+
+def policy_action_msg(update: int, env_steps: int, action: int, probs, cov) -> dict:
+    probs = [finite(p) for p in np.asarray(probs).ravel()]
+    cov = np.asarray(cov, np.float64)
+    var = [finite(v) for v in np.diag(cov)]
+    return {"update": int(update), "env_steps": int(env_steps), "action": int(action),
+            "probs": probs, "variance": var, "covariance": [finite(c) for c in cov.ravel()],
+            "chosen_variance": var[int(action)]}
+
+
+LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4}
+
+
+def log_msg(ns: int, message: str, level: str = "info", name: str = "bac.train") -> dict:
+    return {"timestamp": stamp(ns), "level": LOG_LEVELS[level], "message": message,
+            "name": name, "file": "", "line": 0}
+
+
+# --------------------------------------------------------------------------------------------
+# writer
+
+
+class SegmentedMcapWriter:
+    """Writes ``<dir>/<prefix>-<NNN>.mcap`` files, each a complete, finished MCAP.
+
+    ``rotate()`` finishes the current segment and starts the next; ``close()`` finishes the last.
+    ``on_new_segment(writer)`` is called after each segment opens (to re-send static topics).
+    Log times are forced monotonic per channel (a later time never precedes an earlier one).
+    """
+
+    def __init__(self, directory, prefix: str, schemas: dict[str, dict],
+                 topics: dict[str, str], first_index: int = 0, on_new_segment=None):
+        self.dir = Path(directory)
+        self.prefix = prefix
+        self.schemas = schemas
+        self.topics = topics
+        self.index = first_index
+        self.on_new_segment = on_new_segment
+        self._file = self._writer = None
+        self._channels: dict[str, int] = {}
+        self._last_ns: dict[str, int] = {}
+        self.paths: list[Path] = []
+
+    @property
+    def path(self) -> Path:
+        return self.dir / f"{self.prefix}-{self.index:03d}.mcap"
+
+    def _open(self) -> None:
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb")
+        w = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
+        w.start(profile="", library="bac")
+        schema_ids = {}
+        for topic, sname in self.topics.items():
+            if sname not in schema_ids:
+                schema_ids[sname] = w.register_schema(
+                    name=sname, encoding="jsonschema",
+                    data=json.dumps(self.schemas[sname]).encode())
+            self._channels[topic] = w.register_channel(
+                topic=topic, message_encoding="json", schema_id=schema_ids[sname])
+        self._writer = w
+        self.paths.append(self.path)
+        if self.on_new_segment is not None:
+            self.on_new_segment(self)
+
+    def write(self, topic: str, msg: dict, log_time_ns: int) -> None:
+        if self._writer is None:
+            self._open()
+        t = max(int(log_time_ns), self._last_ns.get(topic, 0))
+        self._last_ns[topic] = t
+        data = json.dumps(msg, allow_nan=False, separators=(",", ":")).encode()
+        self._writer.add_message(channel_id=self._channels[topic], log_time=t, publish_time=t,
+                                 data=data)
+
+    def rotate(self) -> None:
+        if self._writer is not None:
+            self.close()
+            self.index += 1
+
+    def close(self) -> None:
+        """Finish the current segment (idempotent)."""
+        w, f = self._writer, self._file
+        self._writer = self._file = None
+        if w is not None:
+            try:
+                w.finish()
+            finally:
+                f.close()
+
+
+def is_finished(path: str | Path) -> bool:
+    """True when the MCAP at ``path`` has a readable summary (a finished segment)."""
+    try:
+        with open(path, "rb") as f:
+            return make_reader(f).get_summary() is not None
+    except Exception:  # noqa: BLE001 - any parse failure means unfinished
+        return False
+
+
+def next_segment_index(directory, prefix: str) -> int:
+    """Index after the highest existing segment; unfinished ones are renamed ``*.incomplete``."""
+    d = Path(directory)
+    best = -1
+    for p in sorted(d.glob(f"{prefix}-*.mcap")):
+        try:
+            idx = int(p.stem.rsplit("-", 1)[1])
+        except ValueError:
+            continue
+        if not is_finished(p):
+            p.rename(p.with_name(p.name + ".incomplete"))
+        best = max(best, idx)
+    return best + 1

@@ -1,0 +1,33 @@
+"""One short CPU training run shared by test_train, test_mcap and test_foxglove (trained once per
+pytest process; compiling the train step costs most of its time)."""
+
+from __future__ import annotations
+
+import functools
+import tempfile
+from pathlib import Path
+
+from bac import config, runner
+
+# Bayes agent, tiny actor, a big empty room and short episodes: collisions are rare, so the
+# lesson "go forward" (+1 per step, turns -0.1) is learnable in a few dozen updates on CPU.
+# Batch norm is off here: the authors' actor has no biases and normalises every conv over the
+# batch, so in a room where every image looks alike it cannot express a global preference.
+# The one-step TD advantage (the paper's) gives the cleanest signal for this short run.
+SHORT_RUN = [
+    "env.name=empty", "env.size=40.0", "env.max_steps=50",
+    "env.map_cell_size=0.25",  # a 40 m room at the default 0.05 m is 650k cells per env on CPU
+    "agent.kind=bayes", "agent.actor_channels=[4,4,4,4,4,4,4,8,8,8]",
+    "agent.actor_batch_norm=false", "agent.actor_init_std=0.2", "agent.advantage=td",
+    "agent.learning_rate=3e-3", "agent.critic_learning_rate=1e-3", "agent.entropy_coef=0.0",
+    "train.num_envs=16", "agent.rollout_steps=16", "train.total_env_steps=5120",  # 20 updates
+    "train.checkpoint_every_updates=10", "log.every_updates=10", "log.segment_updates=10",
+    "train.seed=0",
+]
+
+@functools.lru_cache(maxsize=1)
+def short_run() -> Path:
+    """Train SHORT_RUN once into a temporary directory; returns the run directory."""
+    cfg = config.load(None, SHORT_RUN)
+    out = Path(tempfile.mkdtemp(prefix="bac-short-run-")) / "run"
+    return runner.train(cfg, out, quiet=True)

@@ -1,0 +1,364 @@
+"""bac.evaluate: first-episode masking, metrics against references, outputs and CLI errors.
+
+The protocol tests use a tiny stand-in env whose episode lengths are known from its own rules and
+a linear-softmax actor (fast to compile). The end-to-end test builds two tiny checkpoints through
+the trainer's API (config + checkpoint.save, no training) and runs `python -m bac eval-noise` in a
+subprocess on the real MJX env.
+"""
+
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bac import evaluate as ev
+from bac import stats
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# --------------------------------------------------------------------------- stand-in env/actor
+
+
+class ToyState(NamedTuple):
+    t: jax.Array
+    limit: jax.Array
+    episode: jax.Array
+    key: jax.Array
+
+
+class ToyEnv:
+    """Episodes last `limit` ~ U{2..8} steps (drawn at each reset); reward 1 per step in the
+    first episode and 1000 in later ones (so scoring an auto-reset episode is visible); the
+    episode ends in a collision iff its limit is odd. Observations depend on t only."""
+
+    num_actions = 3
+    observation_shape = (4, 4, 1)
+
+    @staticmethod
+    def obs_at(t):
+        g = jnp.arange(16, dtype=jnp.float32).reshape(4, 4, 1)
+        return 0.5 + 0.3 * jnp.sin(0.7 * t + 0.1 * g)
+
+    def reset(self, key, pose=None):
+        k1, k2 = jax.random.split(key)
+        limit = jax.random.randint(k1, (), 2, 9)
+        return ToyState(jnp.int32(0), limit, jnp.int32(0), k2), self.obs_at(0)
+
+    def step(self, state, action):
+        t = state.t + 1
+        done = t >= state.limit
+        collision = done & (state.limit % 2 == 1)
+        reward = jnp.where(state.episode == 0, 1.0, 1000.0)
+        k1, k2 = jax.random.split(state.key)
+        new = ToyState(
+            jnp.where(done, 0, t),
+            jnp.where(done, jax.random.randint(k1, (), 2, 9), state.limit),
+            state.episode + done,
+            k2,
+        )
+        return new, self.obs_at(new.t), reward, done, {"collision": collision}
+
+
+W = np.random.default_rng(0).normal(size=(16, 3)).astype(np.float32)
+
+
+def toy_apply(params, obs):
+    """Linear softmax 'actor' with covariance scale * (diag p - p p^T); no batch coupling."""
+    p = jax.nn.softmax(obs.reshape(obs.shape[0], -1) @ params["w"])
+    cov = params["scale"] * (jax.vmap(jnp.diag)(p) - p[:, :, None] * p[:, None, :])
+    return p, cov
+
+
+def toy_select(key, pm, pc, threshold=0.1):
+    """Greedy with the authors' least-uncertain override."""
+    a = jnp.argmax(pm, -1)
+    var = jnp.diagonal(pc, axis1=-2, axis2=-1)
+    chosen = jnp.take_along_axis(var, a[:, None], 1)[:, 0]
+    over = (chosen > threshold) & (jnp.min(var, -1) < threshold)
+    return jnp.where(over, jnp.argmin(var, -1), a).astype(jnp.int32), over
+
+
+def toy_model(name="bayes", scale=1.0):
+    return ev.Model(name, toy_apply, {"w": jnp.asarray(W), "scale": jnp.float32(scale)}, toy_select)
+
+
+SETTINGS = ev.EvalSettings(
+    episodes=12, max_steps=50, seeds=(0, 1, 2), gaussian_sigmas=(0.0, 0.05, 0.5),
+    fgsm_epsilons=(0.2,), pgd_epsilons=(0.2,), pgd_steps=3, clip=False,
+)
+
+
+@pytest.fixture(scope="module")
+def toy_results():
+    """Results of both stand-in models; bayes with a covariance large enough to override."""
+    env = ToyEnv()
+    return ev.evaluate_model(env, toy_model("bayes", 1.0), SETTINGS) + ev.evaluate_model(
+        env, toy_model("det", 0.0), SETTINGS
+    )
+
+
+def _get(results, model, pert, level):
+    (r,) = [r for r in results if (r.model, r.perturbation, r.level) == (model, pert, level)]
+    return r
+
+
+# --------------------------------------------------------------------------------- protocol
+
+
+def test_only_first_episode_counts(toy_results):
+    for r in toy_results:
+        assert r.length.shape == (12,)
+        # rewards of auto-reset episodes are 1000 each: none may leak into the score
+        np.testing.assert_array_equal(r.episode_return, r.length)
+        assert r.length.min() >= 2 and r.length.max() <= 8
+        np.testing.assert_array_equal(r.collided, r.length % 2 == 1)
+        assert not r.truncated.any()
+
+
+def test_same_episodes_at_every_level(toy_results):
+    # the toy env ignores actions, so common random numbers give identical episodes everywhere
+    ref = _get(toy_results, "bayes", "gaussian", 0.0).length
+    for r in toy_results:
+        np.testing.assert_array_equal(r.length, ref)
+    assert len(set(ref.tolist())) > 1  # and the episodes do differ from each other
+
+
+def test_max_steps_truncates():
+    short = ev.EvalSettings(**{**_fields(SETTINGS), "max_steps": 4, "fgsm_epsilons": (),
+                               "pgd_epsilons": (), "gaussian_sigmas": (0.0,)})
+    long = ev.EvalSettings(**{**_fields(short), "max_steps": 50})
+    (s,) = ev.evaluate_model(ToyEnv(), toy_model(), short)
+    (lo,) = ev.evaluate_model(ToyEnv(), toy_model(), long)
+    np.testing.assert_array_equal(s.length, np.minimum(lo.length, 4))
+    np.testing.assert_array_equal(s.truncated, lo.length > 4)
+    np.testing.assert_array_equal(s.collided, lo.collided & (lo.length <= 4))
+
+
+def _fields(settings):
+    return {f: getattr(settings, f) for f in settings.__dataclass_fields__}
+
+
+def test_action_variance_and_override_against_numpy(toy_results):
+    # At sigma = 0 the observation at step t is obs_at(t); recompute the policy in numpy.
+    r = _get(toy_results, "bayes", "gaussian", 0.0)
+    var_sum = over_sum = 0.0
+    for length in r.length:
+        for t in range(length):
+            x = np.asarray(ToyEnv.obs_at(t), np.float64).reshape(-1)
+            logits = x @ W
+            p = np.exp(logits - logits.max())
+            p /= p.sum()
+            var = p - p**2  # diagonal of diag(p) - p p^T
+            a = int(np.argmax(p))
+            over = var[a] > 0.1 and var.min() < 0.1
+            var_sum += var[int(np.argmin(var))] if over else var[a]
+            over_sum += over
+    row = [x for x in ev.summarise(toy_results) if x["model"] == "bayes" and x["level"] == 0.0][0]
+    assert row["action_variance"] == pytest.approx(var_sum / r.length.sum(), rel=1e-4)
+    assert row["override_rate"] == pytest.approx(over_sum / r.length.sum(), abs=1e-9)
+    assert 0 < row["override_rate"] < 1  # the override really is exercised
+    det = [x for x in ev.summarise(toy_results) if x["model"] == "det"]
+    assert all(x["action_variance"] == 0 and x["override_rate"] == 0 for x in det)
+
+
+def test_snr_matches_unclipped_noise_power(toy_results):
+    # E[sum n^2] = sigma^2 * pixels * steps; sum x^2 from the known clean observations.
+    r = _get(toy_results, "det", "gaussian", 0.5)
+    sig = sum(
+        float(np.sum(np.asarray(ToyEnv.obs_at(t), np.float64) ** 2))
+        for length in r.length
+        for t in range(length)
+    )
+    assert r.signal_sq.sum() == pytest.approx(sig, rel=1e-5)
+    expected = 10 * math.log10(sig / (0.5**2 * 16 * r.length.sum()))
+    row = [x for x in ev.summarise(toy_results)
+           if (x["model"], x["perturbation"], x["level"]) == ("det", "gaussian", 0.5)][0]
+    assert row["snr_db"] == pytest.approx(expected, abs=0.5)
+    clean = [x for x in ev.summarise(toy_results) if x["level"] == 0.0][0]
+    assert clean["snr_db"] == math.inf
+
+
+def test_attacks_stay_in_budget_and_no_nan(toy_results):
+    for pert in ("fgsm", "pgd"):
+        r = _get(toy_results, "bayes", pert, 0.2)
+        clean = np.asarray(ToyEnv.obs_at(0))[:, :, 0]
+        assert np.max(np.abs(r.frame - clean)) <= 0.2 + 1e-6
+        assert np.all(np.isfinite(r.noise_sq)) and r.noise_sq.sum() > 0
+
+
+# ------------------------------------------------------------------------------ statistics
+
+
+def test_summary_ci_and_curves_against_numpy(toy_results):
+    rows = ev.summarise(toy_results)
+    r = _get(toy_results, "bayes", "fgsm", 0.2)
+    row = [x for x in rows if (x["model"], x["perturbation"]) == ("bayes", "fgsm")][0]
+    x = r.episode_return.astype(np.float64)
+    assert row["mean_reward"] == pytest.approx(x.mean())
+    assert row["ci95"] == pytest.approx(1.959964 * x.std(ddof=1) / np.sqrt(x.size), rel=1e-5)
+    seeds = [x[r.seed_index == s].mean() for s in range(3)]
+    assert row["seed_std"] == pytest.approx(np.std(seeds, ddof=1))
+    y = np.array([3.0, 1.0, 4.0, 1.0, 5.0])
+    np.testing.assert_allclose(stats.moving_average(y, 2), [3, 2, 2.5, 2.5, 3])
+    np.testing.assert_allclose(stats.moving_average(y, 10), np.cumsum(y) / np.arange(1, 6))
+
+
+def _fake(model, pert, level, returns):
+    n = len(returns)
+    z = np.zeros(n)
+    return ev.LevelResult(model, pert, level, np.zeros(n, int), np.asarray(returns, float),
+                          np.ones(n, int), z.astype(bool), z.astype(bool), z, z, z + 1, z,
+                          np.zeros((4, 4)))
+
+
+def test_verdict_follows_the_numbers():
+    base = np.linspace(10, 20, 40)
+    res = [_fake("bayes", "gaussian", 0.0, base), _fake("det", "gaussian", 0.0, base),
+           _fake("bayes", "gaussian", 0.5, base - 1), _fake("det", "gaussian", 0.5, base - 8)]
+    rows, comp = ev.summarise(res), ev.compare_models(res)
+    assert ev.verdict(rows, comp).startswith("Bayes degrades less than DET")
+    res[3] = _fake("det", "gaussian", 0.5, base - 1 + np.sin(np.arange(40)))
+    assert ev.verdict(ev.summarise(res), ev.compare_models(res)).startswith(
+        "The evidence does not show")
+
+
+def test_settings_reject_bad_values():
+    with pytest.raises(ValueError, match="eval.gaussian_sigmas"):
+        ev.EvalSettings(gaussian_sigmas=(0.1, -0.2))
+    with pytest.raises(ValueError, match="eval.episodes"):
+        ev.EvalSettings(episodes=7, seeds=(0, 1))
+    with pytest.raises(ValueError, match="eval.attack_loss"):
+        ev.EvalSettings(attack_loss="kl")
+    assert ev.EvalSettings(gaussian_sigmas=(0.3,)).levels("gaussian") == (0.0, 0.3)
+
+
+# ----------------------------------------------------------------------- end to end (CLI)
+
+TINY_CHANNELS = "[4,4,4,4,8,8,8,8,8,8]"
+
+
+def _make_run(root: Path, kind: str, channels: str = TINY_CHANNELS, ckpt_channels=None) -> Path:
+    """A run directory with config.toml and a random-init actor checkpoint (no training)."""
+    from bac import checkpoint, config, runner
+
+    sets = [f"agent.kind={kind}", f"agent.actor_channels={channels}", "env.name=empty",
+            "env.lidar_beams=16"]
+    cfg = config.load(None, sets)
+    d = root / f"{kind}-{channels.count('4')}"
+    d.mkdir(parents=True)
+    (d / "config.toml").write_text(config.to_toml(cfg))
+    build = cfg if ckpt_channels is None else config.load(
+        None, [*sets[:1], f"agent.actor_channels={ckpt_channels}"])
+    actor, _ = runner.build_networks(build)
+    params = actor.init(jax.random.PRNGKey(0))
+    checkpoint.save(d / "checkpoints", 0, {"actor_params": params}, {"kind": kind})
+    return d
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    return {k: _make_run(root, k) for k in ("bayes", "det")}
+
+
+def _cli(*args, timeout=900):
+    return subprocess.run(
+        [sys.executable, "-m", "bac", "eval-noise", *args], cwd=ROOT, capture_output=True,
+        text=True, timeout=timeout, env={"JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"},
+    )
+
+
+TINY_SWEEP = [
+    "--set", "eval.episodes=4", "--set", "eval.seeds=2", "--set", "eval.max_steps=12",
+    "--set", "eval.gaussian_sigmas=[0.0,0.5]", "--set", "eval.fgsm_epsilons=[0.2]",
+    "--set", "eval.pgd_epsilons=[0.2]", "--set", "eval.pgd_steps=2",
+]
+
+
+@pytest.mark.slow
+def test_cli_writes_every_output(runs, tmp_path):
+    out = tmp_path / "eval"
+    proc = _cli("--bayes", str(runs["bayes"]), "--det", str(runs["det"]), "--out", str(out),
+                "--quiet", *TINY_SWEEP)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for name in ("results.csv", "episodes.csv", "results.md", "fig3_moving_average.png",
+                 "fig3_cumulative.png",
+                 "robustness_vs_level.png", "uncertainty_vs_level.png", "eval-000.mcap",
+                 "config.toml", "timing.json"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    with open(out / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert tuple(rows[0].keys()) == ev.CSV_COLUMNS
+    keys = {(r["model"], r["perturbation"], float(r["level"])) for r in rows}
+    assert keys == {(m, p, lv) for m in ("bayes", "det")
+                    for p, lv in (("gaussian", 0.0), ("gaussian", 0.5), ("fgsm", 0.2),
+                                  ("pgd", 0.2))}
+    for r in rows:
+        for c in ev.CSV_COLUMNS[3:]:
+            v = float(r[c])
+            assert not math.isnan(v), (r["perturbation"], r["level"], c)
+            assert math.isfinite(v) or (c == "snr_db" and float(r["level"]) == 0.0)
+        assert int(r["episodes"]) == 4
+    md = (out / "results.md").read_text()
+    assert "Bayes" in md and "| model |" in md
+    json.loads((out / "timing.json").read_text())
+    _check_mcap(out / "eval-000.mcap")
+
+
+def _check_mcap(path: Path):
+    import jsonschema
+    from mcap.reader import make_reader
+
+    raw_image = json.loads((ROOT / "tests/schemas/RawImage.json").read_text())
+    counts = {}
+    with open(path, "rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            msg = json.loads(message.data)
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            if schema.name == "foxglove.RawImage":
+                jsonschema.validate(msg, raw_image)
+    assert counts["/eval/metrics"] == 8
+    assert sum(v for k, v in counts.items() if k.startswith("/eval/frames/")) == 8
+
+
+# ---------------------------------------------------------------------------- bad inputs
+
+
+def _assert_one_line_error(proc, *needles):
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+def test_cli_missing_and_empty_run_dir(tmp_path, runs):
+    _assert_one_line_error(
+        _cli("--bayes", str(tmp_path / "nope"), "--det", str(runs["det"]), "--quiet"),
+        "--bayes", "no such run directory")
+    (tmp_path / "empty").mkdir()
+    _assert_one_line_error(
+        _cli("--bayes", str(runs["bayes"]), "--det", str(tmp_path / "empty"), "--quiet"),
+        "--det", "empty")
+
+
+def test_cli_wrong_architecture(tmp_path, runs):
+    # a det checkpoint given as the Bayesian agent, and a checkpoint whose layers do not match
+    # the architecture its config names
+    _assert_one_line_error(_cli("--bayes", str(runs["det"]), "--quiet"), "--bayes", "'det'")
+    odd = _make_run(tmp_path, "bayes", ckpt_channels="[4,4,4,4,8,8,8,8,8,16]")
+    _assert_one_line_error(_cli("--bayes", str(odd), "--quiet"), "--bayes", "checkpoint")
+
+
+def test_cli_negative_sigma(runs):
+    _assert_one_line_error(
+        _cli("--bayes", str(runs["bayes"]), "--set", "eval.gaussian_sigmas=[0.1,-0.5]",
+             "--quiet"), "eval.gaussian_sigmas")
