@@ -86,6 +86,12 @@ class TrainConfig:
     seeds: int = _spec(1, lo=1, hi=1024, doc="seeds trained together by jax.vmap")
     checkpoint_every_updates: int = _spec(200, lo=1, doc="periodic checkpoint interval (updates)")
     keep_checkpoints: int = _spec(3, lo=1, doc="periodic checkpoints kept (the final one always)")
+    # Placement (bac.parallel): where the run executes, not what it computes, so these stay out
+    # of the config hash and a run may resume on another device count.
+    devices: int = _spec(0, lo=0, doc="devices the envs are sharded over; 0 = every device")
+    coordinator_address: str = _spec("", doc="multi-host: host:port of process 0 ('' = one host)")
+    num_processes: int = _spec(0, lo=0, doc="multi-host: process count (0 = from environment)")
+    process_id: int = _spec(-1, lo=-1, doc="multi-host: this process (-1 = from environment)")
 
 
 @dataclass(frozen=True)
@@ -333,9 +339,14 @@ def to_toml(cfg: Config) -> str:
     return "\n".join(lines) + "\n"
 
 
+PLACEMENT_KEYS = ("devices", "coordinator_address", "num_processes", "process_id")
+
+
 def config_hash(cfg: Config) -> str:
-    """sha256 of the resolved TOML, first 16 hex digits."""
-    return hashlib.sha256(to_toml(cfg).encode()).hexdigest()[:16]
+    """sha256 of the resolved TOML without the placement keys, first 16 hex digits."""
+    neutral = dataclasses.replace(cfg, train=dataclasses.replace(
+        cfg.train, **{k: getattr(TrainConfig, k) for k in PLACEMENT_KEYS}))
+    return hashlib.sha256(to_toml(neutral).encode()).hexdigest()[:16]
 
 
 def with_seed(cfg: Config, seed: int) -> Config:

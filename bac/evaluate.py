@@ -6,6 +6,8 @@ as one vmapped batch of environments, split evenly over the evaluation `seeds`; 
 has finished. Only each env's FIRST episode counts: an env is masked out after its first `done`,
 so the episodes the env auto-resets into are never scored. The perturbation is applied to the
 observation the policy sees at every step (never to the env state), with explicit keys.
+When the env keeps a map (its step info has explored_fraction / map_accuracy; not with
+mapping=False, decided statically), each first episode's end-of-episode values are recorded too.
 
 Levels are data, not code: the evaluation function takes the perturbation kind (a traced scalar;
 one `lax.switch` branch runs) and per-group levels, so ONE compilation per model serves every
@@ -64,7 +66,11 @@ CSV_COLUMNS = (
     "snr_db",
     "action_variance",
     "override_rate",
+    "explored_fraction",
+    "map_accuracy",
 )
+# Columns that exist only when the env keeps a map (info has them); None elsewhere.
+MAP_COLUMNS = ("explored_fraction", "map_accuracy")
 
 
 def _user_error(msg: str) -> Exception:
@@ -316,7 +322,12 @@ def _group_policy(policy_step: Callable, batch_stats: str) -> Callable:
 
 
 class EpisodeStats(NamedTuple):
-    """Per-env statistics of the first episode (leading dims [G, M])."""
+    """Per-env statistics of the first episode (leading dims [G, M]).
+
+    explored_fraction / map_accuracy: the env's info values at the end of the first episode
+    (its done step, else the last step before max_steps), each in [0, 1]; None (an empty
+    pytree node) when the env has no map, i.e. its info lacks them.
+    """
 
     episode_return: jax.Array  # sum of rewards of the first episode
     length: jax.Array  # steps of the first episode (int32)
@@ -327,6 +338,8 @@ class EpisodeStats(NamedTuple):
     signal_sq: jax.Array  # sum over its steps of sum(clean obs^2)
     noise_sq: jax.Array  # sum over its steps of sum(noise^2)
     first_frame: jax.Array  # [G, M, H, W, C] the perturbed observation at step 0
+    explored_fraction: jax.Array | None = None
+    map_accuracy: jax.Array | None = None
 
 
 def _sum_sq(x: jax.Array) -> jax.Array:
@@ -337,6 +350,17 @@ def _sum_sq(x: jax.Array) -> jax.Array:
 def _vmap2(fn: Callable) -> Callable:
     """vmap over the two leading dims [G, M]."""
     return jax.vmap(jax.vmap(fn))
+
+
+def _has_map(env_step: Callable, state: Any, shape: tuple[int, ...]) -> bool:
+    """Whether the env's step info holds the map metrics (static: traced shapes only)."""
+    info = jax.eval_shape(env_step, state, jnp.zeros(shape, jnp.int32))[-1]
+    return all(c in info for c in MAP_COLUMNS)
+
+
+def _end_value(acc: jax.Array | None, info: dict, name: str, alive: jax.Array):
+    """info[name] where the first episode is still running (so its last value sticks)."""
+    return None if acc is None else jnp.where(alive, info[name], acc)
 
 
 def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
@@ -361,7 +385,8 @@ def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
         shape = env_keys.shape[:2]
         zf, zi = jnp.zeros(shape, jnp.float32), jnp.zeros(shape, jnp.int32)
         zb = jnp.zeros(shape, bool)
-        acc0 = EpisodeStats(zf, zi, zb, zb, zf, zi, zf, zf, jnp.zeros_like(obs))
+        zm = zf if _has_map(env_step, state, shape) else None
+        acc0 = EpisodeStats(zf, zi, zb, zb, zf, zi, zf, zf, jnp.zeros_like(obs), zm, zm)
         init = (jnp.int32(0), state, obs, jnp.ones(shape, bool), acc0)
 
         def cond(carry):
@@ -385,6 +410,9 @@ def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
                 acc.signal_sq + live * _sum_sq(obs),
                 acc.noise_sq + live * _sum_sq(out.noise),
                 jnp.where(t == 0, out.observed, acc.first_frame),
+                # info at a done step describes the step just ended (before auto-reset)
+                _end_value(acc.explored_fraction, info, "explored_fraction", alive),
+                _end_value(acc.map_accuracy, info, "map_accuracy", alive),
             )
             return t + 1, state, next_obs, alive & ~done, acc
 
@@ -432,6 +460,8 @@ class LevelResult:
     signal_sq: np.ndarray  # [E]
     noise_sq: np.ndarray  # [E]
     frame: np.ndarray  # [H, W] perturbed observation of the level's first episode at step 0
+    explored_fraction: np.ndarray | None = None  # [E] at the episode's end; None: no map
+    map_accuracy: np.ndarray | None = None  # [E] at the episode's end; None: no map
 
 
 def evaluate_model(
@@ -484,7 +514,7 @@ def evaluate_model(
                 per = {
                     f: getattr(out, f)[sl].reshape(-1)
                     for f in EpisodeStats._fields
-                    if f != "first_frame"
+                    if f != "first_frame" and getattr(out, f) is not None
                 }
                 frame = out.first_frame[i * n_seeds, 0, :, :, 0]
                 results.append(LevelResult(model.name, name, level, seed_index, frame=frame, **per))
@@ -512,7 +542,8 @@ def summarise(results: Sequence[LevelResult]) -> list[dict]:
     seed_std: std over seeds of the per-seed mean reward. drop: clean (gaussian sigma = 0) mean
     reward minus this level's, drop_ci95 its paired CI over episodes. snr_db from the summed
     squares of the clean observations and of the applied perturbation over all scored steps.
-    action_variance and override_rate are means over all scored steps.
+    action_variance and override_rate are means over all scored steps. explored_fraction and
+    map_accuracy are means over episodes of their end-of-episode values; None without a map.
     """
     clean = {r.model: r for r in results if r.perturbation == "gaussian" and r.level == 0.0}
     rows = []
@@ -541,31 +572,44 @@ def summarise(results: Sequence[LevelResult]) -> list[dict]:
                 "snr_db": stats.snr_db(float(r.signal_sq.sum()), float(r.noise_sq.sum())),
                 "action_variance": float(r.action_var_sum.sum() / steps),
                 "override_rate": float(r.override_count.sum() / steps),
+                **{c: _mean_or_none(getattr(r, c)) for c in MAP_COLUMNS},
             }
         )
     return rows
 
 
+def _mean_or_none(x: np.ndarray | None) -> float | None:
+    return None if x is None else float(np.mean(x))
+
+
+def _cell(x: float | None) -> float | str:
+    """A CSV cell: the number, or empty where the metric does not exist (no map)."""
+    return "" if x is None else x
+
+
 def write_csv(rows: Sequence[dict], path: Path) -> None:
-    """results.csv with CSV_COLUMNS (floats in repr precision; inf SNR written as 'inf')."""
+    """results.csv with CSV_COLUMNS (floats in repr precision; inf SNR written as 'inf'; the
+    map columns empty when the env has no map)."""
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
         w.writeheader()
         for row in rows:
-            w.writerow({k: row[k] for k in CSV_COLUMNS})
+            w.writerow({k: _cell(row[k]) for k in CSV_COLUMNS})
 
 
 def write_episodes_csv(results: Sequence[LevelResult], path: Path) -> None:
-    """episodes.csv: one row per scored episode (for re-analysis)."""
+    """episodes.csv: one row per scored episode (for re-analysis); map columns empty without
+    a map."""
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["model", "perturbation", "level", "seed_index", "episode", "episode_return",
-                    "length", "collided", "truncated"])
+                    "length", "collided", "truncated", *MAP_COLUMNS])
         for r in results:
+            maps = [getattr(r, c) for c in MAP_COLUMNS]
             for j in range(r.episode_return.size):
                 w.writerow([r.model, r.perturbation, r.level, int(r.seed_index[j]), j,
                             float(r.episode_return[j]), int(r.length[j]), int(r.collided[j]),
-                            int(r.truncated[j])])
+                            int(r.truncated[j]), *("" if m is None else float(m[j]) for m in maps)])
 
 
 def compare_models(results: Sequence[LevelResult]) -> list[dict]:
@@ -637,11 +681,13 @@ def write_markdown(
     """results.md: verdict sentence, table and how the numbers were made; returns the verdict."""
     sentence = verdict(rows, comparisons)
     cols = ("model", "perturbation", "level", "mean_reward", "ci95", "drop", "drop_ci95",
-            "collision_rate", "episode_length", "snr_db", "action_variance", "override_rate")
+            "collision_rate", "episode_length", "snr_db", "action_variance", "override_rate",
+            *MAP_COLUMNS)
     lines = ["# Bayes vs DET under observation noise", "", sentence, "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
-        cells = [r[c] if isinstance(r[c], str) else _fmt(r[c]) for c in cols]
+        cells = [r[c] if isinstance(r[c], str) else "—" if r[c] is None else _fmt(r[c])
+                 for c in cols]
         lines.append("| " + " | ".join(cells) + " |")
     if comparisons:
         lines += ["", "Bayes drop minus DET drop (negative: Bayes lost less), paired by episode:",
@@ -658,7 +704,9 @@ def write_markdown(
         f"{settings.pgd_steps} steps of {settings.pgd_step_size}·ε"
         f"{', random start' if settings.pgd_random_start else ''}. Gaussian noise "
         f"{'clipped to [0, 1]' if settings.clip else 'unclipped'}; SNR uses the applied "
-        f"perturbation. Batch-norm statistics: {settings.batch_stats}.",
+        f"perturbation. Batch-norm statistics: {settings.batch_stats}. explored_fraction and "
+        f"map_accuracy: the env map's values at the end of each episode, mean over episodes "
+        f"(— when the env keeps no map).",
         "",
     ]
     path.write_text("\n".join(lines))
@@ -710,7 +758,9 @@ def write_mcap(
 
     try:
         for row in rows:
-            msg = {k: (v if isinstance(v, str) else mcap_log.finite(v)) for k, v in row.items()}
+            # metrics the env lacks (no map) are left out: the schema has no null type
+            msg = {k: (v if isinstance(v, str) else mcap_log.finite(v))
+                   for k, v in row.items() if v is not None}
             writer.write("/eval/metrics", msg, ns(row["perturbation"], row["level"]))
         for r in results:
             t = ns(r.perturbation, r.level)

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bac import a2c, checkpoint
+from bac import a2c, checkpoint, parallel
 from bac import config as config_mod
 from bac.config import Config
 from bac.errors import UserError
@@ -122,7 +122,9 @@ def _seed_hash(cfg: Config, i: int) -> str:
 
 
 def save_all(cfg: Config, dirs: list[Path], ts, meta: dict) -> None:
-    host = jax.device_get(ts)
+    host = parallel.to_host(ts)  # every process joins the gather; only process 0 writes
+    if not parallel.is_main_process():
+        return
     step = int(np.asarray(host.update)[0])
     for i, d in enumerate(dirs):
         m = {**meta, "seed": cfg.train.seed + i, "config_hash": _seed_hash(cfg, i)}
@@ -188,7 +190,7 @@ def _walls(comp: Components, env_state, n_seeds: int) -> list[np.ndarray]:
     walls = getattr(env_state, "walls", None)
     if walls is None:
         return [np.asarray(comp.env.walls)] * n_seeds
-    w = np.asarray(jax.device_get(walls[:, 0]))
+    w = np.asarray(parallel.to_host(walls)[:, 0])
     return [w[i] for i in range(n_seeds)]
 
 
@@ -205,19 +207,28 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
         cfg = resume_config(out)
     else:
         check_fresh_out(out)
+    t = cfg.train
+    parallel.initialize_distributed(t.coordinator_address, t.num_processes, t.process_id)
+    mesh = parallel.make_mesh(t.devices, t.num_envs)
     comp = components or build(cfg)  # validates env overrides before anything is written
     dirs = seed_dirs(cfg, out)
     trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
-    ts = jax.jit(jax.vmap(trainer.init))(seed_keys(cfg))
-    meta = {"t0_ns": time.time_ns(), "config_toml": config_mod.to_toml(cfg)}
+    keys = seed_keys(cfg)
+    shardings = parallel.state_shardings(mesh, jax.eval_shape(jax.vmap(trainer.init), keys))
+    ts = jax.jit(jax.vmap(trainer.init), out_shardings=shardings)(keys)
+    meta = {"t0_ns": time.time_ns(), "config_toml": config_mod.to_toml(cfg),
+            "devices": mesh.size}
     if resume:
         ts, old = load_all(cfg, dirs, ts)
+        ts = jax.device_put(ts, shardings)
         meta["t0_ns"] = old.get("t0_ns", meta["t0_ns"])
-        for d in dirs:
-            truncate_csv(d / "metrics.csv", int(old["step"]))
-    else:
+        if parallel.is_main_process():
+            for d in dirs:
+                truncate_csv(d / "metrics.csv", int(old["step"]))
+    elif parallel.is_main_process():
         _write_configs(cfg, out, dirs)
-    _run_loop(cfg, comp, trainer, ts, dirs, meta, quiet, resume, stop_after_updates)
+    runner = _Chunks(trainer, shardings, parallel.replicated(mesh))
+    _run_loop(cfg, comp, runner, ts, dirs, meta, quiet, resume, stop_after_updates)
     return out
 
 
@@ -231,36 +242,49 @@ def _write_configs(cfg: Config, out: Path, dirs: list[Path]) -> None:
                 config_mod.to_toml(config_mod.with_seed(cfg, cfg.train.seed + i)))
 
 
-def _chunk_fn(trainer, cache: dict, n: int):
-    """jit(vmap(run n updates)), compiled once per distinct chunk length."""
-    if n not in cache:
-        cache[n] = jax.jit(jax.vmap(lambda ts: trainer.run(ts, n)), donate_argnums=0)
-    return cache[n]
+class _Chunks:
+    """jit(vmap(run n updates)) over the device mesh, compiled once per chunk length.
+
+    The state keeps its shardings (envs split over devices, the rest replicated); metrics and
+    traces come back replicated, so every process can read them.
+    """
+
+    def __init__(self, trainer, shardings, replicated):
+        self.trainer, self.shardings, self.replicated = trainer, shardings, replicated
+        self.cache: dict = {}
+
+    def __call__(self, n: int):
+        if n not in self.cache:
+            self.cache[n] = jax.jit(
+                jax.vmap(lambda ts: self.trainer.run(ts, n)), donate_argnums=0,
+                in_shardings=(self.shardings,),
+                out_shardings=(self.shardings, self.replicated, self.replicated))
+        return self.cache[n]
 
 
-def _run_loop(cfg, comp, trainer, ts, dirs, meta, quiet, resume, stop_after):
+def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after):
     total = cfg.num_updates
     done = int(np.asarray(jax.device_get(ts.update))[0])
     end = total if stop_after is None else min(total, stop_after)
     n_seeds = cfg.train.seeds
-    cache: dict = {}
     logs: list[RunLog] = []
-    progress = Progress(total, done, cfg.steps_per_update * n_seeds, quiet)
+    main = parallel.is_main_process()  # other processes compute but write nothing
+    progress = Progress(total, done, cfg.steps_per_update * n_seeds, quiet or not main)
     try:
         with _StopFlag() as stop:
-            logs = [None] * len(dirs)  # opened once the metric names are known
+            logs = [None] * len(dirs) if main else []  # opened once metric names are known
             while done < end and stop.signum is None:
                 n = min(cfg.log.every_updates, end - done)
                 t = time.perf_counter()
-                ts, metrics, trace = _chunk_fn(trainer, cache, n)(ts)
+                ts, metrics, trace = chunks(n)(ts)
                 metrics, trace = jax.device_get((metrics, trace))
                 rate = n * cfg.steps_per_update * n_seeds / (time.perf_counter() - t)
-                if logs[0] is None:
+                if main and logs[0] is None:
                     logs = _open_logs(cfg, dirs, metrics, meta, resume, done,
                                       getattr(comp.env, "control_dt", 0.1),
                                       getattr(getattr(comp.env, "mapper", None), "geometry", None))
                 walls = _walls(comp, ts.env_state, n_seeds)
-                for i, lg in enumerate(logs):
+                for i, lg in enumerate(logs if main else []):
                     lg.record(_seed_slice(metrics, i), _seed_slice(trace, i), walls[i],
                               rate / n_seeds)
                 prev, done = done, done + n

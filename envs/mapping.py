@@ -29,6 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs import worlds
+
 __all__ = [
     "MapConfig",
     "MapState",
@@ -256,18 +258,7 @@ def reachable_free(truth, cfg: MapConfig, start) -> np.ndarray:
     j = int(np.clip((start[0] - xmin) // cfg.cell_size, 0, cols - 1))
     if not free[i, j]:
         raise ValueError(f"start {tuple(start)} lies in an occupied map cell")
-    reached = np.zeros_like(free)
-    reached[i, j] = True
-    while True:  # grow inside the free set until it stops changing
-        grown = reached.copy()
-        grown[1:] |= reached[:-1]
-        grown[:-1] |= reached[1:]
-        grown[:, 1:] |= reached[:, :-1]
-        grown[:, :-1] |= reached[:, 1:]
-        grown &= free
-        if np.array_equal(grown, reached):
-            return reached
-        reached = grown
+    return worlds.flood_fill(free, (i, j))
 
 
 def init(cfg: MapConfig, pose) -> MapState:

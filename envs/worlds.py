@@ -121,8 +121,13 @@ def free_points(walls: np.ndarray, start: tuple[float, float], clearance: float,
     if not free[i0, j0]:
         raise ValueError(f"bad value for env override 'clearance': {clearance} m is more than the "
                          f"start {tuple(start)}'s distance to the nearest wall")
-    reached = np.zeros_like(free)
-    reached[i0, j0] = True
+    return pts[flood_fill(free, (i0, j0)).ravel()].astype(np.float32)
+
+
+def flood_fill(free: np.ndarray, seed: tuple[int, int]) -> np.ndarray:
+    """Cells of the boolean grid ``free`` 4-connected to ``seed`` through free cells (host)."""
+    reached = np.zeros_like(free, dtype=bool)
+    reached[seed] = True
     while True:  # dilate inside the free set until nothing changes
         grown = reached.copy()
         grown[1:] |= reached[:-1]
@@ -130,10 +135,9 @@ def free_points(walls: np.ndarray, start: tuple[float, float], clearance: float,
         grown[:, 1:] |= reached[:, :-1]
         grown[:, :-1] |= reached[:, 1:]
         grown &= free
-        if (grown == reached).all():
-            break
+        if np.array_equal(grown, reached):
+            return reached
         reached = grown
-    return pts[reached.ravel()].astype(np.float32)
 
 
 def sample_from_table(key, table, spacing: float = 0.05):

@@ -67,6 +67,20 @@ class ToyEnv:
         return new, self.obs_at(new.t), reward, done, {"collision": collision}
 
 
+class ToyMapEnv(ToyEnv):
+    """ToyEnv with the map metrics in info, from the step just ended (before auto-reset):
+    after step t of the first episode explored_fraction = t / 10 and map_accuracy = 1 - t / 20,
+    in later episodes 0.99 and 0.01 (so a value taken after the first episode is visible)."""
+
+    def step(self, state, action):
+        new, obs, reward, done, info = super().step(state, action)
+        t = (state.t + 1).astype(jnp.float32)
+        first = state.episode == 0
+        info["explored_fraction"] = jnp.where(first, t / 10, 0.99)
+        info["map_accuracy"] = jnp.where(first, 1 - t / 20, 0.01)
+        return new, obs, reward, done, info
+
+
 W = np.random.default_rng(0).normal(size=(16, 3)).astype(np.float32)
 
 
@@ -194,6 +208,77 @@ def test_attacks_stay_in_budget_and_no_nan(toy_results):
         assert np.all(np.isfinite(r.noise_sq)) and r.noise_sq.sum() > 0
 
 
+# ------------------------------------------------------------------------------ map metrics
+
+MAP_SETTINGS = ev.EvalSettings(
+    episodes=12, max_steps=5, seeds=(0, 1, 2), gaussian_sigmas=(0.0,), fgsm_epsilons=(),
+    pgd_epsilons=(), clip=False,
+)
+
+
+def _metrics_messages(out: Path) -> list[dict]:
+    """The /eval/metrics messages of out/eval-000.mcap, validated against their schema."""
+    import jsonschema
+    from mcap.reader import make_reader
+
+    def no_nan(text):
+        raise AssertionError(f"non-finite JSON constant {text}")
+
+    msgs = []
+    with open(out / "eval-000.mcap", "rb") as f:
+        for schema, _, message in make_reader(f).iter_messages(topics=["/eval/metrics"]):
+            spec = json.loads(schema.data)
+            assert all("type" in v for v in spec["properties"].values())
+            msg = json.loads(message.data, parse_constant=no_nan)
+            jsonschema.validate(msg, spec)
+            msgs.append(msg)
+    return msgs
+
+
+def _write_all(results, out: Path) -> tuple[list[dict], list[dict], str]:
+    """summarise + every table and the MCAP; returns (results.csv rows, episodes.csv rows, md)."""
+    out.mkdir()
+    rows = ev.summarise(results)
+    ev.write_csv(rows, out / "results.csv")
+    ev.write_episodes_csv(results, out / "episodes.csv")
+    ev.write_markdown(rows, ev.compare_models(results), SETTINGS, out / "results.md")
+    ev.write_mcap(rows, results, "verdict", out)
+    read = [list(csv.DictReader(open(out / n))) for n in ("results.csv", "episodes.csv")]
+    return read[0], read[1], (out / "results.md").read_text()
+
+
+def test_map_metrics_at_end_of_first_episode(tmp_path):
+    (r,) = ev.evaluate_model(ToyMapEnv(), toy_model(), MAP_SETTINGS)
+    assert r.truncated.any() and not r.truncated.all()
+    # the value of the episode's last step: its done step, or step max_steps if cut there
+    # (lengths are checked against the env's rules in test_only_first_episode_counts)
+    steps = r.length
+    np.testing.assert_allclose(r.explored_fraction, steps / 10, rtol=1e-6)
+    np.testing.assert_allclose(r.map_accuracy, 1 - steps / 20, rtol=1e-6)
+    rows, episodes, md = _write_all([r], tmp_path / "out")
+    assert tuple(rows[0]) == ev.CSV_COLUMNS
+    assert float(rows[0]["explored_fraction"]) == pytest.approx(np.mean(steps / 10))
+    assert float(rows[0]["map_accuracy"]) == pytest.approx(np.mean(1 - steps / 20))
+    for e in episodes:
+        assert 0 <= float(e["explored_fraction"]) <= 1 and 0 <= float(e["map_accuracy"]) <= 1
+    (line,) = [ln for ln in md.splitlines() if ln.startswith("| bayes |")]
+    assert "| explored_fraction | map_accuracy |" in md and "—" not in line
+    (msg,) = _metrics_messages(tmp_path / "out")
+    assert msg["explored_fraction"] == pytest.approx(float(rows[0]["explored_fraction"]))
+
+
+def test_map_metrics_empty_without_map(toy_results, tmp_path):
+    # ToyEnv's info has no map metrics (as an env made with mapping=False)
+    assert all(r.explored_fraction is None and r.map_accuracy is None for r in toy_results)
+    rows, episodes, md = _write_all(toy_results, tmp_path / "out")
+    for row in rows + episodes:
+        assert row["explored_fraction"] == "" and row["map_accuracy"] == ""
+    table = [ln for ln in md.splitlines() if ln.startswith("| bayes |")]
+    assert table and all(ln.endswith("| — | — |") for ln in table)
+    msgs = _metrics_messages(tmp_path / "out")
+    assert len(msgs) == len(rows) and not any("explored_fraction" in m for m in msgs)
+
+
 # ------------------------------------------------------------------------------ statistics
 
 
@@ -303,9 +388,12 @@ def test_cli_writes_every_output(runs, tmp_path):
                                   ("pgd", 0.2))}
     for r in rows:
         for c in ev.CSV_COLUMNS[3:]:
-            v = float(r[c])
+            v = float(r[c])  # the map columns too: the empty world maps by default
             assert not math.isnan(v), (r["perturbation"], r["level"], c)
             assert math.isfinite(v) or (c == "snr_db" and float(r["level"]) == 0.0)
+        for c in ev.MAP_COLUMNS:
+            assert 0.0 <= float(r[c]) <= 1.0, (r["perturbation"], r["level"], c)
+        assert float(r["explored_fraction"]) > 0.0  # the lidar saw something by episode end
         assert int(r["episodes"]) == 4
     md = (out / "results.md").read_text()
     assert "Bayes" in md and "| model |" in md
@@ -326,6 +414,8 @@ def _check_mcap(path: Path):
             if schema.name == "foxglove.RawImage":
                 jsonschema.validate(msg, raw_image)
     assert counts["/eval/metrics"] == 8
+    msgs = _metrics_messages(path.parent)
+    assert all(0.0 <= m[c] <= 1.0 for m in msgs for c in ev.MAP_COLUMNS)
     assert sum(v for k, v in counts.items() if k.startswith("/eval/frames/")) == 8
 
 
