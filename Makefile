@@ -5,6 +5,8 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 CONFIG ?= experiments/default.toml
 OUT    ?=
+BAYES  ?=
+DET    ?=
 PYTEST_ARGS ?=
 
 .PHONY: venv test lint bench-env bench-networks bench-train train eval-noise clean
@@ -36,7 +38,7 @@ train: $(STAMP)
 	$(PY) -m bac train --config $(CONFIG) $(if $(OUT),--out $(OUT),)
 
 eval-noise: $(STAMP)
-	$(PY) -m bac eval-noise $(if $(OUT),--out $(OUT),)
+	$(PY) -m bac eval-noise $(if $(OUT),--out $(OUT),) $(if $(BAYES),--bayes $(BAYES),) $(if $(DET),--det $(DET),)
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -213,9 +213,7 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
     comp = components or build(cfg)  # validates env overrides before anything is written
     dirs = seed_dirs(cfg, out)
     trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
-    keys = seed_keys(cfg)
-    shardings = parallel.state_shardings(mesh, jax.eval_shape(jax.vmap(trainer.init), keys))
-    ts = jax.jit(jax.vmap(trainer.init), out_shardings=shardings)(keys)
+    ts, shardings = init_state(cfg, trainer, mesh)
     meta = {"t0_ns": time.time_ns(), "config_toml": config_mod.to_toml(cfg),
             "devices": mesh.size}
     if resume:
@@ -227,7 +225,7 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
                 truncate_csv(d / "metrics.csv", int(old["step"]))
     elif parallel.is_main_process():
         _write_configs(cfg, out, dirs)
-    runner = _Chunks(trainer, shardings, parallel.replicated(mesh))
+    runner = Chunks(trainer, shardings, parallel.replicated(mesh))
     _run_loop(cfg, comp, runner, ts, dirs, meta, quiet, resume, stop_after_updates)
     return out
 
@@ -242,7 +240,14 @@ def _write_configs(cfg: Config, out: Path, dirs: list[Path]) -> None:
                 config_mod.to_toml(config_mod.with_seed(cfg, cfg.train.seed + i)))
 
 
-class _Chunks:
+def init_state(cfg: Config, trainer, mesh):
+    """Fresh train state of every seed, laid out on ``mesh``; returns (state, shardings)."""
+    keys = seed_keys(cfg)
+    shardings = parallel.state_shardings(mesh, jax.eval_shape(jax.vmap(trainer.init), keys))
+    return jax.jit(jax.vmap(trainer.init), out_shardings=shardings)(keys), shardings
+
+
+class Chunks:
     """jit(vmap(run n updates)) over the device mesh, compiled once per chunk length.
 
     The state keeps its shardings (envs split over devices, the rest replicated); metrics and

@@ -6,6 +6,8 @@ returns, actor + critic Adam steps), after compilation, on whatever device JAX p
   python experiments/bench_train.py                  # GPU scale: paper configs, 4096 envs
   python experiments/bench_train.py --quick          # CPU: 16 envs, small actor, few updates
   python experiments/bench_train.py --num-envs 8192 --updates 20 --json out.json
+  python experiments/bench_train.py --devices 1,2,4,8          # data-parallel scaling (GPUs)
+  python experiments/bench_train.py --quick --simulate-cpu-devices 4 --devices 1,2,4  # CPU
 
 Target (issue 4) on one H100: >= 300,000 env-steps/s for Bayes and Bayes/DET <= 2.0.
 """
@@ -14,25 +16,45 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
-import jax
-import numpy as np
+
+def _simulated_cpu_devices(argv: list[str]) -> None:
+    """--simulate-cpu-devices N must take effect before JAX starts (XLA reads it once)."""
+    if "--simulate-cpu-devices" in argv:
+        n = argv[argv.index("--simulate-cpu-devices") + 1]
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                                   + f" --xla_force_host_platform_device_count={n}")
+        os.environ["JAX_PLATFORMS"] = "cpu"
+
+
+_simulated_cpu_devices(sys.argv)
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bac import a2c, config, runner  # noqa: E402
+from bac import a2c, config, parallel, runner  # noqa: E402
 
 
 def bench_one(cfg: config.Config, updates: int, repeats: int) -> dict:
     """Compile + time ``repeats`` chunks of ``updates`` updates; returns timings."""
     comp = runner.build(cfg)
     trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
-    ts = jax.jit(jax.vmap(trainer.init))(runner.seed_keys(cfg))
-    chunk = jax.jit(jax.vmap(lambda s: trainer.run(s, updates)[:2]), donate_argnums=0)
+    # The trainer's own sharded chunk: envs split over train.devices devices (0 = all).
+    mesh = parallel.make_mesh(cfg.train.devices, cfg.train.num_envs)
+    ts, shardings = runner.init_state(cfg, trainer, mesh)
+    chunks = runner.Chunks(trainer, shardings, parallel.replicated(mesh))
+
+    def chunk(ts):
+        ts, metrics, _ = chunks(updates)(ts)
+        return ts, metrics
+
     t = time.perf_counter()
     ts, m = chunk(ts)
     jax.block_until_ready(m)
@@ -45,7 +67,7 @@ def bench_one(cfg: config.Config, updates: int, repeats: int) -> dict:
         times.append(time.perf_counter() - t)
     steps = updates * cfg.steps_per_update * cfg.train.seeds
     best = min(times)
-    return {"kind": cfg.agent.kind, "num_envs": cfg.train.num_envs,
+    return {"kind": cfg.agent.kind, "num_envs": cfg.train.num_envs, "devices": mesh.size,
             "rollout_steps": cfg.agent.rollout_steps, "updates_per_chunk": updates,
             "compile_s": round(compile_s, 2), "chunk_s_best": round(best, 4),
             "chunk_s_median": round(float(np.median(times)), 4),
@@ -75,17 +97,41 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="extra config override (repeatable)")
     p.add_argument("--json", help="also write the results to this JSON file")
+    p.add_argument("--devices", default="0",
+                   help="comma list of device counts to shard the envs over (0 = all)")
+    p.add_argument("--simulate-cpu-devices", type=int, default=0, metavar="N",
+                   help="run on N simulated CPU devices (scaling check without GPUs)")
     args = p.parse_args(argv)
     updates = args.updates or (3 if args.quick else 10)
     dev = jax.devices()[0]
     print(f"device: {dev.platform} {dev.device_kind}  jax {jax.__version__}", flush=True)
-    results = {}
+    device_counts = [int(d) for d in args.devices.split(",")]
+    results, scaling = {}, []
     for kind in args.kinds.split(","):
-        r = bench_one(make_cfg(args, kind), updates, args.repeats)
-        results[kind] = r
-        print(f"{kind:>5}: {r['env_steps_per_s']:>12,.0f} env-steps/s  (N={r['num_envs']}, "
-              f"T={r['rollout_steps']}, chunk {r['chunk_s_best']:.3f}s, compile "
-              f"{r['compile_s']:.0f}s)", flush=True)
+        for d in device_counts:
+            cfg = make_cfg(args, kind)
+            cfg = runner.replace_train(cfg, devices=d)
+            r = bench_one(cfg, updates, args.repeats)
+            if d == device_counts[0]:
+                results[kind] = r
+            scaling.append(r)
+            print(f"{kind:>5} on {r['devices']} device(s): {r['env_steps_per_s']:>12,.0f} "
+                  f"env-steps/s  (N={r['num_envs']}, T={r['rollout_steps']}, chunk "
+                  f"{r['chunk_s_best']:.3f}s, compile {r['compile_s']:.0f}s)", flush=True)
+    if len(device_counts) > 1:
+        print("scaling (same N envs split over D devices; efficiency = rate / (D x rate on 1)):")
+        for kind in args.kinds.split(","):
+            rows = [r for r in scaling if r["kind"] == kind]
+            base = next((r for r in rows if r["devices"] == 1), None)
+            for r in rows:
+                if base is None:  # no 1-device row to compare with
+                    print(f"  {kind:>5} D={r['devices']}: {r['env_steps_per_s']:>12,.0f}")
+                    continue
+                eff = r["env_steps_per_s"] / (r["devices"] * base["env_steps_per_s"])
+                r["efficiency"] = round(eff, 3)
+                print(f"  {kind:>5} D={r['devices']}: {r['env_steps_per_s']:>12,.0f} env-steps/s"
+                      f"  efficiency {eff:.2f}")
+        results["scaling"] = scaling
     if "bayes" in results and "det" in results:
         ratio = results["det"]["env_steps_per_s"] / results["bayes"]["env_steps_per_s"]
         results["bayes_over_det_time_ratio"] = round(ratio, 3)
