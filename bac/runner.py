@@ -190,7 +190,7 @@ def _walls(comp: Components, env_state, n_seeds: int) -> list[np.ndarray]:
     walls = getattr(env_state, "walls", None)
     if walls is None:
         return [np.asarray(comp.env.walls)] * n_seeds
-    w = np.asarray(parallel.to_host(walls)[:, 0])
+    w = np.asarray(parallel.to_host(walls[:, 0]))  # env 0 only: no gather of every env
     return [w[i] for i in range(n_seeds)]
 
 

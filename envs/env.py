@@ -9,7 +9,7 @@ Physics: each 0.1 s control step runs ``substeps`` ``mjx.step`` calls; the veloc
 recomputed from the current yaw every substep. Collision is any lidar beam < 0.21 m, which
 fires before the chassis (radius 0.18 m) touches a wall at the commanded speeds.
 
-Mapping hook: a ``mapper`` with ``init(key, walls, pose, lidar) -> map_state`` and
+Mapping hook: a ``mapper`` with ``init(key, walls, pose) -> map_state`` and
 ``update(key, map_state, pose, lidar) -> (map_state, entropy, metrics)`` (metrics: dict of
 scalars, merged into ``info``; ``map_info_gain`` also feeds the ``explore`` reward). Its entropy
 feeds the reward's H. By default (``mapping=True``) it is ``envs.mapping.Mapper`` built from the
@@ -311,7 +311,6 @@ class Env:
         """
         k_state, k_world, k_spawn, k_map = jax.random.split(key, 4)
         walls = self.world.walls(k_world)
-        d = None
         if pose is None and self._spawns is not None:
             idx = jax.random.randint(k_spawn, (), 0, self._spawns[0].shape[0])
             qpos, obs = self._spawns[0][idx], self._spawns[1][idx]
@@ -323,12 +322,12 @@ class Env:
             if pose.shape != (3,):
                 raise ValueError(f"reset pose must have shape (3,) (x, y, yaw), got {pose.shape}")
             qpos = pose.at[2].set(worlds.wrap_angle(pose[2]))
-            d, obs = self._render(qpos, walls)
+            _, obs = self._render(qpos, walls)
         map_state, entropy = (), jnp.float32(jnp.inf)
         if self.mapper is not None:
-            if d is None:
-                d = mjx.kinematics(self.mjx_model, self.mjx_data(qpos, jnp.zeros(3), walls))
-            map_state = self.mapper.init(k_map, walls, qpos, self._lidar(d, qpos))
+            # The map starts empty; the first scan is folded in by the first step, so the
+            # every-step auto-reset branch casts no lidar rays.
+            map_state = self.mapper.init(k_map, walls, qpos)
             entropy = jnp.float32(1.0)  # an empty map: every cell unknown
         state = EnvState(
             qpos=qpos, qvel=jnp.zeros(3, jnp.float32), walls=walls, key=k_state, t=jnp.int32(0),

@@ -495,10 +495,10 @@ class Mapper:
     truth: np.ndarray | None = None
     free: np.ndarray | None = None
 
-    def init(self, key, walls, pose, lidar) -> MapperState:
+    def init(self, key, walls, pose) -> MapperState:
         """An empty map at the episode's start ``pose`` (exact). The first scan is fused by the
         first step, which keeps the env's every-step auto-reset branch cheap."""
-        del key, lidar
+        del key
         truth = None if self.truth is not None else rasterize_walls(walls, self.config)
         return MapperState(init(self.config, pose), truth)
 
