@@ -1,0 +1,153 @@
+"""Where the time of one training update goes: its parts timed side by side, plus a trace.
+
+  python experiments/profile_train.py --config experiments/paper_bayes.toml --num-envs 4096 \
+      --json out.json [--trace DIR]
+
+Parts, each jitted alone on the same data and timed after compilation (median of repeats):
+env step x T (random actions), actor forward x T (the rollout's share), rollout (env + actor +
+critic on final_obs), critic value-and-grad, actor value-and-grad, and the whole update. With
+``--trace DIR`` a ``jax.profiler`` trace of a few updates is written (Perfetto JSON) and its device
+ops are summed by name, so the hottest kernels are listed too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gzip
+import json
+import statistics
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from bac import a2c, config, runner  # noqa: E402
+
+
+def _time(fn, *args, repeats: int = 5) -> tuple[float, float]:
+    """(compile+first call seconds, median seconds of ``repeats`` further calls)."""
+    t = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return first, statistics.median(times)
+
+
+def parts(cfg: config.Config, repeats: int) -> dict:
+    comp = runner.build(cfg)
+    trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
+    ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
+    a = cfg.agent
+    rollout = a2c.make_rollout(cfg, comp.env, comp.actor, comp.critic)
+    step_envs = jax.vmap(comp.env.step)
+    n, t_len = cfg.train.num_envs, a.rollout_steps
+
+    @jax.jit
+    def env_only(env_state, key):
+        def body(s, k):
+            act = jax.random.randint(k, (n,), 0, comp.env.num_actions)
+            s, obs, r, d, info = step_envs(s, act)
+            return s, r
+        return jax.lax.scan(body, env_state, jax.random.split(key, t_len))[1]
+
+    @jax.jit
+    def actor_fwd(params, obs):
+        return jax.lax.map(lambda o: comp.actor.apply(params, o), obs)
+
+    roll = jax.jit(rollout)
+    roll_args = (ts.actor_params, ts.critic_params, ts.env_state, ts.obs, ts.key)
+    first, med = _time(roll, *roll_args, repeats=repeats)
+    out = {"rollout": {"first_call_s": first, "median_s": med}}
+    _, _, traj = roll(*roll_args)
+    flat_obs = traj.obs.reshape((-1,) + traj.obs.shape[2:])
+    flat_act = traj.action.reshape(-1)
+    targets = jnp.zeros(flat_obs.shape[0], jnp.float32)
+    adv = jnp.ones(flat_obs.shape[0], jnp.float32)
+
+    @jax.jit
+    def critic_grad(params):
+        return jax.value_and_grad(lambda p: a2c.critic_loss(cfg, comp.critic, p, flat_obs,
+                                                            targets), has_aux=True)(params)
+
+    @jax.jit
+    def actor_grad(params, key):
+        return a2c.actor_grads(cfg, comp.actor, params, flat_obs, flat_act, adv, key)
+
+    update = jax.jit(trainer.update)
+    for name, fn, args in (
+        ("env_step_x_T", env_only, (ts.env_state, ts.key)),
+        ("actor_forward_x_T", actor_fwd, (ts.actor_params, traj.obs)),
+        ("critic_value_and_grad", critic_grad, (ts.critic_params,)),
+        ("actor_value_and_grad", actor_grad, (ts.actor_params, ts.key)),
+        ("update", update, (ts,)),
+    ):
+        first, med = _time(fn, *args, repeats=repeats)
+        out[name] = {"first_call_s": first, "median_s": med}
+        print(f"{name:24s} compile+first {first:7.2f} s   median {med * 1e3:9.2f} ms",
+              flush=True)
+    total = out["update"]["median_s"]
+    for name in out:
+        out[name]["share_of_update"] = out[name]["median_s"] / total
+    out["env_steps_per_update"] = n * t_len
+    out["update_env_steps_per_s"] = n * t_len / total
+    return out, (update, ts)
+
+
+def trace_summary(update, ts, trace_dir: Path, updates: int = 3, top: int = 30) -> list:
+    """Trace ``updates`` updates; device ops summed by name (ms per update), hottest first."""
+    jax.block_until_ready(update(ts))
+    with jax.profiler.trace(str(trace_dir), create_perfetto_trace=True):
+        for _ in range(updates):
+            ts, m, _ = update(ts)
+        jax.block_until_ready(m)
+    files = sorted(trace_dir.rglob("perfetto_trace.json.gz"))
+    if not files:
+        return []
+    with gzip.open(files[-1], "rt") as f:
+        data = json.load(f)
+    events = data["traceEvents"] if isinstance(data, dict) else data
+    pids = {e["pid"]: e.get("args", {}).get("name", "") for e in events
+            if e.get("ph") == "M" and e.get("name") == "process_name"}
+    device = {p for p, name in pids.items() if "GPU" in name or "TPU" in name}
+    totals: dict[str, float] = defaultdict(float)
+    for e in events:
+        if e.get("ph") == "X" and (not device or e.get("pid") in device):
+            totals[e.get("name", "?")] += float(e.get("dur", 0.0))
+    ranked = sorted(totals.items(), key=lambda kv: -kv[1])[:top]
+    return [{"op": k, "ms_per_update": v / 1e3 / updates} for k, v in ranked]
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--config", default=str(REPO / "experiments/paper_bayes.toml"))
+    p.add_argument("--num-envs", type=int, default=4096)
+    p.add_argument("--set", action="append", default=[], dest="overrides")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--json", type=Path)
+    p.add_argument("--trace", type=Path)
+    args = p.parse_args()
+    cfg = config.load(args.config, [f"train.num_envs={args.num_envs}", *args.overrides])
+    result, (update, ts) = parts(cfg, args.repeats)
+    result["device"] = str(jax.devices()[0])
+    result["config"] = args.config
+    if args.trace is not None:
+        result["top_ops"] = trace_summary(update, ts, args.trace)
+        for row in result["top_ops"][:15]:
+            print(f"  {row['ms_per_update']:8.2f} ms  {row['op'][:90]}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

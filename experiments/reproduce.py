@@ -1,0 +1,355 @@
+"""The paper-scale reproduction in resumable stages (see experiments/results/paper/COMMANDS.md).
+
+  python experiments/reproduce.py STAGE OUTDIR [--scale gpu|cpu] [--budget-s S] [--pack DIR]
+
+Stages, in order (``all`` runs each unfinished one in turn; ``status`` only prints):
+  train-bayes          paper loss, authors' actor layout, circuit 2, S seeds vmapped in one program
+  train-bayes-authors  the same with the authors' loss (``agent.loss = "authors"``)
+  train-det            the deterministic A2C baseline
+  train-all            the three training stages side by side, one process each (one GPU)
+  eval                 eval-noise on every seed: Bayes vs DET, then Bayes (authors' loss) alone
+  report               results/, learning curves, the card and the wall times, in OUTDIR/report
+
+Every stage is idempotent and resumable: a training stage continues its run with the project's
+own ``bac train --resume`` and stops cleanly (SIGTERM, checkpoint saved) when ``--budget-s`` is
+spent, so one device call of a few minutes always makes progress; it writes
+``OUTDIR/<stage>/progress.json`` and ``OUTDIR/progress.json`` says what to run next. With
+``--pack DIR`` each stage packs what must come back from the device (configs, metrics, the latest
+checkpoint of each seed, results) into ``DIR/<stage>.tar.gz``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tarfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+TRAIN_STAGES = ("train-bayes", "train-bayes-authors", "train-det")
+STAGES = (*TRAIN_STAGES, "eval", "report")
+
+# Measured throughput on one H100 (2026-12-15, experiments/gpu_benchmarks.sh, paper configs,
+# 4096 envs): Bayes 178k and DET 250k env-steps/s, compile 67 s and 24 s. The GPU budget below
+# gives every arm the same env-steps per seed and keeps all stages within 20 GPU minutes:
+# 5 seeds x 512 envs x 6.0M steps = 30M env-steps per arm, about 3 min for a Bayes arm and 2 min
+# for DET at those rates, plus compilation; eval about 5 min.
+SCALES = {
+    "gpu": {
+        "seeds": 5, "num_envs": 512, "steps_per_seed": 6_029_312,  # 736 updates of 512 x 16
+        "checkpoint_every_updates": 46, "log_every_updates": 23, "budget_s": 480,
+        "train_sets": ["agent.actor_microbatches=1"],
+        "eval_sets": ["eval.episodes=200", "eval.max_steps=1000", "eval.seeds=1"],
+    },
+    # CPU: the same stages at toy size, to prove the stages, the resume and the report.
+    "cpu": {
+        "seeds": 2, "num_envs": 4, "steps_per_seed": 4 * 16 * 6,  # 6 updates
+        "checkpoint_every_updates": 2, "log_every_updates": 2, "budget_s": 600,
+        "train_sets": ["agent.actor_microbatches=1", "env.max_steps=60",
+                       "agent.actor_channels=[4,4,4,4,4,4,4,8,8,8]", "log.mcap=false"],
+        "eval_sets": ["eval.episodes=4", "eval.max_steps=40", "eval.seeds=1",
+                      "eval.gaussian_sigmas=[0.0,0.5]", "eval.fgsm_epsilons=[0.1]",
+                      "eval.pgd_epsilons=[0.1]", "eval.pgd_steps=2"],
+    },
+}
+
+ARMS = {  # stage -> (config file, extra --set keys)
+    "train-bayes": ("experiments/paper_bayes.toml", []),
+    "train-bayes-authors": ("experiments/paper_bayes.toml", ['agent.loss="authors"']),
+    "train-det": ("experiments/paper_det.toml", []),
+}
+
+EVALS = {  # eval sub-run -> the eval-noise flags
+    "eval-main": {"--bayes": "train-bayes", "--det": "train-det"},
+    "eval-authors": {"--bayes": "train-bayes-authors"},
+}
+
+
+def _python() -> list[str]:
+    return [sys.executable]
+
+
+def _env() -> dict:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    tmp.replace(path)
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _set_aside(path: Path) -> Path:
+    """Move an unusable partial directory out of the way (never delete what was written)."""
+    for i in range(1, 1000):
+        dest = path.with_name(f"{path.name}.partial-{i}")
+        if not dest.exists():
+            path.rename(dest)
+            return dest
+    raise RuntimeError(f"{path}: too many partial copies")
+
+
+# --------------------------------------------------------------------------------------------
+# training stages
+
+
+def train_command(stage: str, run: Path, scale: dict) -> list[str]:
+    """The ``bac train`` command of a stage: a fresh start, or ``--resume`` of its run."""
+    base = [*_python(), "-m", "bac", "train", "--quiet"]
+    if (run / "config.toml").is_file():
+        return [*base, "--resume", str(run)]
+    cfg_file, extra = ARMS[stage]
+    sets = [f"train.seeds={scale['seeds']}", f"train.num_envs={scale['num_envs']}",
+            f"train.total_env_steps={scale['steps_per_seed']}",
+            f"train.checkpoint_every_updates={scale['checkpoint_every_updates']}",
+            f"log.every_updates={scale['log_every_updates']}", *scale["train_sets"], *extra]
+    return [*base, "--config", str(REPO / cfg_file), "--out", str(run),
+            *[a for s in sets for a in ("--set", s)]]
+
+
+def train_progress(run: Path) -> dict:
+    """Updates done (common checkpoint of every seed) and in total, from the run directory."""
+    from bac import checkpoint, runner
+    from bac import config as config_mod
+
+    if not (run / "config.toml").is_file():
+        return {"updates_done": 0, "updates_total": None, "done": False}
+    cfg = config_mod.load(run / "config.toml")
+    steps = [set(checkpoint.list_steps(d / "checkpoints")) for d in runner.seed_dirs(cfg, run)]
+    common = set.intersection(*steps) if steps else set()
+    done = max(common) if common else 0
+    return {"updates_done": done, "updates_total": cfg.num_updates,
+            "env_steps_per_seed_done": done * cfg.steps_per_update,
+            "env_steps_per_seed_total": cfg.train.total_env_steps,
+            "seeds": cfg.train.seeds, "num_envs": cfg.train.num_envs,
+            "done": done >= cfg.num_updates}
+
+
+def _run_with_budget(cmd: list[str], budget_s: float, log: Path) -> tuple[int, float]:
+    """Run ``cmd``; after ``budget_s`` send SIGTERM (the trainer saves and stops cleanly)."""
+    t0 = time.monotonic()
+    with open(log, "a") as f:
+        f.write(f"\n$ {' '.join(cmd)}\n")
+        f.flush()
+        proc = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=_env(),
+                                cwd=REPO)
+        try:
+            rc = proc.wait(timeout=max(budget_s, 1))
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                rc = proc.wait(timeout=300)  # finishes its chunk, then saves
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                rc = proc.wait()
+    return rc, time.monotonic() - t0
+
+
+def _start_train(stage: str, out: Path, scale: dict, budget_s: float):
+    """Launch one training call; returns (Popen-like runner closure)."""
+    run = out / stage
+    if run.is_dir() and (run / "config.toml").is_file() and not train_progress(run)["updates_done"]:
+        _set_aside(run)  # stopped before its first checkpoint: start again
+    elif run.is_dir() and not (run / "config.toml").is_file() and any(run.iterdir()):
+        _set_aside(run)
+    run.parent.mkdir(parents=True, exist_ok=True)
+    return train_command(stage, run, scale)
+
+
+def train_stage(stage: str, out: Path, scale: dict, budget_s: float) -> dict:
+    run = out / stage
+    before = train_progress(run)
+    if before["done"]:
+        return _record(out, stage, before, None)
+    cmd = _start_train(stage, out, scale, budget_s)
+    rc, wall = _run_with_budget(cmd, budget_s, out / f"{stage}.log")
+    return _record(out, stage, train_progress(run), {"cmd": cmd, "rc": rc, "wall_s": wall})
+
+
+def train_all(out: Path, scale: dict, budget_s: float) -> list[dict]:
+    """The three arms at once, one process each (their compiles overlap the others' GPU work)."""
+    todo = [s for s in TRAIN_STAGES if not train_progress(out / s)["done"]]
+    procs = []
+    share = f"{0.9 / max(len(todo), 1):.2f}"
+    for stage in todo:
+        cmd = _start_train(stage, out, scale, budget_s)
+        env = {**_env(), "XLA_PYTHON_CLIENT_MEM_FRACTION": share}
+        f = open(out / f"{stage}.log", "a")  # noqa: SIM115 - closed below
+        f.write(f"\n$ {' '.join(cmd)}\n")
+        f.flush()
+        procs.append((stage, cmd, f, time.monotonic(),
+                      subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env,
+                                       cwd=REPO)))
+    deadline = time.monotonic() + budget_s
+    while any(p.poll() is None for *_, p in procs) and time.monotonic() < deadline:
+        time.sleep(2)
+    for *_, p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    records = []
+    for stage, cmd, f, t0, p in procs:
+        try:
+            rc = p.wait(timeout=300)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            rc = p.wait()
+        f.close()
+        records.append(_record(out, stage, train_progress(out / stage),
+                               {"cmd": cmd, "rc": rc, "wall_s": time.monotonic() - t0}))
+    return records
+
+
+# --------------------------------------------------------------------------------------------
+# eval and report
+
+
+def eval_stage(out: Path, scale: dict, budget_s: float) -> dict:
+    missing = [s for s in TRAIN_STAGES if not train_progress(out / s)["done"]]
+    if missing:
+        return _record(out, "eval", {"done": False, "waiting_for": missing}, None)
+    calls = []
+    for name, flags in EVALS.items():
+        dest = out / "eval" / name
+        if (dest / "results.md").is_file():
+            continue
+        if dest.exists():
+            _set_aside(dest)  # an interrupted sweep: eval-noise refuses a non-empty --out
+        cmd = [*_python(), "-m", "bac", "eval-noise", "--quiet", "--out", str(dest)]
+        for flag, stage in flags.items():
+            cmd += [flag, str(out / stage)]
+        for s in scale["eval_sets"]:
+            cmd += ["--set", s]
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        rc, wall = _run_with_budget(cmd, budget_s, out / "eval.log")
+        calls.append({"cmd": cmd, "rc": rc, "wall_s": wall})
+    done = all((out / "eval" / n / "results.md").is_file() for n in EVALS)
+    rec = {"done": done, "sweeps_done": [n for n in EVALS
+                                         if (out / "eval" / n / "results.md").is_file()]}
+    return _record(out, "eval", rec, {"calls": calls} if calls else None)
+
+
+def report_stage(out: Path) -> dict:
+    from experiments import reproduce_report
+
+    if not _read_json(out / "eval" / "progress.json").get("done"):
+        return _record(out, "report", {"done": False, "waiting_for": ["eval"]}, None)
+    t0 = time.monotonic()
+    reproduce_report.write(out, out / "report", TRAIN_STAGES, EVALS)
+    return _record(out, "report", {"done": True},
+                   {"wall_s": time.monotonic() - t0, "rc": 0})
+
+
+# --------------------------------------------------------------------------------------------
+# bookkeeping
+
+
+def _record(out: Path, stage: str, state: dict, call: dict | None) -> dict:
+    """Update ``OUTDIR/<stage>/progress.json`` and the summary ``OUTDIR/progress.json``."""
+    path = out / stage / "progress.json"
+    prog = _read_json(path)
+    calls = prog.get("calls", [])
+    if call is not None:
+        calls.append({"at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **call})
+    prog = {"stage": stage, **state, "calls": calls,
+            "wall_s_total": round(sum(c.get("wall_s", 0.0) for c in calls), 1)}
+    _write_json(path, prog)
+    _summary(out)
+    return prog
+
+
+def _summary(out: Path) -> None:
+    stages = {s: _read_json(out / s / "progress.json") for s in STAGES}
+    nxt = next((s for s in STAGES if not stages[s].get("done")), None)
+    _write_json(out / "progress.json", {
+        "stages": {s: {k: v for k, v in p.items() if k != "calls"} for s, p in stages.items()},
+        "next_stage": nxt,
+        "next_command": None if nxt is None else
+        f"bash experiments/reproduce.sh {nxt} {out}"})
+
+
+def pack(out: Path, stage: str, dest: Path) -> Path:
+    """What must come back from the device, in one archive: configs, metrics, progress, the
+    latest checkpoint of each seed, logs and results (no MCAP: it can be regenerated)."""
+    from bac import checkpoint
+
+    dest.mkdir(parents=True, exist_ok=True)
+    archive = dest / f"{stage}.tar.gz"
+    root = out / stage
+    with tarfile.open(archive, "w:gz") as tar:
+        for name in ("progress.json", f"{stage}.log"):
+            if (out / name).is_file():
+                tar.add(out / name, arcname=name)
+        if not root.is_dir():
+            return archive
+        for path in sorted(root.rglob("*")):
+            if not path.is_file() or path.suffix == ".mcap" or ".partial-" in str(path):
+                continue
+            if path.parent.name == "checkpoints":
+                steps = checkpoint.list_steps(path.parent)
+                if not steps or f"{steps[-1]:08d}" not in path.name:
+                    continue
+            tar.add(path, arcname=str(path.relative_to(out)))
+    return archive
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="reproduce", description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("stage", choices=[*STAGES, "train-all", "all", "status"])
+    p.add_argument("outdir", type=Path)
+    p.add_argument("--scale", choices=sorted(SCALES), default="gpu")
+    p.add_argument("--budget-s", type=float, default=None,
+                   help="wall seconds this call may train or evaluate (default per scale)")
+    p.add_argument("--pack", type=Path, default=None, metavar="DIR",
+                   help="write DIR/<stage>.tar.gz with what must come back")
+    args = p.parse_args(argv)
+    scale = SCALES[args.scale]
+    budget = args.budget_s if args.budget_s is not None else scale["budget_s"]
+    out = args.outdir.resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    t_end = time.monotonic() + budget
+    stages = {"all": STAGES, "train-all": TRAIN_STAGES}.get(args.stage, (args.stage,))
+    if args.stage == "status":
+        _summary(out)
+        print((out / "progress.json").read_text())
+        return 0
+    if args.stage == "train-all":
+        train_all(out, scale, budget)
+    else:
+        for stage in stages:
+            left = t_end - time.monotonic()
+            if left <= 5:
+                break
+            if stage in TRAIN_STAGES:
+                train_stage(stage, out, scale, left)
+            elif stage == "eval":
+                eval_stage(out, scale, left)
+            else:
+                report_stage(out)
+    if args.pack is not None:
+        for stage in stages:
+            pack(out, stage, args.pack)
+    print(json.dumps(_read_json(out / "progress.json"), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
