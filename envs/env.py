@@ -67,6 +67,10 @@ class EnvConfig:
     step on CPU (experiments/bench_mapping.py measures both). 0.1 m still resolves the 0.15 m
     walls and the ~1.6 m corridors. odometry_noise: relative std of the odometry increments the
     map is built at (0 = the true pose).
+    sensors: how depth and lidar are cast (``envs.sensors``): "2.5d" (default) the exact 2-D
+    column/beam test for level sensors among vertical wall boxes on a flat floor (the env
+    refuses a model that is not such a world), "mjx" ``vmap(mjx.ray)`` per pixel and beam (any
+    model; the reference, several times slower). Both return the same values.
     """
 
     world: str
@@ -86,12 +90,13 @@ class EnvConfig:
     mapping: bool = True
     map_cell_size: float = 0.1
     odometry_noise: float = 0.05
+    sensors: str = "2.5d"
 
 
 _WORLD_KEYS = {"size": ("empty",), "spawn_table": ("circuit2", "empty"), "maze_cells": ("maze",),
                "maze_cell": ("maze",)}
 _CHOICES = {"actions": tuple(ACTION_PRESETS), "rewards": tuple(rewards.PRESETS),
-            "spawn": ("random", "start")}
+            "spawn": ("random", "start"), "sensors": sensors.SENSORS}
 _INT_RANGES = {"max_steps": (1, 10**7), "substeps": (1, 20), "lidar_beams": (8, 2000),
                "spawn_table": (0, 65536), "maze_cells": (2, 10)}
 _BOOLS = ("mapping",)
@@ -213,7 +218,8 @@ class Env:
     Attributes: config, num_actions (3), observation_shape (32, 32, 1), mj_model, mjx_model,
     max_depth (m), lidar_angles ([n_beams] rad, robot frame), lidar_max_range (m),
     world_extent (xmin, xmax, ymin, ymax) m, walls ([K, 5] for fixed worlds, None for maze),
-    num_walls (K), control_dt (s), camera (sensors.Camera), reward_preset, mapper.
+    num_walls (K), control_dt (s), camera (sensors.Camera), planar_scene (sensors.PlanarScene
+    for sensors="2.5d", else None), reward_preset, mapper.
     """
 
     num_actions = 3
@@ -229,6 +235,13 @@ class Env:
         self.mjx_model = mjx.put_model(self.mj_model)
         self._data0 = mjx.make_data(self.mjx_model)
         self.camera = sensors.camera_from_model(self.mj_model, "depth", RESOLUTION, NEAR, FAR)
+        self.planar_scene = None  # the 2.5-D sensors' static scene (sensors="2.5d")
+        if config.sensors == "2.5d":
+            try:
+                self.planar_scene = sensors.planar_scene(self.mj_model, self.camera)
+            except ValueError as err:
+                raise ValueError(f"bad value for env override 'sensors': '2.5d' needs {err}; "
+                                 f"use sensors='mjx'") from None
         self.max_depth = FAR
         self.lidar_angles = sensors.lidar_angles(config.lidar_beams)
         self.lidar_max_range = config.lidar_max_range
@@ -271,10 +284,20 @@ class Env:
 
     # --- sensors -------------------------------------------------------------------------
 
-    def _depth(self, d: mjx.Data, pose):
+    # Both take the Data (walls' geom poses, for mjx.ray) and the wall rows (for the 2.5-D
+    # test, which needs no kinematics); the config's choice is bound here, at build time.
+
+    def _depth(self, d: mjx.Data, pose, walls):
+        """Planar depth [H, W] (m) of the robot at pose [3] among walls [K, 5]."""
+        if self.planar_scene is not None:
+            return sensors.depth_planar(self.planar_scene, walls, pose, self.camera)
         return sensors.depth(self.mjx_model, d, pose, self.camera)
 
-    def _lidar(self, d: mjx.Data, pose):
+    def _lidar(self, d: mjx.Data, pose, walls):
+        """Lidar ranges [n_beams] (m) of the robot at pose [3] among walls [K, 5]."""
+        if self.planar_scene is not None:
+            return sensors.lidar_planar(self.planar_scene, walls, pose, self.lidar_angles,
+                                        self.lidar_max_range)
         return sensors.lidar(self.mjx_model, d, pose, self.lidar_angles, self.lidar_max_range)
 
     def _obs(self, depth):
@@ -300,7 +323,7 @@ class Env:
     def _render(self, qpos, walls):
         """(Data with kinematics, obs [32, 32, 1]) of a robot at rest at qpos among walls."""
         d = mjx.kinematics(self.mjx_model, self.mjx_data(qpos, jnp.zeros(3), walls))
-        return d, self._obs(self._depth(d, qpos))
+        return d, self._obs(self._depth(d, qpos, walls))
 
     # --- API -----------------------------------------------------------------------------
 
@@ -347,8 +370,8 @@ class Env:
         v, omega = robot.command_to_twist(*jnp.asarray(self._commands)[action])
         d = self._physics(state.qpos, state.qvel, state.walls, v, omega)
         qpos = d.qpos.at[2].set(worlds.wrap_angle(d.qpos[2]))
-        lidar = self._lidar(d, qpos)
-        depth = self._depth(d, qpos)
+        lidar = self._lidar(d, qpos, state.walls)
+        depth = self._depth(d, qpos, state.walls)
         collision = jnp.min(lidar) < self.config.collision_distance
 
         key, k_reset, k_map = jax.random.split(state.key, 3)
