@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from mujoco import mjx
 
 import envs
 
@@ -57,22 +58,22 @@ def cpu_depth(env, state) -> np.ndarray:
     h, w = env.observation_shape[:2]
     tan = math.tan(math.radians(m.cam_fovy[cam]) / 2)
     robot = m.body("robot").id
-    out = np.empty((h, w))
-    for i in range(h):
-        for j in range(w):
-            x = (2 * (j + 0.5) / w - 1) * tan
-            y = (1 - 2 * (i + 0.5) / h) * tan
-            ray = rot @ np.array([x, y, -1.0])
-            norm = np.linalg.norm(ray)
-            dist = mujoco.mj_ray(m, d, origin, ray / norm, None, 1, robot,
-                                 np.zeros(1, np.int32))
-            planar = dist / norm  # unit ray length times cos(angle to the optical axis)
-            out[i, j] = planar if dist >= 0 and 0.05 <= planar <= 8.0 else 8.0
-    return out
+    xs = (2 * (np.arange(w) + 0.5) / w - 1) * tan
+    ys = (1 - 2 * (np.arange(h) + 0.5) / h) * tan
+    cam_dirs = np.stack(np.broadcast_arrays(xs[None, :], ys[:, None], -1.0), -1)  # [H, W, 3]
+    rays = cam_dirs.reshape(-1, 3) @ rot.T
+    norms = np.linalg.norm(rays, axis=1)
+    unit = rays / norms[:, None]
+    geom_id = np.zeros(1, np.int32)
+    dist = np.array([mujoco.mj_ray(m, d, origin, v, None, 1, robot, geom_id) for v in unit])
+    planar = dist / norms  # unit ray length times cos(angle to the optical axis)
+    out = np.where((dist >= 0) & (planar >= 0.05) & (planar <= 8.0), planar, 8.0)
+    return out.reshape(h, w)
 
 
-def cpu_lidar(env, state) -> np.ndarray:
+def cpu_lidar(env, state, max_range=None) -> np.ndarray:
     """Horizontal ranges by CPU mj_ray from the robot centre, walls only."""
+    max_range = env.lidar_max_range if max_range is None else max_range
     m = env.mj_model
     d = env.to_mujoco(state)
     x, y, yaw = np.asarray(state.qpos, float)
@@ -82,7 +83,7 @@ def cpu_lidar(env, state) -> np.ndarray:
         vec = np.array([math.cos(yaw + a), math.sin(yaw + a), 0.0])
         dist = mujoco.mj_ray(m, d, np.array([x, y, 0.2]), vec, group, 1, -1,
                              np.zeros(1, np.int32))
-        out.append(dist if 0 <= dist <= env.lidar_max_range else env.lidar_max_range)
+        out.append(dist if 0 <= dist <= max_range else max_range)
     return np.asarray(out)
 
 
@@ -112,12 +113,12 @@ def test_depth_and_lidar_match_cpu_mj_ray(compiled, name):
         assert float(obs.min()) >= 0 and float(obs.max()) <= 1
         # The reset observation (table or rendered path) and the depth after a step.
         np.testing.assert_allclose(np.asarray(obs[..., 0]) * c.env.max_depth,
-                                   cpu_depth(c.env, state), atol=1e-3)
+                                   cpu_depth(c.env, state), atol=1e-4)
         new, _, _, done, info = c.step(state, 1)
         assert not bool(done)
         after = dataclasses.replace(state, qpos=info["pose"])
-        np.testing.assert_allclose(np.asarray(info["depth"]), cpu_depth(c.env, after), atol=1e-3)
-        np.testing.assert_allclose(np.asarray(info["lidar"]), cpu_lidar(c.env, after), atol=1e-3)
+        np.testing.assert_allclose(np.asarray(info["depth"]), cpu_depth(c.env, after), atol=1e-4)
+        np.testing.assert_allclose(np.asarray(info["lidar"]), cpu_lidar(c.env, after), atol=1e-4)
         np.testing.assert_allclose(np.asarray(info["final_obs"][..., 0]),
                                    np.asarray(info["depth"]) / c.env.max_depth, atol=1e-6)
 
@@ -135,6 +136,155 @@ def test_depth_sees_floor_and_walls(compiled):
     # Floor hit by the bottom-row centre ray: depth = height / tan(angle below the axis).
     t = math.tan(math.radians(30)) * (1 - 1 / 32)
     np.testing.assert_allclose(depth[-1, 15:17], 0.30 / t, rtol=1e-3)
+
+
+# --- exact 2.5-D sensors ---------------------------------------------------------------------
+
+def _sensor_fn(env):
+    """jit(vmap) of (poses [P, 3], walls [K, 5]) -> (depth [P, H, W], lidar [P, B]) by the env's
+    configured sensor path (kinematics computed for the mjx path)."""
+    def one(pose, walls):
+        d = mjx.kinematics(env.mjx_model, env.mjx_data(pose, jnp.zeros(3), walls))
+        return env._depth(d, pose, walls), env._lidar(d, pose, walls)
+    return jax.jit(jax.vmap(one, in_axes=(0, None)))
+
+
+def _corners(walls) -> np.ndarray:
+    """The four footprint corners [4K, 2] of each used wall, by hand."""
+    out = []
+    for x, y, yaw, length, thick in np.asarray(walls, float):
+        if length <= 0:
+            continue
+        c, s = math.cos(yaw), math.sin(yaw)
+        for u in (-length / 2, length / 2):
+            for v in (-thick / 2, thick / 2):
+                out.append((x + c * u - s * v, y + s * u + c * v))
+    return np.asarray(out)
+
+
+def _hard_poses(env, walls, spawns) -> np.ndarray:
+    """Poses [P, 3] (float32) built to produce the hard cases, from free spawn points:
+    - the centre lidar beams aimed at the nearest wall corners and 1 mm either side of them
+      (corners, wall ends and rays grazing past them; the camera looks the same way);
+    - a beam exactly parallel to each of the first walls (its direction rotated by the wall
+      yaw, so in the box frame it runs along a face);
+    - the robot facing every axis direction (in axis-aligned worlds many rays run parallel).
+    """
+    angles = env.lidar_angles
+    k_mid = len(angles) // 2
+    poses = []
+    corners = _corners(walls)
+    for x, y, _ in spawns[:2]:
+        d = np.hypot(corners[:, 0] - x, corners[:, 1] - y)
+        for cx, cy in corners[np.argsort(d)[:2]]:
+            bearing = math.atan2(cy - y, cx - x)
+            for miss in (-1e-3, 1e-3):  # exactly at a free corner is ill-posed
+                poses.append((x, y, bearing + miss / max(d.min(), 0.1) - angles[k_mid]))
+    for (x, y, _), wall in zip(spawns[:2], np.asarray(walls)[:2], strict=True):
+        poses.append((x, y, np.float32(wall[2]) - angles[k_mid]))
+        poses.append((x, y, wall[2]))
+    for q in range(2):
+        poses.append((spawns[0][0], spawns[0][1], q * math.pi / 2))
+    return np.asarray(poses, np.float32)
+
+
+@pytest.fixture(scope="module")
+def hard_cases(compiled):
+    """Per world: (planar env, jitted planar sensors, walls, poses) with hard poses + spawns."""
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            env = compiled(name).env
+            states, _ = compiled(name).batch_reset(jax.random.split(jax.random.key(7), 3))
+            walls = np.asarray(states.walls[0])  # one layout (the maze's differs per key)
+            spawns = np.asarray(states.qpos)
+            poses = np.concatenate([_hard_poses(env, walls, spawns), spawns])
+            cache[name] = env, _sensor_fn(env), walls, poses
+        return cache[name]
+
+    return get
+
+
+def _state_at(env, pose, walls):
+    return envs.EnvState(qpos=jnp.asarray(pose), qvel=jnp.zeros(3), walls=jnp.asarray(walls),
+                         key=jax.random.key(0), t=jnp.int32(0), episode_return=jnp.float32(0),
+                         turn_history=jnp.zeros(0, bool), map_state=(),
+                         map_entropy=jnp.float32(jnp.inf))
+
+
+@pytest.mark.parametrize("name", WORLDS)
+def test_planar_sensors_match_cpu_mj_ray_in_hard_cases(hard_cases, name):
+    """Every pixel and beam of the 2.5-D path within 1e-4 m of CPU mj_ray, on poses aimed at
+    corners / wall ends / along walls; with a 2 m lidar range many beams also miss."""
+    env, fn, walls, poses = hard_cases(name)
+    assert env.config.sensors == "2.5d" and env.planar_scene is not None
+    depth, ranges = (np.asarray(a) for a in fn(jnp.asarray(poses), jnp.asarray(walls)))
+    short = np.asarray(jax.jit(jax.vmap(
+        lambda p: envs.sensors.lidar_planar(env.planar_scene, jnp.asarray(walls), p,
+                                            env.lidar_angles, 2.0)))(jnp.asarray(poses)))
+    n_far = n_short_miss = 0
+    for i, pose in enumerate(poses):
+        state = _state_at(env, pose, walls)
+        np.testing.assert_allclose(depth[i], cpu_depth(env, state), atol=1e-4, rtol=0,
+                                   err_msg=f"depth, pose {i} {pose}")
+        np.testing.assert_allclose(ranges[i], cpu_lidar(env, state), atol=1e-4, rtol=0,
+                                   err_msg=f"lidar, pose {i} {pose}")
+        np.testing.assert_allclose(short[i], cpu_lidar(env, state, 2.0), atol=1e-4, rtol=0,
+                                   err_msg=f"2 m lidar, pose {i} {pose}")
+        n_far += int((depth[i] == env.max_depth).sum())
+        n_short_miss += int((short[i] == 2.0).sum())
+    assert n_far > 0 and n_short_miss > 0  # the miss cases were exercised
+
+
+@pytest.mark.parametrize("name", WORLDS)
+def test_planar_and_mjx_sensors_agree_on_random_poses(compiled, name):
+    """The 2.5-D path and vmap(mjx.ray) on random free poses (uniform in the world's extent,
+    at least 0.2 m from every wall; for the maze, in a fresh layout)."""
+    planar = compiled(name).env
+    no_table = {} if name == "maze" else {"spawn_table": 0}  # no 1024 mjx renders at build
+    ref = envs.make(name, mapping=False, sensors="mjx", **no_table)
+    assert ref.planar_scene is None
+    rng = np.random.default_rng(0)
+    walls = np.asarray(jax.jit(planar.world.walls)(jax.random.key(3)))
+    xmin, xmax, ymin, ymax = planar.world_extent
+    pts = rng.uniform([xmin, ymin], [xmax, ymax], size=(400, 2))
+    pts = pts[envs.worlds.wall_distance(pts, walls) > 0.2][:12]
+    poses = np.concatenate([pts, rng.uniform(-math.pi, math.pi, (len(pts), 1))], 1)
+    poses = jnp.asarray(poses, jnp.float32)
+    a_depth, a_lidar = _sensor_fn(planar)(poses, jnp.asarray(walls))
+    b_depth, b_lidar = _sensor_fn(ref)(poses, jnp.asarray(walls))
+    np.testing.assert_allclose(np.asarray(a_depth), np.asarray(b_depth), atol=1e-4, rtol=0)
+    np.testing.assert_allclose(np.asarray(a_lidar), np.asarray(b_lidar), atol=1e-4, rtol=0)
+
+
+_BAD_WORLDS = {
+    "tilted camera": ('xyaxes="0 -1 0 0 0 1"', 'xyaxes="0 -1 0 0.3 0 1"'),
+    "finite floor": ('type="plane" size="0 0 1"', 'type="plane" size="5 5 1"'),
+    "round wall": ('type="box" size="', 'type="ellipsoid" size="'),
+    "low camera": ('name="depth" pos="0.1 0.0 0.3"', 'name="depth" pos="0.1 0.0 -0.05"'),
+    "seen robot": ('group="2" contype="1"', 'group="1" contype="1"'),
+    "tilted floor": ('contype="0" conaffinity="0"/>', 'contype="0" conaffinity="0" '
+                     'euler="0.1 0 0"/>'),
+}
+
+
+@pytest.mark.parametrize("case", sorted(_BAD_WORLDS))
+def test_planar_sensors_refuse_worlds_that_are_not_2_5d(case):
+    old, new = _BAD_WORLDS[case]
+    xml = envs.robot.mjcf(np.array([[2.0, 0.15], [1.0, 0.15]]), 0.05)
+    assert old in xml
+    m = mujoco.MjModel.from_xml_string(xml.replace(old, new, 1))
+    cam = envs.sensors.camera_from_model(m, "depth", 8, 0.05, 8.0)
+    with pytest.raises(ValueError, match="not a 2.5-D world"):
+        envs.sensors.planar_scene(m, cam)
+    good = mujoco.MjModel.from_xml_string(xml)  # the unmodified world is accepted
+    envs.sensors.planar_scene(good, envs.sensors.camera_from_model(good, "depth", 8, 0.05, 8.0))
+
+
+def test_sensors_override_is_checked():
+    with pytest.raises(ValueError, match="'sensors'"):
+        envs.make("empty", sensors="raytrace")
 
 
 # --- dynamics --------------------------------------------------------------------------------
