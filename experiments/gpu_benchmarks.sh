@@ -1,14 +1,18 @@
 #!/usr/bin/env bash
-# All GPU measurements of one session in one call (the lent machine is scarce).
+# Every GPU measurement of the throughput issue in one device call (the lent machine is scarce).
 # Usage on a GPU machine (from the repo root):  bash experiments/gpu_benchmarks.sh OUTDIR [STAGES]
-# STAGES: comma list of env,networks,mapping,train,eval (default: env,networks,mapping,train).
-# Each stage has its own time cap so one slow stage cannot starve the rest; logs go to OUTDIR.
+# STAGES: comma list of env,train,profile,networks,mapping,eval
+#   (default env,train,profile,networks,mapping: about 8 minutes on one H100).
+# Each stage has its own time cap so one slow stage cannot starve the rest; each writes
+# OUTDIR/<stage>.json (its numbers) and OUTDIR/<stage>.log. Ratios are measured side by side in
+# the same process: planar vs mjx sensors, Bayes vs DET, mapping on vs off.
 set -u
-out=${1:?output directory}; stages=${2:-env,networks,mapping,train}
+out=${1:?output directory}; stages=${2:-env,train,profile,networks,mapping}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$out/card.txt"
-python3 -c "import jax; print('jax', jax.__version__, jax.devices())" | tee -a "$out/card.txt"
+python3 -c "import jax; print('jax', jax.__version__, jax.devices())" 2>&1 | grep -vi warp \
+  | tee -a "$out/card.txt"
 stage() {  # stage NAME SECONDS CMD...
   local name=$1 secs=$2; shift 2
   [[ ",$stages," == *",$name,"* ]] || return 0
@@ -17,8 +21,15 @@ stage() {  # stage NAME SECONDS CMD...
   timeout "$secs" "$@" 2>&1 | grep -v -i "warp" | tee "$out/$name.log"
   echo "=== $name done in $((SECONDS - t0))s ==="
 }
-stage env ${CAP_ENV:-150} python3 experiments/bench_env.py --world circuit2 --batches ${ENV_BATCHES:-1024,4096,16384} --steps ${ENV_STEPS:-50}
-stage train ${CAP_TRAIN:-180} python3 experiments/bench_train.py --json "$out/train.json" ${TRAIN_ARGS:-}
-stage networks ${CAP_NET:-150} python3 experiments/bench_networks.py ${NET_ARGS:-}
-stage mapping ${CAP_MAP:-90} python3 experiments/bench_mapping.py --out "$out/mapping.json" ${MAP_ARGS:-}
+stage env ${CAP_ENV:-90} python3 experiments/bench_env.py --world circuit2 \
+  --batches ${ENV_BATCHES:-1024,4096,16384} --steps ${ENV_STEPS:-50} --json "$out/env.json"
+stage train ${CAP_TRAIN:-170} python3 experiments/bench_train.py --json "$out/train.json" \
+  ${TRAIN_ARGS:-}
+stage profile ${CAP_PROFILE:-120} python3 experiments/profile_train.py --num-envs 4096 \
+  --json "$out/profile.json" --trace /tmp/bac-trace ${PROFILE_ARGS:-}
+stage networks ${CAP_NET:-60} python3 experiments/bench_networks.py --no-fullcov \
+  --json "$out/networks.json" ${NET_ARGS:-}
+stage mapping ${CAP_MAP:-60} python3 experiments/bench_mapping.py --num-envs 4096 \
+  --out "$out/mapping.json" ${MAP_ARGS:-}
 stage eval ${CAP_EVAL:-300} python3 experiments/bench_eval.py --out "$out/eval"
+exit 0

@@ -310,6 +310,21 @@ def pack(out: Path, stage: str, dest: Path) -> Path:
     return archive
 
 
+def write_card(out: Path) -> None:
+    """The card (``nvidia-smi`` name) and the JAX version and devices, once per call."""
+    try:
+        gpu = subprocess.run(["nvidia-smi", "--query-gpu=name,memory.total,driver_version",
+                              "--format=csv,noheader"], capture_output=True, text=True,
+                             timeout=30).stdout.strip() or "no GPU"
+    except (OSError, subprocess.SubprocessError):
+        gpu = "no GPU (nvidia-smi unavailable)"
+    jax_line = subprocess.run([*_python(), "-c", "import jax; print(jax.__version__, "
+                               "jax.devices())"], capture_output=True, text=True, env=_env(),
+                              timeout=120).stdout.strip()
+    with open(out / "card.txt", "a") as f:
+        f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {gpu}; jax {jax_line}\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="reproduce", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -331,6 +346,7 @@ def main(argv: list[str] | None = None) -> int:
         _summary(out)
         print((out / "progress.json").read_text())
         return 0
+    write_card(out)
     if args.stage == "train-all":
         train_all(out, scale, budget)
     else:

@@ -1,0 +1,129 @@
+"""The ``report`` stage of experiments/reproduce.py: one folder with everything a reader needs.
+
+``write(out, dest, arms, evals)`` copies the sweeps' results (results.md/csv, episodes.csv,
+figures), every seed's metrics.csv and each arm's resolved config, draws the learning curves
+(mean and 95% t-interval over seeds of the moving-average reward against env steps, every seed
+thin) and writes ``SUMMARY.md`` with the card, the wall time of each stage and the learning
+outcome per arm, all read from those files.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from bac import stats
+
+RESULT_FILES = ("results.md", "results.csv", "episodes.csv", "timing.json", "config.toml")
+
+
+def read_curves(run: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """{seed dir name: (env_steps [U], moving_average_reward [U])} of a (multi-seed) run."""
+    out = {}
+    for metrics in sorted(run.glob("seed-*/metrics.csv")) or sorted(run.glob("metrics.csv")):
+        with open(metrics) as f:
+            rows = list(csv.DictReader(f))
+        if rows:
+            out[metrics.parent.name] = (np.array([float(r["env_steps"]) for r in rows]),
+                                        np.array([float(r["moving_average_reward"])
+                                                  for r in rows]))
+    return out
+
+
+def curve_band(curves: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(steps, mean, half-width of the 95% t-interval over seeds) on the common steps."""
+    n = min(len(s) for s, _ in curves.values())
+    steps = next(iter(curves.values()))[0][:n]
+    ys = np.stack([y[:n] for _, y in curves.values()])
+    band = [stats.mean_ci95_t(ys[:, i]) for i in range(n)]
+    return steps, np.array([m for m, _ in band]), np.array([h for _, h in band])
+
+
+def learning_curves(arm_curves: dict[str, dict], path: Path) -> bool:
+    from bac import figures
+
+    if not figures.available() or not arm_curves:
+        return False
+    plt = figures._pyplot()
+    fig, ax = plt.subplots(figsize=(7.0, 4.2))
+    colours = {"train-bayes": "tab:green", "train-bayes-authors": "tab:blue",
+               "train-det": "tab:red"}
+    for arm, curves in arm_curves.items():
+        c = colours.get(arm, None)
+        for steps, y in curves.values():
+            ax.plot(steps, y, color=c, linewidth=0.6, alpha=0.35)
+        steps, mean, half = curve_band(curves)
+        ax.plot(steps, mean, color=c, linewidth=2.2,
+                label=f"{arm.removeprefix('train-')} (mean of {len(curves)} seeds)")
+        ax.fill_between(steps, mean - half, mean + half, color=c, alpha=0.18)
+    ax.set_xlabel("env steps per seed")
+    ax.set_ylabel("moving-average episode reward")
+    ax.grid(alpha=0.3)
+    ax.legend(title="thin: each seed; band: 95% t-interval over seeds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def _progress(out: Path, stage: str) -> dict:
+    try:
+        return json.loads((out / stage / "progress.json").read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def write(out: Path, dest: Path, arms, evals) -> Path:
+    dest.mkdir(parents=True, exist_ok=True)
+    arm_curves = {}
+    for arm in arms:
+        run = out / arm
+        (dest / "configs").mkdir(exist_ok=True)
+        if (run / "config.toml").is_file():
+            shutil.copy(run / "config.toml", dest / "configs" / f"{arm}.toml")
+        for metrics in sorted(run.glob("seed-*/metrics.csv")):
+            target = dest / "metrics" / arm / f"{metrics.parent.name}.csv"
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy(metrics, target)
+        curves = read_curves(run)
+        if curves:
+            arm_curves[arm] = curves
+    learning_curves(arm_curves, dest / "learning_curves.png")
+    for name in evals:
+        src = out / "eval" / name
+        if not src.is_dir():
+            continue
+        target = dest / name
+        target.mkdir(exist_ok=True)
+        for f in src.iterdir():
+            if f.name in RESULT_FILES or f.suffix == ".png":
+                shutil.copy(f, target / f.name)
+    if (out / "card.txt").is_file():
+        shutil.copy(out / "card.txt", dest / "card.txt")
+    _summary(out, dest, arms, evals, arm_curves)
+    return dest
+
+
+def _summary(out: Path, dest: Path, arms, evals, arm_curves) -> None:
+    lines = ["# Reproduction: stages, wall times and learning", ""]
+    if (out / "card.txt").is_file():
+        lines += ["Card: " + " / ".join((out / "card.txt").read_text().split("\n")).strip(" /"),
+                  ""]
+    lines += ["| stage | done | device calls | wall time (s) |", "|---|---|---|---|"]
+    for stage in (*arms, "eval"):
+        p = _progress(out, stage)
+        lines.append(f"| {stage} | {p.get('done', False)} | {len(p.get('calls', []))} | "
+                     f"{p.get('wall_s_total', 0.0):.0f} |")
+    lines += ["", "| arm | seeds | env steps per seed | final moving-average reward "
+              "(mean ± 95% t-CI over seeds) |", "|---|---|---|---|"]
+    for arm, curves in arm_curves.items():
+        steps, mean, half = curve_band(curves)
+        lines.append(f"| {arm.removeprefix('train-')} | {len(curves)} | {steps[-1]:.0f} | "
+                     f"{mean[-1]:.1f} ± {half[-1]:.1f} |")
+    lines += ["", "Learning curves: learning_curves.png. Noise sweeps: "
+              + ", ".join(f"{n}/results.md" for n in evals) + "."]
+    (dest / "SUMMARY.md").write_text("\n".join(lines) + "\n")
