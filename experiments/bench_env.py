@@ -1,34 +1,43 @@
-"""Throughput of the MJX environments: full env step vs bare physics vs sensors, per batch size.
+"""Throughput of the MJX environments per batch size, with both sensor paths side by side.
 
-For each batch size B (vmapped envs) it times, each as a ``lax.scan`` of ``--steps`` steps inside
-one ``jit`` (compiled and run once before timing, ``block_until_ready`` after):
+For each batch size B (vmapped envs) and each sensor path (``sensors="2.5d"``, the exact 2-D
+column/beam test, and ``sensors="mjx"``, ``vmap(mjx.ray)`` per pixel and beam) it times, each as
+a ``lax.scan`` of ``--steps`` steps inside one ``jit`` (compiled and run once before timing,
+``block_until_ready`` after):
 
 - env:     ``vmap(env.step)`` with random actions (physics + lidar + depth + rewards + autoreset)
-- physics: the same model's bare ``mjx.step`` x substeps per control step (no sensors)
-- sensors: lidar + depth of the current states (no physics)
+- sensors: lidar + depth of the current states (no physics; the mjx path includes the
+  kinematics it needs for the walls' geom poses, the 2.5-D path needs none)
 - depth:   the depth camera alone
+- physics: the model's bare ``mjx.step`` x substeps per control step (no sensors; path-free)
 
-and prints env-steps/s (frames/s for the sensor columns) and the ratios env / physics and
-env / sensors (1.0 = that part is all the env costs). A fixed world's auto-reset draws from a
-pre-rendered spawn table, so its env step renders one depth image; the maze renders two (the
-final and the new episode's observation).
+and prints env-steps/s (frames/s for the sensor columns) for both paths and their ratios
+2.5-D / mjx, measured in the same run. A fixed world's auto-reset draws from a pre-rendered
+spawn table, so its env step renders one depth image; the maze renders two (the final and the
+new episode's observation).
 
     python experiments/bench_env.py                       # CPU-sized defaults
     python experiments/bench_env.py --batches 1024,4096,16384 --steps 100   # on a GPU
     python experiments/bench_env.py --mapping        # include the occupancy map (envs.mapping)
+    python experiments/bench_env.py --json out.json  # also write the numbers as JSON
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
+from pathlib import Path
 
+import _repo_path  # noqa: F401  (repo root on sys.path)
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
 import envs
+
+PATHS = ("2.5d", "mjx")
 
 
 def _parse_batches(text: str) -> list[int]:
@@ -49,7 +58,7 @@ def _timed(fn, *args) -> float:
     return time.perf_counter() - t0
 
 
-def _benchmarks(env: envs.Env, steps: int):
+def _benchmarks(env: envs.Env, steps: int, physics: bool):
     """Jitted (states, key) -> result functions, each running ``steps`` batched steps."""
 
     @jax.jit
@@ -77,9 +86,10 @@ def _benchmarks(env: envs.Env, steps: int):
         @jax.jit
         def run(states, key):
             def one(qpos, walls):
+                # Unused (and removed by XLA) on the 2.5-D path.
                 d = mjx.kinematics(env.mjx_model, env.mjx_data(qpos, jnp.zeros(3), walls))
-                out = env._depth(d, qpos).sum()
-                return out + env._lidar(d, qpos).sum() if with_lidar else out
+                out = env._depth(d, qpos, walls).sum()
+                return out + env._lidar(d, qpos, walls).sum() if with_lidar else out
 
             def body(qpos, _):
                 out = jax.vmap(one)(qpos, states.walls)
@@ -87,8 +97,10 @@ def _benchmarks(env: envs.Env, steps: int):
             return jax.lax.scan(body, states.qpos, None, length=steps)
         return run
 
-    return {"env": run_env, "physics": run_physics, "sensors": sensed(True),
-            "depth": sensed(False)}
+    fns = {"env": run_env, "sensors": sensed(True), "depth": sensed(False)}
+    if physics:
+        fns["physics"] = run_physics
+    return fns
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -100,37 +112,58 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--substeps", type=int, default=None, help="env override")
     parser.add_argument("--mapping", action="store_true",
                         help="keep the occupancy map too (off: physics + depth + lidar only)")
+    parser.add_argument("--json", default=None, metavar="PATH",
+                        help="also write the results as JSON to PATH (not overwritten if it "
+                             "exists)")
     args = parser.parse_args(argv)
     try:
         batches = _parse_batches(args.batches)
         if args.steps < 1:
             raise ValueError(f"--steps must be >= 1, got {args.steps}")
+        if args.json and Path(args.json).exists():
+            raise ValueError(f"--json: {args.json} exists; not overwriting it")
         overrides = {"mapping": args.mapping}
         if args.substeps is not None:
             overrides["substeps"] = args.substeps
-        env = envs.make(args.world, **overrides)
+        env_of = {path: envs.make(args.world, sensors=path, **overrides) for path in PATHS}
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
 
+    env = env_of[PATHS[0]]
     device = jax.devices()[0]
     print(f"# {args.world}: {env.num_walls} walls, {env.mj_model.ngeom} geoms, "
           f"{env.config.substeps} substeps, {len(env.lidar_angles)} lidar beams, "
           f"{env.observation_shape[0]}x{env.observation_shape[1]} depth, "
           f"mapping {'on' if args.mapping else 'off'}; "
           f"device {device.device_kind} ({jax.default_backend()}); {args.steps} steps per timing")
-    print("| batch | env steps/s | bare mjx.step env-steps/s | sensors frames/s | depth frames/s "
-          "| env / physics | env / sensors |")
-    print("|---:|---:|---:|---:|---:|---:|---:|")
-    fns = _benchmarks(env, args.steps)
+    print("| batch | env steps/s 2.5d | mjx | ratio | sensors frames/s 2.5d | mjx | ratio "
+          "| depth frames/s 2.5d | mjx | ratio | bare mjx.step env-steps/s "
+          "| env(2.5d) / physics |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    fns = {path: _benchmarks(e, args.steps, physics=path == PATHS[0]) for path, e in env_of.items()}
+    rows = []
     for batch in batches:
         keys = jax.random.split(jax.random.key(0), batch)
-        states, _ = jax.jit(jax.vmap(env.reset))(keys)
+        states, _ = jax.jit(jax.vmap(env.reset))(keys)  # same states for both paths
         key = jax.random.key(1)
-        rate = {name: batch * args.steps / _timed(fn, states, key) for name, fn in fns.items()}
-        print(f"| {batch} | {rate['env']:,.0f} | {rate['physics']:,.0f} | {rate['sensors']:,.0f} "
-              f"| {rate['depth']:,.0f} | {rate['env'] / rate['physics']:.2f} "
-              f"| {rate['env'] / rate['sensors']:.2f} |", flush=True)
+        rate = {path: {name: batch * args.steps / _timed(fn, states, key)
+                       for name, fn in path_fns.items()} for path, path_fns in fns.items()}
+        a, b = rate["2.5d"], rate["mjx"]
+        row = {"batch": batch, "physics_env_steps_per_s": a["physics"]}
+        for name in ("env", "sensors", "depth"):
+            row[f"{name}_2.5d_per_s"], row[f"{name}_mjx_per_s"] = a[name], b[name]
+            row[f"{name}_ratio_2.5d_over_mjx"] = a[name] / b[name]
+        rows.append(row)
+        print(f"| {batch} | {a['env']:,.0f} | {b['env']:,.0f} | {a['env'] / b['env']:.2f} "
+              f"| {a['sensors']:,.0f} | {b['sensors']:,.0f} | {a['sensors'] / b['sensors']:.2f} "
+              f"| {a['depth']:,.0f} | {b['depth']:,.0f} | {a['depth'] / b['depth']:.2f} "
+              f"| {a['physics']:,.0f} | {a['env'] / a['physics']:.2f} |", flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps({
+            "world": args.world, "device": device.device_kind, "backend": jax.default_backend(),
+            "steps": args.steps, "substeps": env.config.substeps, "mapping": args.mapping,
+            "rows": rows}, indent=1))
     return 0
 
 

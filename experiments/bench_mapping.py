@@ -18,6 +18,7 @@ import json
 import sys
 import time
 
+import _repo_path  # noqa: F401  (repo root on sys.path)
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -67,7 +68,7 @@ def bench_update(world: str, num_envs: int, steps: int, repeats: int, cell_size:
                          jnp.float32)
     walls = jnp.asarray(env.walls if env.walls is not None else np.zeros((env.num_walls, 5)))
     keys = jax.random.split(jax.random.PRNGKey(0), n)
-    state = jax.jit(jax.vmap(lambda k, p, r: mapper.init(k, walls, p, r)))(keys, poses, ranges)
+    state = jax.jit(jax.vmap(lambda k, p: mapper.init(k, walls, p)))(keys, poses)
 
     @jax.jit
     def run(state, key):

@@ -17,6 +17,7 @@ import argparse
 import statistics
 import time
 
+import _repo_path  # noqa: F401  (repo root on sys.path)
 import jax
 import jax.numpy as jnp
 

@@ -35,9 +35,7 @@ _simulated_cpu_devices(sys.argv)
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from _repo_path import REPO  # noqa: E402  (repo root on sys.path)
 
 from bac import a2c, config, parallel, runner  # noqa: E402
 
