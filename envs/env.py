@@ -67,7 +67,7 @@ class EnvConfig:
     step on CPU (experiments/bench_mapping.py measures both). 0.1 m still resolves the 0.15 m
     walls and the ~1.6 m corridors. odometry_noise: relative std of the odometry increments the
     map is built at (0 = the true pose).
-    sensors: how depth and lidar are cast (``envs.sensors``): "2.5d" (default) the exact 2-D
+    sensors: how depth and lidar are cast (``envs.sensors``): "planar" (default) the exact 2-D
     column/beam test for level sensors among vertical wall boxes on a flat floor (the env
     refuses a model that is not such a world), "mjx" ``vmap(mjx.ray)`` per pixel and beam (any
     model; the reference, several times slower). Both return the same values.
@@ -90,7 +90,7 @@ class EnvConfig:
     mapping: bool = True
     map_cell_size: float = 0.1
     odometry_noise: float = 0.05
-    sensors: str = "2.5d"
+    sensors: str = "planar"
 
 
 _WORLD_KEYS = {"size": ("empty",), "spawn_table": ("circuit2", "empty"), "maze_cells": ("maze",),
@@ -219,7 +219,7 @@ class Env:
     max_depth (m), lidar_angles ([n_beams] rad, robot frame), lidar_max_range (m),
     world_extent (xmin, xmax, ymin, ymax) m, walls ([K, 5] for fixed worlds, None for maze),
     num_walls (K), control_dt (s), camera (sensors.Camera), planar_scene (sensors.PlanarScene
-    for sensors="2.5d", else None), reward_preset, mapper.
+    for sensors="planar", else None), reward_preset, mapper.
     """
 
     num_actions = 3
@@ -235,12 +235,12 @@ class Env:
         self.mjx_model = mjx.put_model(self.mj_model)
         self._data0 = mjx.make_data(self.mjx_model)
         self.camera = sensors.camera_from_model(self.mj_model, "depth", RESOLUTION, NEAR, FAR)
-        self.planar_scene = None  # the 2.5-D sensors' static scene (sensors="2.5d")
-        if config.sensors == "2.5d":
+        self.planar_scene = None  # the 2.5-D sensors' static scene (sensors="planar")
+        if config.sensors == "planar":
             try:
                 self.planar_scene = sensors.planar_scene(self.mj_model, self.camera)
             except ValueError as err:
-                raise ValueError(f"bad value for env override 'sensors': '2.5d' needs {err}; "
+                raise ValueError(f"bad value for env override 'sensors': 'planar' needs {err}; "
                                  f"use sensors='mjx'") from None
         self.max_depth = FAR
         self.lidar_angles = sensors.lidar_angles(config.lidar_beams)

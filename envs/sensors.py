@@ -2,8 +2,9 @@
 
 Two implementations of the same sensors, chosen by the env override ``sensors``:
 
-- ``"2.5d"`` (default): the walls are vertical boxes standing on a flat floor and both sensors
-  are level, so each image column is one 2-D ray against the wall rectangles (a face test in
+- ``"planar"`` (default; the exact 2.5-D path, named by a bare word so that
+  ``--set env.sensors=planar`` parses): the walls are vertical boxes on a flat floor and both
+  sensors are level, so each image column is one 2-D ray against the wall rectangles (a face test in
   each box's frame, vectorised over rays x walls x faces); every pixel of the column then hits
   the nearest wall at the column's ray parameter if its height there lies in [0, wall top],
   else the floor (rays below the horizon), else nothing. The lidar is the same 2-D test.
@@ -39,7 +40,7 @@ from mujoco import mjx
 
 from envs import robot
 
-SENSORS = ("2.5d", "mjx")
+SENSORS = ("planar", "mjx")
 
 # mjx.ray group masks (Python constants): the camera sees floor and walls, the lidar only walls
 # (it is horizontal), neither sees the robot itself.

@@ -1,6 +1,6 @@
 """Throughput of the MJX environments per batch size, with both sensor paths side by side.
 
-For each batch size B (vmapped envs) and each sensor path (``sensors="2.5d"``, the exact 2-D
+For each batch size B (vmapped envs) and each sensor path (``sensors="planar"``, the exact 2-D
 column/beam test, and ``sensors="mjx"``, ``vmap(mjx.ray)`` per pixel and beam) it times, each as
 a ``lax.scan`` of ``--steps`` steps inside one ``jit`` (compiled and run once before timing,
 ``block_until_ready`` after):
@@ -12,7 +12,7 @@ a ``lax.scan`` of ``--steps`` steps inside one ``jit`` (compiled and run once be
 - physics: the model's bare ``mjx.step`` x substeps per control step (no sensors; path-free)
 
 and prints env-steps/s (frames/s for the sensor columns) for both paths and their ratios
-2.5-D / mjx, measured in the same run. A fixed world's auto-reset draws from a pre-rendered
+planar / mjx, measured in the same run. A fixed world's auto-reset draws from a pre-rendered
 spawn table, so its env step renders one depth image; the maze renders two (the final and the
 new episode's observation).
 
@@ -37,7 +37,7 @@ from mujoco import mjx
 
 import envs
 
-PATHS = ("2.5d", "mjx")
+PATHS = ("planar", "mjx")
 
 
 def _parse_batches(text: str) -> list[int]:
@@ -137,9 +137,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{env.observation_shape[0]}x{env.observation_shape[1]} depth, "
           f"mapping {'on' if args.mapping else 'off'}; "
           f"device {device.device_kind} ({jax.default_backend()}); {args.steps} steps per timing")
-    print("| batch | env steps/s 2.5d | mjx | ratio | sensors frames/s 2.5d | mjx | ratio "
-          "| depth frames/s 2.5d | mjx | ratio | bare mjx.step env-steps/s "
-          "| env(2.5d) / physics |")
+    print("| batch | env steps/s planar | mjx | ratio | sensors frames/s planar | mjx | ratio "
+          "| depth frames/s planar | mjx | ratio | bare mjx.step env-steps/s "
+          "| env(planar) / physics |")
     print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     fns = {path: _benchmarks(e, args.steps, physics=path == PATHS[0]) for path, e in env_of.items()}
     rows = []
@@ -149,11 +149,11 @@ def main(argv: list[str] | None = None) -> int:
         key = jax.random.key(1)
         rate = {path: {name: batch * args.steps / _timed(fn, states, key)
                        for name, fn in path_fns.items()} for path, path_fns in fns.items()}
-        a, b = rate["2.5d"], rate["mjx"]
+        a, b = rate["planar"], rate["mjx"]
         row = {"batch": batch, "physics_env_steps_per_s": a["physics"]}
         for name in ("env", "sensors", "depth"):
-            row[f"{name}_2.5d_per_s"], row[f"{name}_mjx_per_s"] = a[name], b[name]
-            row[f"{name}_ratio_2.5d_over_mjx"] = a[name] / b[name]
+            row[f"{name}_planar_per_s"], row[f"{name}_mjx_per_s"] = a[name], b[name]
+            row[f"{name}_ratio_planar_over_mjx"] = a[name] / b[name]
         rows.append(row)
         print(f"| {batch} | {a['env']:,.0f} | {b['env']:,.0f} | {a['env'] / b['env']:.2f} "
               f"| {a['sensors']:,.0f} | {b['sensors']:,.0f} | {a['sensors'] / b['sensors']:.2f} "

@@ -218,7 +218,7 @@ def test_planar_sensors_match_cpu_mj_ray_in_hard_cases(hard_cases, name):
     """Every pixel and beam of the 2.5-D path within 1e-4 m of CPU mj_ray, on poses aimed at
     corners / wall ends / along walls; with a 2 m lidar range many beams also miss."""
     env, fn, walls, poses = hard_cases(name)
-    assert env.config.sensors == "2.5d" and env.planar_scene is not None
+    assert env.config.sensors == "planar" and env.planar_scene is not None
     depth, ranges = (np.asarray(a) for a in fn(jnp.asarray(poses), jnp.asarray(walls)))
     short = np.asarray(jax.jit(jax.vmap(
         lambda p: envs.sensors.lidar_planar(env.planar_scene, jnp.asarray(walls), p,
