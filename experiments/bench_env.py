@@ -50,12 +50,16 @@ def _parse_batches(text: str) -> list[int]:
     return batches
 
 
-def _timed(fn, *args) -> float:
-    """Seconds for one call of the jitted ``fn`` after a compile-and-run warm-up."""
+def _timed(fn, *args, repeats: int = 1) -> float:
+    """Best seconds over ``repeats`` calls of the jitted ``fn`` after a compile-and-run warm-up
+    (the best, not the mean: on a shared machine the other loads only ever add time)."""
     jax.block_until_ready(fn(*args))
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    return time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 
 def _benchmarks(env: envs.Env, steps: int, physics: bool):
@@ -109,6 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--world", default="circuit2", choices=envs.env.WORLDS)
     parser.add_argument("--batches", default="1,16,256" if on_cpu else "1,64,1024,4096,16384")
     parser.add_argument("--steps", type=int, default=20 if on_cpu else 100)
+    parser.add_argument("--repeats", type=int, default=3, help="timed calls per number (best)")
     parser.add_argument("--substeps", type=int, default=None, help="env override")
     parser.add_argument("--mapping", action="store_true",
                         help="keep the occupancy map too (off: physics + depth + lidar only)")
@@ -120,6 +125,8 @@ def main(argv: list[str] | None = None) -> int:
         batches = _parse_batches(args.batches)
         if args.steps < 1:
             raise ValueError(f"--steps must be >= 1, got {args.steps}")
+        if args.repeats < 1:
+            raise ValueError(f"--repeats must be >= 1, got {args.repeats}")
         if args.json and Path(args.json).exists():
             raise ValueError(f"--json: {args.json} exists; not overwriting it")
         overrides = {"mapping": args.mapping}
@@ -136,7 +143,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{env.config.substeps} substeps, {len(env.lidar_angles)} lidar beams, "
           f"{env.observation_shape[0]}x{env.observation_shape[1]} depth, "
           f"mapping {'on' if args.mapping else 'off'}; "
-          f"device {device.device_kind} ({jax.default_backend()}); {args.steps} steps per timing")
+          f"device {device.device_kind} ({jax.default_backend()}); {args.steps} steps per timing, "
+          f"best of {args.repeats}")
     print("| batch | env steps/s planar | mjx | ratio | sensors frames/s planar | mjx | ratio "
           "| depth frames/s planar | mjx | ratio | bare mjx.step env-steps/s "
           "| env(planar) / physics |")
@@ -147,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
         keys = jax.random.split(jax.random.key(0), batch)
         states, _ = jax.jit(jax.vmap(env.reset))(keys)  # same states for both paths
         key = jax.random.key(1)
-        rate = {path: {name: batch * args.steps / _timed(fn, states, key)
+        rate = {path: {name: batch * args.steps / _timed(fn, states, key, repeats=args.repeats)
                        for name, fn in path_fns.items()} for path, path_fns in fns.items()}
         a, b = rate["planar"], rate["mjx"]
         row = {"batch": batch, "physics_env_steps_per_s": a["physics"]}
@@ -162,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps({
             "world": args.world, "device": device.device_kind, "backend": jax.default_backend(),
-            "steps": args.steps, "substeps": env.config.substeps, "mapping": args.mapping,
+            "steps": args.steps, "repeats": args.repeats, "substeps": env.config.substeps,
+            "mapping": args.mapping,
             "rows": rows}, indent=1))
     return 0
 
