@@ -240,8 +240,8 @@ class Env:
             try:
                 self.planar_scene = sensors.planar_scene(self.mj_model, self.camera)
             except ValueError as err:
-                raise ValueError(f"bad value for env override 'sensors': 'planar' needs {err}; "
-                                 f"use sensors='mjx'") from None
+                raise ValueError(f"bad value for env override 'sensors': 'planar' refuses this "
+                                 f"model ({err}); use sensors='mjx'") from None
         self.max_depth = FAR
         self.lidar_angles = sensors.lidar_angles(config.lidar_beams)
         self.lidar_max_range = config.lidar_max_range
