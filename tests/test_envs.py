@@ -282,6 +282,20 @@ def test_planar_sensors_refuse_worlds_that_are_not_2_5d(case):
     envs.sensors.planar_scene(good, envs.sensors.camera_from_model(good, "depth", 8, 0.05, 8.0))
 
 
+def test_env_refuses_a_tilted_camera_unless_sensors_mjx(monkeypatch):
+    build = envs.robot.build_model
+
+    def tilted(slot_sizes, timestep, name="kobuki"):
+        xml = envs.robot.mjcf(np.asarray(slot_sizes, float), timestep, name)
+        return mujoco.MjModel.from_xml_string(xml.replace(*_BAD_WORLDS["tilted camera"]))
+
+    monkeypatch.setattr(envs.robot, "build_model", tilted)
+    with pytest.raises(ValueError, match="env override 'sensors'.*not level.*sensors='mjx'"):
+        envs.make("empty", mapping=False, spawn_table=0)
+    env = envs.make("empty", mapping=False, spawn_table=0, sensors="mjx")
+    assert env.planar_scene is None and build is not envs.robot.build_model
+
+
 def test_sensors_override_is_checked():
     with pytest.raises(ValueError, match="'sensors'"):
         envs.make("empty", sensors="raytrace")
