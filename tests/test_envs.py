@@ -218,7 +218,7 @@ def test_planar_sensors_match_cpu_mj_ray_in_hard_cases(hard_cases, name):
     """Every pixel and beam of the 2.5-D path within 1e-4 m of CPU mj_ray, on poses aimed at
     corners / wall ends / along walls; with a 2 m lidar range many beams also miss."""
     env, fn, walls, poses = hard_cases(name)
-    assert env.config.sensors == "2.5d" and env.planar_scene is not None
+    assert env.config.sensors == "planar" and env.planar_scene is not None
     depth, ranges = (np.asarray(a) for a in fn(jnp.asarray(poses), jnp.asarray(walls)))
     short = np.asarray(jax.jit(jax.vmap(
         lambda p: envs.sensors.lidar_planar(env.planar_scene, jnp.asarray(walls), p,
@@ -280,6 +280,20 @@ def test_planar_sensors_refuse_worlds_that_are_not_2_5d(case):
         envs.sensors.planar_scene(m, cam)
     good = mujoco.MjModel.from_xml_string(xml)  # the unmodified world is accepted
     envs.sensors.planar_scene(good, envs.sensors.camera_from_model(good, "depth", 8, 0.05, 8.0))
+
+
+def test_env_refuses_a_tilted_camera_unless_sensors_mjx(monkeypatch):
+    build = envs.robot.build_model
+
+    def tilted(slot_sizes, timestep, name="kobuki"):
+        xml = envs.robot.mjcf(np.asarray(slot_sizes, float), timestep, name)
+        return mujoco.MjModel.from_xml_string(xml.replace(*_BAD_WORLDS["tilted camera"]))
+
+    monkeypatch.setattr(envs.robot, "build_model", tilted)
+    with pytest.raises(ValueError, match="env override 'sensors'.*not level.*sensors='mjx'"):
+        envs.make("empty", mapping=False, spawn_table=0)
+    env = envs.make("empty", mapping=False, spawn_table=0, sensors="mjx")
+    assert env.planar_scene is None and build is not envs.robot.build_model
 
 
 def test_sensors_override_is_checked():
