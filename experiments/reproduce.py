@@ -114,8 +114,9 @@ def _set_aside(path: Path) -> Path:
 def train_command(stage: str, run: Path, scale: dict) -> list[str]:
     """The ``bac train`` command of a stage: a fresh start, or ``--resume`` of its run."""
     base = [*_python(), "-m", "bac", "train", "--quiet"]
-    if (run / "config.toml").is_file():
-        return [*base, "--resume", str(run)]
+    if (run / "config.toml").is_file():  # a larger steps budget extends the run
+        return [*base, "--resume", str(run), "--set",
+                f"train.total_env_steps={scale['steps_per_seed']}"]
     cfg_file, extra = ARMS[stage]
     sets = [f"train.seeds={scale['seeds']}", f"train.num_envs={scale['num_envs']}",
             f"train.total_env_steps={scale['steps_per_seed']}",
@@ -143,6 +144,11 @@ def train_progress(run: Path) -> dict:
             "done": done >= cfg.num_updates}
 
 
+def _finished(run: Path, scale: dict) -> bool:
+    p = train_progress(run)
+    return p["done"] and p["env_steps_per_seed_total"] >= scale["steps_per_seed"]
+
+
 def _run_with_budget(cmd: list[str], budget_s: float, log: Path) -> tuple[int, float]:
     """Run ``cmd``; after ``budget_s`` send SIGTERM (the trainer saves and stops cleanly)."""
     t0 = time.monotonic()
@@ -163,8 +169,8 @@ def _run_with_budget(cmd: list[str], budget_s: float, log: Path) -> tuple[int, f
     return rc, time.monotonic() - t0
 
 
-def _start_train(stage: str, out: Path, scale: dict, budget_s: float):
-    """Launch one training call; returns (Popen-like runner closure)."""
+def _start_train(stage: str, out: Path, scale: dict) -> list[str]:
+    """The command of one training call (a partial run without checkpoint is set aside)."""
     run = out / stage
     if run.is_dir() and (run / "config.toml").is_file() and not train_progress(run)["updates_done"]:
         _set_aside(run)  # stopped before its first checkpoint: start again
@@ -176,21 +182,20 @@ def _start_train(stage: str, out: Path, scale: dict, budget_s: float):
 
 def train_stage(stage: str, out: Path, scale: dict, budget_s: float) -> dict:
     run = out / stage
-    before = train_progress(run)
-    if before["done"]:
-        return _record(out, stage, before, None)
-    cmd = _start_train(stage, out, scale, budget_s)
+    if _finished(run, scale):
+        return _record(out, stage, train_progress(run), None)
+    cmd = _start_train(stage, out, scale)
     rc, wall = _run_with_budget(cmd, budget_s, out / f"{stage}.log")
     return _record(out, stage, train_progress(run), {"cmd": cmd, "rc": rc, "wall_s": wall})
 
 
 def train_all(out: Path, scale: dict, budget_s: float) -> list[dict]:
     """The three arms at once, one process each (their compiles overlap the others' GPU work)."""
-    todo = [s for s in TRAIN_STAGES if not train_progress(out / s)["done"]]
+    todo = [s for s in TRAIN_STAGES if not _finished(out / s, scale)]
     procs = []
     share = f"{0.9 / max(len(todo), 1):.2f}"
     for stage in todo:
-        cmd = _start_train(stage, out, scale, budget_s)
+        cmd = _start_train(stage, out, scale)
         env = {**_env(), "XLA_PYTHON_CLIENT_MEM_FRACTION": share}
         f = open(out / f"{stage}.log", "a")  # noqa: SIM115 - closed below
         f.write(f"\n$ {' '.join(cmd)}\n")
