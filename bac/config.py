@@ -112,15 +112,20 @@ class EvalConfig:
     episodes: int = _spec(200, lo=1, doc="episodes per noise level")
     max_steps: int = _spec(1000, lo=1, doc="step cap per episode")
     gaussian_sigmas: tuple = _spec([1e-4, 1e-3, 0.1, 0.2, 0.3, 0.4, 0.5], lo=0.0,
-                                   doc="std of additive Gaussian observation noise")
+                                   doc="std of additive Gaussian observation noise, in "
+                                   "eval.noise_space units (metres by default); 0 always added")
     fgsm_epsilons: tuple = _spec([1e-4, 1e-3, 0.01, 0.05, 0.1, 0.2], lo=0.0,
-                                 doc="FGSM L-inf budgets")
-    pgd_epsilons: tuple = _spec([1e-3, 0.01, 0.05, 0.1], lo=0.0, doc="PGD L-inf budgets")
+                                 doc="FGSM L-inf budgets (normalised [0, 1] units)")
+    pgd_epsilons: tuple = _spec([1e-3, 0.01, 0.05, 0.1], lo=0.0,
+                                doc="PGD L-inf budgets (normalised [0, 1] units)")
     pgd_steps: int = _spec(10, lo=1, doc="PGD iterations")
     pgd_step_size: float = _spec(0.25, lo=0.0, lo_open=True,
                                  doc="PGD step as a fraction of epsilon")
     seeds: int = _spec(5, lo=1, hi=1024, doc="evaluation seeds (held out from training)")
-    clip: bool = _spec(True, doc="clip perturbed observations to [0, 1]")
+    noise_space: str = _spec("metres", choices=("metres", "normalised"),
+                             doc="units of gaussian_sigmas: metres on the raw depth (authors', "
+                             "unclipped) or the [0, 1] normalised image")
+    clip: bool = _spec(True, doc="noise_space = normalised only: clip noisy images to [0, 1]")
     attack_loss: str = _spec("ce", choices=("ce", "nll"),
                              doc="attack objective: -log p(a*) or Gaussian NLL")
     pgd_random_start: bool = _spec(True, doc="PGD starts from a random point in the ball")

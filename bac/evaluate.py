@@ -45,6 +45,15 @@ MODELS = ("bayes", "det")
 BATCH_STATS = ("per_env", "across_envs")
 # Mixed into the user's seeds so evaluation streams differ from the training ones.
 _EVAL_SALT = 0x5EED_E7A1 % (2**31)
+# Key family of the evaluation spawn table (training's table is drawn from jax.random.key(0)
+# in envs/env.py `Env._spawn_table`), so evaluation starts are poses training never started at.
+_EVAL_SPAWN_SALT = 0x57A2_7E5A % (2**31)
+NOISE_SPACES = perturb.NOISE_SPACES
+# Statistical tests of the verdict (one-sided / family-wise level).
+ALPHA = 0.05
+# Check 2: the smallest action-change rate at the largest Gaussian level that counts as
+# "the policy uses its input".
+MIN_ACTION_CHANGE = 0.01
 # Per-call overhead of an evaluation call, in units of one gaussian level's compute.
 _CALL_COST = 4.0
 
@@ -52,9 +61,13 @@ CSV_COLUMNS = (
     "model",
     "perturbation",
     "level",
+    "level_space",
+    "train_seeds",
     "episodes",
     "mean_reward",
     "ci95",
+    "ci_method",
+    "episode_ci95",
     "reward_std",
     "seed_std",
     "drop",
@@ -66,9 +79,16 @@ CSV_COLUMNS = (
     "snr_db",
     "action_variance",
     "override_rate",
+    "action_variance_median",
+    "action_variance_p90",
+    "action_change_rate",
+    "prob_shift",
+    "noise_detection_auroc",
     "explored_fraction",
     "map_accuracy",
 )
+# Text columns (the rest are numbers or empty).
+TEXT_COLUMNS = ("model", "perturbation", "level_space", "ci_method")
 # Columns that exist only when the env keeps a map (info has them); None elsewhere.
 MAP_COLUMNS = ("explored_fraction", "map_accuracy")
 
@@ -92,6 +112,10 @@ class EvalSettings:
 
     pgd_step_size is a fraction of epsilon (alpha = pgd_step_size * eps).
     seeds: evaluation seeds; episodes are split evenly over them (episodes = total per level).
+    noise_space: "metres": gaussian_sigmas in metres added to the raw depth, then the env's
+    own normalisation (depth / max_depth, unclipped; the authors' setting); "normalised": sigma
+    on the [0, 1] observation, clipped to [0, 1] when `clip` (clip is used only there).
+    FGSM / PGD epsilons are always in normalised units (L-inf on the [0, 1] observation).
     """
 
     episodes: int = 200
@@ -103,6 +127,7 @@ class EvalSettings:
     pgd_step_size: float = 0.25
     pgd_random_start: bool = True
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    noise_space: str = "metres"
     clip: bool = True
     attack_loss: str = "ce"
     batch_stats: str = "across_envs"
@@ -142,6 +167,10 @@ class EvalSettings:
                 f"eval.episodes ({self.episodes}) must be a multiple of the number of seeds "
                 f"({len(self.seeds)})"
             )
+        if self.noise_space not in NOISE_SPACES:
+            raise _user_error(
+                f"eval.noise_space must be one of {NOISE_SPACES}, got {self.noise_space!r}"
+            )
         if self.attack_loss not in perturb.ATTACK_LOSSES:
             raise _user_error(
                 f"eval.attack_loss must be one of {perturb.ATTACK_LOSSES}, got {self.attack_loss!r}"
@@ -166,6 +195,10 @@ class EvalSettings:
         if perturbation == "gaussian":
             return self.clean_sigmas
         return tuple(float(e) for e in getattr(self, f"{perturbation}_epsilons"))
+
+    def level_space(self, perturbation: str) -> str:
+        """Units of a perturbation's levels: "metres" (raw depth) or "normalised" ([0, 1])."""
+        return self.noise_space if perturbation == "gaussian" else "normalised"
 
     @property
     def batch_levels(self) -> int:
@@ -245,15 +278,36 @@ class StepOut(NamedTuple):
     overridden: jax.Array  # [B] bool, the uncertainty override fired
     observed: jax.Array  # [B, H, W, C] the perturbed observation the policy saw
     noise: jax.Array  # [B, H, W, C] observed - clean
+    clean_var: jax.Array  # [B] the same on the clean image (its own chosen action)
+    changed: jax.Array  # [B] bool, greedy action on the perturbed image != on the clean one
+    prob_shift: jax.Array  # [B] total-variation distance of the two action distributions
 
 
-def make_policy_step(model: Model, settings: EvalSettings) -> Callable:
+def _chosen_variance(probs_cov: jax.Array, action: jax.Array) -> jax.Array:
+    """Variance of the chosen action's probability: probs_cov [B, A, A], action [B] -> [B].
+
+    (Local to the evaluator; a shared helper may replace it.)
+    """
+    var = jnp.diagonal(probs_cov, axis1=-2, axis2=-1)
+    return jnp.take_along_axis(var, action[:, None].astype(jnp.int32), 1)[:, 0]
+
+
+def make_policy_step(
+    model: Model, settings: EvalSettings, max_depth: float | None = None
+) -> Callable:
     """policy_step(params, key, obs [B,...], level [B], kind) -> StepOut for one batch.
 
-    kind is an int32 scalar index into PERTURBATIONS. For the attacks the target action a* is
-    what the policy selects on the clean observation (same key), and the attack maximises
-    `perturb.action_loss(..., a*, settings.attack_loss)` through the full actor forward pass.
+    kind is an int32 scalar index into PERTURBATIONS. The policy runs on the clean and on the
+    perturbed observation of the same states in the same step (same selection key), so the
+    greedy actions (argmax of the mean probabilities) and probabilities can be compared.
+    For the attacks the target action a* is what the policy selects on the clean observation,
+    and the attack maximises `perturb.action_loss(..., a*, settings.attack_loss)` through the
+    full actor forward pass. max_depth (m): the env's depth normalisation, needed when
+    settings.noise_space is "metres".
     """
+    if settings.noise_space == "metres" and max_depth is None:
+        raise _user_error("eval.noise_space = 'metres' needs an env with max_depth (metres); "
+                          "use eval.noise_space = 'normalised'")
 
     def select(params, key, obs):
         pm, pc = model.apply(params, obs)
@@ -267,13 +321,14 @@ def make_policy_step(model: Model, settings: EvalSettings) -> Callable:
 
         return loss_fn
 
-    def gaussian_branch(params, kind, noise_key, sel_key, obs, level):
+    def gaussian_branch(params, kind, noise_key, target, obs, level):
+        if settings.noise_space == "metres":
+            return perturb.gaussian_metres(noise_key, obs, level, max_depth)
         return perturb.gaussian(noise_key, obs, level, settings.clip)
 
-    def attack_branch(params, kind, noise_key, sel_key, obs, level):
+    def attack_branch(params, kind, noise_key, target, obs, level):
         # FGSM and PGD share this branch (and its compilation): FGSM is one full-eps step
         # from the clean image, PGD pgd_steps steps of pgd_step_size * eps keeping the best.
-        target = select(params, sel_key, obs)[0]
         is_pgd = kind == PERTURBATIONS.index("pgd")
         return perturb.sign_attack(
             noise_key,
@@ -289,13 +344,17 @@ def make_policy_step(model: Model, settings: EvalSettings) -> Callable:
 
     def policy_step(params, key, obs, level, kind):
         noise_key, sel_key = jax.random.split(key)
+        clean_action, _, clean_pm, clean_pc = select(params, sel_key, obs)
         branch = jnp.minimum(kind, 1)  # 0: gaussian, 1: fgsm or pgd
         observed, noise = jax.lax.switch(
-            branch, (gaussian_branch, attack_branch), params, kind, noise_key, sel_key, obs, level
+            branch, (gaussian_branch, attack_branch), params, kind, noise_key, clean_action,
+            obs, level
         )
-        action, overridden, _, pc = select(params, sel_key, observed)
-        var = jnp.take_along_axis(jnp.diagonal(pc, axis1=-2, axis2=-1), action[:, None], 1)[:, 0]
-        return StepOut(action.astype(jnp.int32), var, overridden, observed, noise)
+        action, overridden, pm, pc = select(params, sel_key, observed)
+        changed = jnp.argmax(pm, -1) != jnp.argmax(clean_pm, -1)
+        shift = 0.5 * jnp.sum(jnp.abs(pm - clean_pm), -1)
+        return StepOut(action.astype(jnp.int32), _chosen_variance(pc, action), overridden,
+                       observed, noise, _chosen_variance(clean_pc, clean_action), changed, shift)
 
     return policy_step
 
@@ -332,12 +391,16 @@ class EpisodeStats(NamedTuple):
     episode_return: jax.Array  # sum of rewards of the first episode
     length: jax.Array  # steps of the first episode (int32)
     collided: jax.Array  # bool, the first episode ended in a collision
-    truncated: jax.Array  # bool, still running at max_steps (cut by the evaluator)
+    truncated: jax.Array  # bool, ended by the env's own max_steps or cut by the evaluator's
     action_var_sum: jax.Array  # sum over its steps of the chosen action's variance
     override_count: jax.Array  # steps at which the uncertainty override fired (int32)
     signal_sq: jax.Array  # sum over its steps of sum(clean obs^2)
     noise_sq: jax.Array  # sum over its steps of sum(noise^2)
     first_frame: jax.Array  # [G, M, H, W, C] the perturbed observation at step 0
+    change_count: jax.Array  # steps whose greedy action differs from the clean one (int32)
+    prob_shift_sum: jax.Array  # sum over its steps of the clean-vs-perturbed TV distance
+    var_steps: jax.Array  # [G, M, max_steps] chosen-action variance per step (NaN: unscored)
+    clean_var_steps: jax.Array  # [G, M, max_steps] the same on the clean image
     explored_fraction: jax.Array | None = None
     map_accuracy: jax.Array | None = None
 
@@ -363,6 +426,42 @@ def _end_value(acc: jax.Array | None, info: dict, name: str, alive: jax.Array):
     return None if acc is None else jnp.where(alive, info[name], acc)
 
 
+def eval_spawn_poses(env: Any) -> jax.Array | None:
+    """Start poses [N, 3] of the evaluation spawn table, or None when the env draws no table.
+
+    Fixed worlds with spawn = "random" start training episodes from a table of spawn_table
+    poses drawn with jax.random.key(0) (envs/env.py). Evaluation draws its own table of the
+    same size from a key of a different family (_EVAL_SPAWN_SALT), so no evaluation episode
+    starts where a training episode could have. Other worlds (the maze: walls and spawns from
+    the reset key) already differ through the salted evaluation keys.
+    """
+    cfg = getattr(env, "config", None)
+    walls = getattr(env, "walls", None)
+    if cfg is None or walls is None or getattr(cfg, "spawn", None) != "random":
+        return None
+    n = int(getattr(cfg, "spawn_table", 0))
+    if n < 1:
+        return None
+    keys = jax.random.split(jax.random.fold_in(jax.random.key(0), _EVAL_SPAWN_SALT), n)
+    walls = jnp.asarray(walls)
+    return jax.jit(jax.vmap(lambda k: env.world.spawn(k, walls)))(keys)
+
+
+def make_eval_reset(env: Any) -> Callable:
+    """reset(key) -> (state, obs) of one env for evaluation: the env's reset, started from a
+    pose of eval_spawn_poses(env) (chosen by the key) when the env has such a table."""
+    poses = eval_spawn_poses(env)
+    if poses is None:
+        return env.reset
+
+    def reset(key):
+        k_pose, k_env = jax.random.split(key)
+        pose = poses[jax.random.randint(k_pose, (), 0, poses.shape[0])]
+        return env.reset(k_env, pose=pose)
+
+    return reset
+
+
 def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
     """Jitted evaluate(params, kind, levels [G], env_keys [G, M], group_keys [G]) -> EpisodeStats.
 
@@ -373,20 +472,24 @@ def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
     episode an env keeps running (auto-reset) so batch-norm batches keep their size, but it is
     no longer scored.
     """
-    policy = _group_policy(make_policy_step(model, settings), settings.batch_stats)
+    policy_step = make_policy_step(model, settings, getattr(env, "max_depth", None))
+    policy = _group_policy(policy_step, settings.batch_stats)
     env_step = _vmap2(env.step)
+    env_reset = _vmap2(make_eval_reset(env))
     per_env_keys = settings.batch_stats == "per_env"
     fold = jax.vmap(jax.random.fold_in, in_axes=(0, None))
 
     def evaluate(params, kind, levels, env_keys, group_keys):
         split = _vmap2(jax.random.split)(env_keys)  # [G, M, 2, key]
         reset_keys, run_keys = split[:, :, 0], split[:, :, 1]
-        state, obs = _vmap2(env.reset)(reset_keys)
+        state, obs = env_reset(reset_keys)
         shape = env_keys.shape[:2]
         zf, zi = jnp.zeros(shape, jnp.float32), jnp.zeros(shape, jnp.int32)
         zb = jnp.zeros(shape, bool)
         zm = zf if _has_map(env_step, state, shape) else None
-        acc0 = EpisodeStats(zf, zi, zb, zb, zf, zi, zf, zf, jnp.zeros_like(obs), zm, zm)
+        trace = jnp.full((*shape, settings.max_steps), jnp.nan, jnp.float32)
+        acc0 = EpisodeStats(zf, zi, zb, zb, zf, zi, zf, zf, jnp.zeros_like(obs), zi, zf,
+                            trace, trace, zm, zm)
         init = (jnp.int32(0), state, obs, jnp.ones(shape, bool), acc0)
 
         def cond(carry):
@@ -400,16 +503,23 @@ def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
             out = policy(params, keys, obs, levels, kind)
             state, next_obs, reward, done, info = env_step(state, out.action)
             live = alive.astype(jnp.float32)
+            # the env's own truncation (its max_steps), where its info reports it
+            env_cut = info["truncated"] if "truncated" in info else jnp.zeros_like(done)
+            nan = jnp.float32(jnp.nan)
             acc = EpisodeStats(
                 acc.episode_return + live * reward,
                 acc.length + alive,
                 acc.collided | (alive & done & info["collision"]),
-                acc.truncated,
+                acc.truncated | (alive & done & env_cut),
                 acc.action_var_sum + live * out.action_var,
                 acc.override_count + (alive & out.overridden),
                 acc.signal_sq + live * _sum_sq(obs),
                 acc.noise_sq + live * _sum_sq(out.noise),
                 jnp.where(t == 0, out.observed, acc.first_frame),
+                acc.change_count + (alive & out.changed),
+                acc.prob_shift_sum + live * out.prob_shift,
+                acc.var_steps.at[:, :, t].set(jnp.where(alive, out.action_var, nan)),
+                acc.clean_var_steps.at[:, :, t].set(jnp.where(alive, out.clean_var, nan)),
                 # info at a done step describes the step just ended (before auto-reset)
                 _end_value(acc.explored_fraction, info, "explored_fraction", alive),
                 _end_value(acc.map_accuracy, info, "map_accuracy", alive),
@@ -417,7 +527,7 @@ def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
             return t + 1, state, next_obs, alive & ~done, acc
 
         _, _, _, alive, acc = jax.lax.while_loop(cond, body, init)
-        return acc._replace(truncated=alive)
+        return acc._replace(truncated=acc.truncated | alive)
 
     return jax.jit(evaluate)
 
@@ -462,6 +572,12 @@ class LevelResult:
     frame: np.ndarray  # [H, W] perturbed observation of the level's first episode at step 0
     explored_fraction: np.ndarray | None = None  # [E] at the episode's end; None: no map
     map_accuracy: np.ndarray | None = None  # [E] at the episode's end; None: no map
+    change_count: np.ndarray | None = None  # [E] steps whose greedy action changed
+    prob_shift_sum: np.ndarray | None = None  # [E] summed clean-vs-perturbed TV distance
+    var_steps: np.ndarray | None = None  # [E, T] chosen-action variance per step, NaN: unscored
+    clean_var_steps: np.ndarray | None = None  # [E, T] the same on the clean images
+    train_seed: int = 0  # index of the training run (seed directory) the model came from
+    level_space: str = "normalised"  # units of `level`: "metres" or "normalised"
 
 
 def evaluate_model(
@@ -470,8 +586,14 @@ def evaluate_model(
     settings: EvalSettings,
     progress: Callable[[str], None] | None = None,
     timing: dict | None = None,
+    seed_params: Sequence[Any] | None = None,
+    perturbations: Sequence[str] = PERTURBATIONS,
 ) -> list[LevelResult]:
     """Run every perturbation and level for one model; returns one LevelResult per level.
+
+    seed_params: the actor parameters of each training seed of the model (same architecture;
+    default [model.params]); every seed runs the same sweep through the one compilation, and
+    its results carry train_seed = its index. perturbations: which of PERTURBATIONS to run.
 
     Each call evaluates `batch_levels` levels x seeds groups of episodes/seeds envs; the last
     chunk of a perturbation is padded with copies of its last level (results dropped) so that
@@ -491,6 +613,14 @@ def evaluate_model(
 
     t0 = time.perf_counter()
     first = settings.levels("gaussian")[:c] or (0.0,)
+    seed_params = [model.params] if seed_params is None else list(seed_params)
+    ref_tree = jax.tree.structure(model.params)
+    for i, params in enumerate(seed_params):
+        if jax.tree.structure(params) != ref_tree or any(
+            a.shape != b.shape for a, b in zip(jax.tree.leaves(params),
+                                               jax.tree.leaves(model.params), strict=True)):
+            raise _user_error(f"{model.name}: training seed {i} has a different architecture "
+                              "from the first seed")
     evaluate = make_evaluator(env, model, settings).lower(
         model.params, jnp.int32(0), levels_array(first), all_env_keys, all_group_keys
     ).compile()
@@ -500,30 +630,75 @@ def evaluate_model(
                  f"({c} levels x {n_seeds} seeds x {m} envs per call)")
     results = []
     for kind, name in enumerate(PERTURBATIONS):
+        if name not in perturbations:
+            continue
         levels = settings.levels(name)
         t_kind = time.perf_counter()
-        for start in range(0, len(levels), c):
-            chunk = levels[start : start + c]
-            t0 = time.perf_counter()
-            out = evaluate(
-                model.params, jnp.int32(kind), levels_array(chunk), all_env_keys, all_group_keys
-            )
-            out = jax.tree.map(np.asarray, out)
-            for i, level in enumerate(chunk):
-                sl = slice(i * n_seeds, (i + 1) * n_seeds)
-                per = {
-                    f: getattr(out, f)[sl].reshape(-1)
-                    for f in EpisodeStats._fields
-                    if f != "first_frame" and getattr(out, f) is not None
-                }
-                frame = out.first_frame[i * n_seeds, 0, :, :, 0]
-                results.append(LevelResult(model.name, name, level, seed_index, frame=frame, **per))
-            if progress:
-                steps = int(out.length.max()) if out.length.size else 0
-                progress(f"{model.name} {name} {list(chunk)}: {time.perf_counter() - t0:.1f}s "
-                         f"(longest scored episode {steps} steps)")
+        for train_seed, params in enumerate(seed_params):
+            for start in range(0, len(levels), c):
+                chunk = levels[start : start + c]
+                t0 = time.perf_counter()
+                out = evaluate(
+                    params, jnp.int32(kind), levels_array(chunk), all_env_keys, all_group_keys
+                )
+                out = jax.tree.map(np.asarray, out)
+                for i, level in enumerate(chunk):
+                    results.append(_level_result(out, i, n_seeds, model.name, name, level,
+                                                 seed_index, train_seed,
+                                                 settings.level_space(name)))
+                if progress:
+                    steps = int(out.length.max()) if out.length.size else 0
+                    progress(f"{model.name} seed {train_seed} {name} {list(chunk)}: "
+                             f"{time.perf_counter() - t0:.1f}s "
+                             f"(longest scored episode {steps} steps)")
         timing[f"{name}_s"] = time.perf_counter() - t_kind
     return results
+
+
+def _level_result(out: EpisodeStats, i: int, n_seeds: int, model: str, perturbation: str,
+                  level: float, seed_index: np.ndarray, train_seed: int,
+                  level_space: str) -> LevelResult:
+    """The LevelResult of level slot i of one evaluation call's (numpy) output."""
+    sl = slice(i * n_seeds, (i + 1) * n_seeds)
+    per = {}
+    for f in EpisodeStats._fields:
+        x = getattr(out, f)
+        if f == "first_frame" or x is None:
+            continue
+        x = x[sl]
+        per[f] = x.reshape(-1, x.shape[-1]) if f.endswith("var_steps") else x.reshape(-1)
+    frame = out.first_frame[i * n_seeds, 0, :, :, 0]
+    return LevelResult(model, perturbation, level, seed_index, frame=frame,
+                       train_seed=train_seed, level_space=level_space, **per)
+
+
+def evaluate_constant(env: Any, settings: EvalSettings) -> tuple[LevelResult, list[LevelResult]]:
+    """The `constant` baseline: each fixed action a in 0..A-1 run on clean observations in the
+    same episodes as the agents (same env keys, hence same starts); returns (best, all), best
+    being the fixed action of highest mean episode reward (model "constant", gaussian, 0)."""
+    clean = dataclasses.replace(settings, gaussian_sigmas=(0.0,), levels_per_batch=1,
+                                noise_space="normalised", clip=False)
+    n = int(env.num_actions)
+    model = _fixed_action_model(n)
+    params = [jnp.int32(a) for a in range(n)]
+    runs = evaluate_model(env, model, clean, seed_params=params, perturbations=("gaussian",))
+    best = max(runs, key=lambda r: float(np.mean(r.episode_return)))
+    return dataclasses.replace(best, train_seed=0), runs
+
+
+def _fixed_action_model(num_actions: int) -> Model:
+    """Model that always takes the action `params` (an int32 scalar, so the fixed actions
+    share one compilation): one-hot probabilities of that action, zero covariance, greedy."""
+
+    def apply(params, obs):
+        a = jnp.full(obs.shape[:1], params, jnp.int32)
+        return (jax.nn.one_hot(a, num_actions, dtype=jnp.float32),
+                jnp.zeros((obs.shape[0], num_actions, num_actions), jnp.float32))
+
+    def select(key, probs_mean, probs_cov):
+        return jnp.argmax(probs_mean, -1).astype(jnp.int32), jnp.zeros(probs_mean.shape[:1], bool)
+
+    return Model("constant", apply, jnp.int32(0), select)
 
 
 # --------------------------------------------------------------------------------------------
@@ -535,47 +710,128 @@ def _paired_drop(noisy: LevelResult, clean: LevelResult) -> np.ndarray:
     return clean.episode_return.astype(np.float64) - noisy.episode_return
 
 
+def _groups(results: Sequence[LevelResult]) -> dict[tuple, list[LevelResult]]:
+    """(model, perturbation, level) -> its LevelResults, one per training seed, in order."""
+    out: dict[tuple, list[LevelResult]] = {}
+    for r in results:
+        out.setdefault((r.model, r.perturbation, r.level), []).append(r)
+    return out
+
+
+def _clean_of(results: Sequence[LevelResult]) -> dict[tuple, LevelResult]:
+    """(model, train_seed) -> that run's clean (gaussian, sigma = 0) result."""
+    return {(r.model, r.train_seed): r for r in results
+            if r.perturbation == "gaussian" and r.level == 0.0}
+
+
+def _seed_ci(per_seed: Sequence[float], episodes: np.ndarray) -> tuple[float, float, float]:
+    """(mean, ci95, episode_ci95): the mean over training seeds of their means and the t CI
+    over seeds when there are several; with one seed the episode CI serves as ci95."""
+    ep_mean, ep_ci = stats.mean_ci95(episodes)
+    if len(per_seed) >= 2:
+        mean, ci = stats.mean_ci95_t(np.asarray(per_seed))
+        return mean, ci, ep_ci
+    return ep_mean, ep_ci, ep_ci
+
+
+def _per_step(runs: Sequence[LevelResult], name: str) -> np.ndarray:
+    """The scored per-step values [n] of field `name` ([E, T], NaN = unscored) over runs."""
+    parts = [getattr(r, name) for r in runs if getattr(r, name) is not None]
+    if not parts:
+        return np.zeros(0)
+    x = np.concatenate([p.reshape(-1) for p in parts]).astype(np.float64)
+    return x[~np.isnan(x)]
+
+
+def _detection_auroc(runs: Sequence[LevelResult]) -> float | None:
+    """Mean over training seeds of the AUROC of the chosen action's variance, perturbed
+    (positive) vs clean (negative) images of the same states; None for a model without a
+    predictive variance (det, constant) or without per-step data."""
+    if runs[0].model in ("det", "constant") or runs[0].var_steps is None:
+        return None
+    vals = [stats.auroc(_per_step([r], "var_steps"), _per_step([r], "clean_var_steps"))
+            for r in runs]
+    vals = [v for v in vals if not math.isnan(v)]
+    return float(np.mean(vals)) if vals else None
+
+
+def _rate(runs: Sequence[LevelResult], name: str) -> float | None:
+    """Per-step rate of a per-episode count/sum field, pooled within a seed, mean over seeds."""
+    if getattr(runs[0], name) is None:
+        return None
+    return float(np.mean([getattr(r, name).sum() / max(int(r.length.sum()), 1) for r in runs]))
+
+
 def summarise(results: Sequence[LevelResult]) -> list[dict]:
     """One row per model x perturbation x level with the CSV_COLUMNS.
 
-    ci95: half-width of the 95% CI of the mean episode reward, over episodes (normal approx.).
-    seed_std: std over seeds of the per-seed mean reward. drop: clean (gaussian sigma = 0) mean
-    reward minus this level's, drop_ci95 its paired CI over episodes. snr_db from the summed
-    squares of the clean observations and of the applied perturbation over all scored steps.
-    action_variance and override_rate are means over all scored steps. explored_fraction and
-    map_accuracy are means over episodes of their end-of-episode values; None without a map.
+    The training seed is the unit: with several training seeds (LevelResult.train_seed) the
+    per-seed mean is one data point and ci95 / drop_ci95 are t intervals over seeds
+    (ci_method "t over training seeds"); with one seed they are over episodes (normal approx.,
+    ci_method "normal over episodes"). episode_ci95: the CI over all pooled episodes.
+    seed_std: std over the evaluation seeds of their mean reward (mean over training seeds).
+    drop: clean (gaussian sigma = 0) mean reward minus this level's, paired per run.
+    snr_db from the summed squares of the clean observations and of the applied perturbation
+    over all scored steps (normalised units). action_variance, override_rate,
+    action_change_rate and prob_shift are per-step means; action_variance_median / _p90 the
+    quantiles of the chosen action's per-step variance; noise_detection_auroc see
+    _detection_auroc. explored_fraction / map_accuracy: means over episodes; None without a map.
     """
-    clean = {r.model: r for r in results if r.perturbation == "gaussian" and r.level == 0.0}
+    clean = _clean_of(results)
     rows = []
-    for r in results:
-        mean, ci = stats.mean_ci95(r.episode_return)
-        drop, drop_ci = stats.mean_ci95(_paired_drop(r, clean[r.model]))
-        coll, coll_ci = stats.mean_ci95(r.collided.astype(np.float64))
-        seed_means = [r.episode_return[r.seed_index == s].mean() for s in np.unique(r.seed_index)]
-        steps = max(int(r.length.sum()), 1)
+    for (model, pert, level), runs in _groups(results).items():
+        returns = np.concatenate([r.episode_return for r in runs]).astype(np.float64)
+        seed_means = [float(np.mean(r.episode_return)) for r in runs]
+        mean, ci, ep_ci = _seed_ci(seed_means, returns)
+        drops = [_paired_drop(r, clean[(model, r.train_seed)]) for r in runs]
+        drop, drop_ci, _ = _seed_ci([float(d.mean()) for d in drops], np.concatenate(drops))
+        collided = np.concatenate([r.collided for r in runs]).astype(np.float64)
+        coll, coll_ci, _ = _seed_ci([float(r.collided.mean()) for r in runs], collided)
+        lengths = np.concatenate([r.length for r in runs])
+        eval_seed_std = []
+        for r in runs:
+            means = [r.episode_return[r.seed_index == s].mean() for s in np.unique(r.seed_index)]
+            eval_seed_std.append(float(np.std(means, ddof=1)) if len(means) > 1 else 0.0)
+        var = _per_step(runs, "var_steps")
         rows.append(
             {
-                "model": r.model,
-                "perturbation": r.perturbation,
-                "level": r.level,
-                "episodes": int(r.episode_return.size),
+                "model": model,
+                "perturbation": pert,
+                "level": level,
+                "level_space": runs[0].level_space,
+                "train_seeds": len(runs),
+                "episodes": int(runs[0].episode_return.size),
                 "mean_reward": mean,
                 "ci95": ci,
-                "reward_std": float(np.std(r.episode_return, ddof=1)) if r.length.size > 1 else 0.0,
-                "seed_std": float(np.std(seed_means, ddof=1)) if len(seed_means) > 1 else 0.0,
+                "ci_method": "t over training seeds" if len(runs) > 1
+                else "normal over episodes",
+                "episode_ci95": ep_ci,
+                "reward_std": float(np.std(returns, ddof=1)) if returns.size > 1 else 0.0,
+                "seed_std": float(np.mean(eval_seed_std)),
                 "drop": drop,
                 "drop_ci95": drop_ci,
                 "collision_rate": coll,
                 "collision_ci95": coll_ci,
-                "episode_length": float(r.length.mean()),
-                "truncated_rate": float(r.truncated.mean()),
-                "snr_db": stats.snr_db(float(r.signal_sq.sum()), float(r.noise_sq.sum())),
-                "action_variance": float(r.action_var_sum.sum() / steps),
-                "override_rate": float(r.override_count.sum() / steps),
-                **{c: _mean_or_none(getattr(r, c)) for c in MAP_COLUMNS},
+                "episode_length": float(lengths.mean()),
+                "truncated_rate": float(np.mean([r.truncated.mean() for r in runs])),
+                "snr_db": stats.snr_db(float(sum(r.signal_sq.sum() for r in runs)),
+                                       float(sum(r.noise_sq.sum() for r in runs))),
+                "action_variance": _rate(runs, "action_var_sum"),
+                "override_rate": _rate(runs, "override_count"),
+                "action_variance_median": float(np.median(var)) if var.size else None,
+                "action_variance_p90": float(np.quantile(var, 0.9)) if var.size else None,
+                "action_change_rate": _rate(runs, "change_count"),
+                "prob_shift": _rate(runs, "prob_shift_sum"),
+                "noise_detection_auroc": _detection_auroc(runs),
+                **{c: _mean_or_none(_cat(runs, c)) for c in MAP_COLUMNS},
             }
         )
     return rows
+
+
+def _cat(runs: Sequence[LevelResult], name: str) -> np.ndarray | None:
+    parts = [getattr(r, name) for r in runs]
+    return None if any(p is None for p in parts) else np.concatenate(parts)
 
 
 def _mean_or_none(x: np.ndarray | None) -> float | None:
@@ -602,39 +858,142 @@ def write_episodes_csv(results: Sequence[LevelResult], path: Path) -> None:
     a map."""
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["model", "perturbation", "level", "seed_index", "episode", "episode_return",
-                    "length", "collided", "truncated", *MAP_COLUMNS])
+        w.writerow(["model", "perturbation", "level", "level_space", "train_seed", "seed_index",
+                    "episode", "episode_return", "length", "collided", "truncated",
+                    *MAP_COLUMNS])
         for r in results:
             maps = [getattr(r, c) for c in MAP_COLUMNS]
             for j in range(r.episode_return.size):
-                w.writerow([r.model, r.perturbation, r.level, int(r.seed_index[j]), j,
+                w.writerow([r.model, r.perturbation, r.level, r.level_space, r.train_seed,
+                            int(r.seed_index[j]), j,
                             float(r.episode_return[j]), int(r.length[j]), int(r.collided[j]),
                             int(r.truncated[j]), *("" if m is None else float(m[j]) for m in maps)])
 
 
-def compare_models(results: Sequence[LevelResult]) -> list[dict]:
-    """Per perturbed level: Bayes drop minus DET drop, paired over episodes, with its 95% CI.
+def compare_models(results: Sequence[LevelResult], alpha: float = ALPHA) -> list[dict]:
+    """Per perturbed level: Bayes drop minus DET drop with its 95% CI and two-sided p-value.
 
-    Negative diff = Bayes lost less reward than DET. significant = the CI excludes 0.
+    With >= 2 training seeds per model: Welch's t-test over seeds on the per-seed drops
+    (test "Welch t over training seeds"); otherwise the episodes' drop differences, paired by
+    env key (test "paired normal over episodes"; both runs see the same episodes).
+    Negative diff = Bayes lost less reward than DET. significant: rejected by Holm's step-down
+    correction at family-wise level alpha across all the compared levels.
     """
-    by_key = {(r.model, r.perturbation, r.level): r for r in results}
-    clean = {m: by_key.get((m, "gaussian", 0.0)) for m in MODELS}
+    groups = _groups(results)
+    clean = _clean_of(results)
     out = []
-    for (model, pert, level), bayes in by_key.items():
-        det = by_key.get(("det", pert, level))
+    for (model, pert, level), bayes in groups.items():
+        det = groups.get(("det", pert, level))
         if model != "bayes" or det is None or (pert == "gaussian" and level == 0.0):
             continue
-        diff = _paired_drop(bayes, clean["bayes"]) - _paired_drop(det, clean["det"])
-        mean, ci = stats.mean_ci95(diff)
-        out.append(
-            {"perturbation": pert, "level": level, "diff": mean, "ci95": ci,
-             "significant": abs(mean) > ci}
-        )
+        b_drops = [_paired_drop(r, clean[("bayes", r.train_seed)]) for r in bayes]
+        d_drops = [_paired_drop(r, clean[("det", r.train_seed)]) for r in det]
+        if len(bayes) >= 2 and len(det) >= 2:
+            diff, ci, p = stats.welch([x.mean() for x in b_drops], [x.mean() for x in d_drops])
+            test = "Welch t over training seeds"
+        else:
+            diff, ci, p = stats.paired_normal(np.mean(b_drops, 0) - np.mean(d_drops, 0))
+            test = "paired normal over episodes"
+        out.append({"perturbation": pert, "level": level, "diff": diff, "ci95": ci,
+                    "p_value": p, "test": test})
+    for c, rejected in zip(out, stats.holm([c["p_value"] for c in out], alpha), strict=True):
+        c["significant"] = rejected
     return out
 
 
-def verdict(rows: Sequence[dict], comparisons: Sequence[dict]) -> str:
-    """One sentence, computed from the numbers, on whether Bayes degrades less than DET."""
+class Check(NamedTuple):
+    """One verdict check of one agent."""
+
+    name: str  # "beats constant" / "uses its input"
+    model: str
+    passed: bool
+    text: str  # the numbers behind it
+
+
+def sanity_checks(rows: Sequence[dict], results: Sequence[LevelResult],
+                  alpha: float = ALPHA) -> list[Check]:
+    """The two checks made before any robustness statement, in order, per agent:
+
+    1. beats constant: the agent's clean mean reward exceeds the constant baseline's (the best
+       fixed action, same episodes). With >= 2 training seeds: one-sided one-sample t-test on
+       the per-seed differences (seed mean - constant mean; the constant's episodes are the
+       same for every seed); with one seed: one-sided t-test on the per-episode differences,
+       paired by env key. Passes when p < alpha. (Every agent must pass, an intersection-union
+       test, so no multiplicity correction is needed.)
+    2. uses its input: action_change_rate at the largest Gaussian level > MIN_ACTION_CHANGE.
+
+    Without a constant row, check 1 fails ("no constant baseline evaluated").
+    """
+    groups = _groups(results)
+    constant = groups.get(("constant", "gaussian", 0.0))
+    row = {(r["model"], r["perturbation"], r["level"]): r for r in rows}
+    agents = [m for m in MODELS if (m, "gaussian", 0.0) in groups]
+    sigmas = sorted({r["level"] for r in rows if r["perturbation"] == "gaussian"})
+    checks = []
+    for m in agents:
+        runs = groups[(m, "gaussian", 0.0)]
+        if constant is None:
+            checks.append(Check("beats constant", m, False, "no constant baseline evaluated"))
+        else:
+            c_ret = constant[0].episode_return.astype(np.float64)
+            if len(runs) >= 2:
+                d = np.array([r.episode_return.mean() - c_ret.mean() for r in runs])
+                how = f"one-sided t-test over {len(runs)} training seeds"
+            else:
+                d = runs[0].episode_return.astype(np.float64) - c_ret
+                how = f"one-sided paired t-test over {d.size} episodes (one training seed)"
+            p = stats.one_sided_p(d)
+            ok = bool(p < alpha)
+            checks.append(Check("beats constant", m, ok,
+                                f"{_fmt2(float(np.mean([r.episode_return.mean() for r in runs])))}"
+                                f" vs {_fmt2(float(c_ret.mean()))}, p = {_fmt_p(p)} ({how})"))
+        top = sigmas[-1] if sigmas else None
+        rate = row.get((m, "gaussian", top), {}).get("action_change_rate") if top else None
+        if top is None or top == 0.0 or rate is None:
+            checks.append(Check("uses its input", m, False, "no perturbed Gaussian level"))
+        else:
+            checks.append(Check("uses its input", m, rate > MIN_ACTION_CHANGE,
+                                f"action_change_rate {rate:.2%} at σ = {_fmt_level(top)}"))
+    return checks
+
+
+def _fmt_p(p: float) -> str:
+    return "nan" if math.isnan(p) else f"{p:.2g}" if p >= 1e-4 else "< 1e-4"
+
+
+def checks_text(checks: Sequence[Check]) -> tuple[bool, str]:
+    """(all passed, the two check sentences in order)."""
+    parts = []
+    for i, (name, title) in enumerate(
+            (("beats constant", "beats the best constant action"),
+             ("uses its input", f"changes its greedy action at the largest Gaussian level at "
+                                f"more than {MIN_ACTION_CHANGE:.0%} of steps")), 1):
+        mine = [c for c in checks if c.name == name]
+        verdicts = "; ".join(f"{c.model} {'passes' if c.passed else 'FAILS'} ({c.text})"
+                             for c in mine) or "no agent evaluated"
+        parts.append(f"Check {i}, each agent {title}: {verdicts}.")
+    ok = bool(checks) and all(c.passed for c in checks)
+    return ok, " ".join(parts)
+
+
+def verdict(rows: Sequence[dict], comparisons: Sequence[dict],
+            checks: Sequence[Check] | None = None) -> str:
+    """The verdict, computed from the numbers: the two sanity checks first (when given), then,
+    only if both pass, whether Bayes degrades less than DET (Holm-corrected across levels).
+    checks=None: the robustness sentence alone."""
+    prefix = ""
+    if checks is not None:
+        ok, text = checks_text(checks)
+        if not ok:
+            return (f"{text} A check failed, so these results make no claim about robustness "
+                    f"either way: an agent that does not beat a fixed action, or does not react "
+                    f"to its input, shows no drop under noise whatever its design.")
+        prefix = text + " "
+    return prefix + _robustness(rows, comparisons)
+
+
+def _robustness(rows: Sequence[dict], comparisons: Sequence[dict]) -> str:
+    """One sentence on whether Bayes degrades less than DET."""
     if not comparisons:
         return "Only one model or no perturbed level was evaluated, so no comparison is made."
     less = [c for c in comparisons if c["significant"] and c["diff"] < 0]
@@ -651,12 +1010,14 @@ def verdict(rows: Sequence[dict], comparisons: Sequence[dict]) -> str:
     else:
         head = "The evidence does not show that Bayes degrades less than DET"
     f2 = _fmt2
+    unit = "m" if b.get("level_space") == "metres" else "(normalised)"
     return (
         f"{head}: its reward drop from clean is significantly smaller at {len(less)} of {n} "
         f"perturbed levels, significantly larger at {len(more)}, and not distinguishable at "
-        f"{n - len(less) - len(more)} (paired 95% CIs over episodes); at {worst['perturbation']} "
-        f"{_fmt_level(worst['level'])} Bayes dropped by {f2(b['drop'])} ± {f2(b['drop_ci95'])} "
-        f"and DET by {f2(d['drop'])} ± {f2(d['drop_ci95'])} "
+        f"{n - len(less) - len(more)} ({worst['test']}, Holm-corrected across levels at "
+        f"{ALPHA}); at {worst['perturbation']} "
+        f"{_fmt_level(worst['level'])} {unit} Bayes dropped by {f2(b['drop'])} ± "
+        f"{f2(b['drop_ci95'])} and DET by {f2(d['drop'])} ± {f2(d['drop_ci95'])} "
         f"(mean reward {f2(b['mean_reward'])} ± {f2(b['ci95'])} vs "
         f"{f2(d['mean_reward'])} ± {f2(d['ci95'])})."
     )
@@ -675,38 +1036,86 @@ def _fmt(x: float) -> str:
     return "inf" if x == math.inf else f"{x:.3g}" if abs(x) < 1e4 else f"{x:.4g}"
 
 
+MD_COLUMNS = ("model", "perturbation", "level", "level_space", "mean_reward", "ci95",
+              "episode_ci95", "drop", "drop_ci95", "collision_rate", "episode_length",
+              "truncated_rate", "snr_db", "action_variance", "action_variance_median",
+              "action_variance_p90", "override_rate", "action_change_rate", "prob_shift",
+              "noise_detection_auroc", *MAP_COLUMNS)
+
+
+def _md_cell(x: Any) -> str:
+    return x if isinstance(x, str) else "—" if x is None else _fmt(x)
+
+
 def write_markdown(
-    rows: Sequence[dict], comparisons: Sequence[dict], settings: EvalSettings, path: Path
+    rows: Sequence[dict], comparisons: Sequence[dict], settings: EvalSettings, path: Path,
+    checks: Sequence[Check] | None = None, notes: Sequence[str] = (),
 ) -> str:
-    """results.md: verdict sentence, table and how the numbers were made; returns the verdict."""
-    sentence = verdict(rows, comparisons)
-    cols = ("model", "perturbation", "level", "mean_reward", "ci95", "drop", "drop_ci95",
-            "collision_rate", "episode_length", "snr_db", "action_variance", "override_rate",
-            *MAP_COLUMNS)
+    """results.md: the verdict (checks first, see sanity_checks / verdict), the table, the
+    model comparison and how the numbers were made; returns the verdict."""
+    sentence = verdict(rows, comparisons, checks)
+    cols = MD_COLUMNS
     lines = ["# Bayes vs DET under observation noise", "", sentence, "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-    for r in rows:
-        cells = [r[c] if isinstance(r[c], str) else "—" if r[c] is None else _fmt(r[c])
-                 for c in cols]
-        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["| " + " | ".join(_md_cell(r[c]) for c in cols) + " |" for r in rows]
     if comparisons:
-        lines += ["", "Bayes drop minus DET drop (negative: Bayes lost less), paired by episode:",
-                  "", "| perturbation | level | diff | ci95 |", "|---|---|---|---|"]
-        lines += [f"| {c['perturbation']} | {_fmt_level(c['level'])} | {_fmt(c['diff'])} | "
-                  f"{_fmt(c['ci95'])} |" for c in comparisons]
+        lines += ["", "Bayes drop minus DET drop (negative: Bayes lost less); significant = "
+                  f"rejected by Holm's correction across all {len(comparisons)} levels at "
+                  f"family-wise {ALPHA}:", "",
+                  "| perturbation | level | level_space | diff | ci95 | p_value | test | "
+                  "significant |", "|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {c['perturbation']} | {_fmt_level(c['level'])} | "
+                  f"{settings.level_space(c['perturbation'])} | {_fmt(c['diff'])} | "
+                  f"{_fmt(c['ci95'])} | {_fmt_p(c['p_value'])} | {c['test']} | "
+                  f"{'yes' if c['significant'] else 'no'} |" for c in comparisons]
     seeds = ", ".join(str(s) for s in settings.seeds)
+    n_train = max((r["train_seeds"] for r in rows if r["model"] in MODELS), default=1)
+    if n_train > 1:
+        unit = (f"The training seed is the unit: each model's {n_train} training seeds give one "
+                "data point each (its mean over the episodes); ci95 and drop_ci95 are 95% "
+                "t-distribution intervals over training seeds (t quantile computed "
+                "numerically from the regularised incomplete beta); episode_ci95 is the "
+                "secondary CI over all pooled episodes (normal approximation).")
+    else:
+        unit = ("Only one training seed per model: training variance is NOT covered; ci95 "
+                "and drop_ci95 are over episodes (1.96·std/√n, normal approximation) and "
+                "say nothing about how another training run would do.")
+    if settings.noise_space == "metres":
+        noise = ("Gaussian σ is in metres (level_space = metres): N(0, σ²) added to the raw "
+                 "depth image, which then goes through the env's own normalisation "
+                 "(depth / 8 m) with no clipping, as the authors did")
+    else:
+        noise = ("Gaussian σ is in normalised units (level_space = normalised): N(0, σ²) "
+                 "added to depth / 8 m, " + ("then clipped to [0, 1]" if settings.clip
+                                              else "unclipped"))
     lines += [
         "",
-        f"{settings.episodes} episodes per level over seeds {seeds} (first episode of each env "
-        f"only, at most {settings.max_steps} steps). ci95 = 1.96·std/√n over episodes. "
-        f"Attacks maximise the actor's loss `{settings.attack_loss}` for the action it selects "
-        f"on the clean image (white-box, through the full forward pass); PGD: "
-        f"{settings.pgd_steps} steps of {settings.pgd_step_size}·ε"
-        f"{', random start' if settings.pgd_random_start else ''}. Gaussian noise "
-        f"{'clipped to [0, 1]' if settings.clip else 'unclipped'}; SNR uses the applied "
-        f"perturbation. Batch-norm statistics: {settings.batch_stats}. explored_fraction and "
-        f"map_accuracy: the env map's values at the end of each episode, mean over episodes "
-        f"(— when the env keeps no map).",
+        unit,
+        "",
+        f"{settings.episodes} episodes per level and training seed over evaluation seeds "
+        f"{seeds} (first episode of each env only, at most {settings.max_steps} steps; starts "
+        f"drawn from an evaluation spawn table whose key differs from training's). {noise}. "
+        f"FGSM / PGD ε are in normalised units (L-inf on the [0, 1] observation, projected to "
+        f"[0, 1]; ε = 0.1 is 0.8 m of depth). SNR (dB) uses the applied perturbation, in "
+        f"normalised units. Attacks maximise the actor's loss `{settings.attack_loss}` for "
+        f"the action it selects on the clean image (white-box, through the full forward "
+        f"pass); PGD: {settings.pgd_steps} steps of {settings.pgd_step_size}·ε"
+        f"{', random start' if settings.pgd_random_start else ''}. Batch-norm statistics: "
+        f"{settings.batch_stats}.",
+        "",
+        "action_change_rate: fraction of scored steps whose greedy action (argmax of the mean "
+        "probabilities) on the perturbed image differs from that on the clean image of the "
+        "same state, both computed in the same step. prob_shift: mean total-variation distance "
+        "between the clean and perturbed action probabilities. noise_detection_auroc: AUROC "
+        "(ties count 1/2) of the chosen action's predicted variance separating perturbed from "
+        "clean images of the same states, over all scored steps of a level (mean over "
+        "training seeds; — for DET and constant, which predict no variance). "
+        "action_variance_median / _p90: quantiles of the chosen action's per-step variance. "
+        "constant: the best single fixed action on clean images in the same episodes. "
+        "truncated_rate counts the env's own max_steps truncations and the evaluator's cap. "
+        "explored_fraction and map_accuracy: the env map's values at the end of each "
+        "episode, mean over episodes (— when the env keeps no map).",
+        *[ln for n in notes for ln in ("", n)],
         "",
     ]
     path.write_text("\n".join(lines))
@@ -720,9 +1129,8 @@ _EVAL_METRICS_SCHEMA = {
     "title": "bac.EvalMetrics",
     "type": "object",
     "properties": {
-        "model": {"type": "string"},
-        "perturbation": {"type": "string"},
-        **{c: {"type": "number"} for c in CSV_COLUMNS if c not in ("model", "perturbation")},
+        **{c: {"type": "string"} for c in TEXT_COLUMNS},
+        **{c: {"type": "number"} for c in CSV_COLUMNS if c not in TEXT_COLUMNS},
     },
 }
 
@@ -742,6 +1150,7 @@ def write_mcap(
     """
     from bac import mcap_log
 
+    results = [r for r in results if r.train_seed == 0]  # one frame per level: the first seed's
     topics = {"/eval/metrics": "bac.EvalMetrics", "/log": "foxglove.Log"}
     for r in results:
         topics[_frame_topic(r.model, r.perturbation)] = "foxglove.RawImage"
@@ -793,7 +1202,7 @@ def write_figures(
 
     if not figures.available():
         return []
-    gauss = [r for r in results if r.perturbation == "gaussian"]
+    gauss = [r for r in results if r.perturbation == "gaussian" and r.train_seed == 0]
     sigma = _nearest(sorted({r.level for r in gauss if r.level > 0} or {0.0}), settings.fig3_sigma)
     curves = {}
     for r in gauss:
@@ -841,8 +1250,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("--config", metavar="FILE", default=None,
                    help=f"TOML config with an [eval] section (default {DEFAULT_CONFIG} if present)")
-    p.add_argument("--bayes", metavar="RUN_DIR", help="run directory of the Bayesian agent")
-    p.add_argument("--det", metavar="RUN_DIR", help="run directory of the deterministic agent")
+    p.add_argument("--bayes", metavar="RUN_DIR", nargs="+",
+                   help="run directory of the Bayesian agent: one run, a run with "
+                   "train.seeds > 1 (its seed-<s>/ directories), or several runs")
+    p.add_argument("--det", metavar="RUN_DIR", nargs="+",
+                   help="run directory of the deterministic agent (same forms as --bayes)")
     p.add_argument("--out", metavar="DIR",
                    help="output directory (default runs/eval-noise-<timestamp>)")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
@@ -900,6 +1312,29 @@ def _check_run_dir(flag: str, path: str) -> Path:
     if not any(d.iterdir()):
         raise _user_error(f"--{flag} {path}: run directory is empty")
     return d
+
+
+def _seed_number(d: Path) -> int:
+    try:
+        return int(d.name.removeprefix("seed-"))
+    except ValueError:
+        return 1 << 30
+
+
+def expand_run_dirs(flag: str, paths: Sequence[str] | str) -> list[Path]:
+    """The training-seed run directories behind --bayes / --det: each path is a run (it has
+    checkpoints/) or a train.seeds > 1 run (its seed-<s>/ directories, in seed order; see
+    bac.runner.seed_dirs). Every path is checked; duplicates are an error."""
+    paths = [paths] if isinstance(paths, str | Path) else list(paths)
+    out: list[Path] = []
+    for path in paths:
+        d = _check_run_dir(flag, str(path))
+        seeds = sorted((c for c in d.glob("seed-*") if c.is_dir()), key=_seed_number)
+        out += seeds if seeds and not (d / "checkpoints").is_dir() else [d]
+    resolved = [p.resolve() for p in out]
+    if len(set(resolved)) != len(resolved):
+        raise _user_error(f"--{flag}: the same run directory is given twice")
+    return out
 
 
 def load_model(flag: str, run_dir: Path, eval_section: Any = None) -> tuple[Model, Any]:
@@ -963,20 +1398,20 @@ def run(args) -> int:
         cfg = _load_config(args)
         settings = settings_from(cfg.eval)
         given = {k: getattr(args, k) for k in MODELS if getattr(args, k) is not None}
-        dirs = {k: _check_run_dir(k, v) for k, v in given.items()}
+        dirs = {k: expand_run_dirs(k, v) for k, v in given.items()}
         stamp = time.strftime("eval-noise-%Y%m%d-%H%M%S")
         out = Path(args.out) if args.out else Path("runs") / stamp
         if out.exists() and not out.is_dir():
             raise _user_error(f"--out {out}: exists and is not a directory")
         if not dirs:
             out.mkdir(parents=True, exist_ok=True)
-            dirs = _train_both(args, out, say)
-        loaded = {k: load_model(k, d, cfg.eval) for k, d in dirs.items()}
+            dirs = {k: expand_run_dirs(k, [str(d)]) for k, d in _train_both(args, out, say).items()}
+        loaded = {k: [load_model(k, d, cfg.eval) for d in ds] for k, ds in dirs.items()}
     except UserError as e:
         print(f"bac: error: {e}", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
-    agents = [agent for _, agent in loaded.values()]
+    agents = [agent for runs in loaded.values() for _, agent in runs]
     if not _same_env([a.config for a in agents]):
         say("warning: the runs were trained in different envs; evaluating in the first one's")
     env = agents[0].make_env()
@@ -984,21 +1419,36 @@ def run(args) -> int:
 
     results, timing = [], {"backend": jax.default_backend(), "device": str(jax.devices()[0])}
     t_all = time.perf_counter()
-    for name, (model, _) in loaded.items():
+    try:
+        for name, runs in loaded.items():
+            t0 = time.perf_counter()
+            timing[name] = {}
+            model = runs[0][0]
+            results += evaluate_model(env, model, settings, progress=say, timing=timing[name],
+                                      seed_params=[m.params for m, _ in runs])
+            timing[name]["total_s"] = time.perf_counter() - t0
+            say(f"{name}: {timing[name]['total_s']:.1f}s ({len(runs)} training seed(s))")
         t0 = time.perf_counter()
-        timing[name] = {}
-        results += evaluate_model(env, model, settings, progress=say, timing=timing[name])
-        timing[name]["total_s"] = time.perf_counter() - t0
-        say(f"{name}: {timing[name]['total_s']:.1f}s")
+        constant, fixed = evaluate_constant(env, settings)
+    except UserError as e:
+        print(f"bac: error: {e}", file=sys.stderr)
+        return 2
+    timing["constant_s"] = time.perf_counter() - t0
+    best_action = int(np.argmax([np.mean(r.episode_return) for r in fixed]))
     timing["total_s"] = time.perf_counter() - t_all
-    rows = summarise(results)
+    rows = summarise([*results, constant])
     comparisons = compare_models(results)
+    checks = sanity_checks(rows, [*results, constant])
     write_csv(rows, out / "results.csv")
-    write_episodes_csv(results, out / "episodes.csv")
-    sentence = write_markdown(rows, comparisons, settings, out / "results.md")
-    with open(out / "results.md", "a") as f:
-        f.write("Runs: " + ", ".join(f"{k} = {d}" for k, d in dirs.items())
-                + f". Sweep time {timing['total_s']:.1f}s on {timing['device']}.\n")
+    write_episodes_csv([*results, constant], out / "episodes.csv")
+    fixed_means = ", ".join(f"action {i}: {_fmt2(float(np.mean(r.episode_return)))}"
+                            for i, r in enumerate(fixed))
+    notes = [f"constant = fixed action {best_action} (mean reward of each fixed action: "
+             f"{fixed_means}).",
+             "Runs: " + "; ".join(f"{k} = " + ", ".join(str(d) for d in ds)
+                                  for k, ds in dirs.items())
+             + f". Sweep time {timing['total_s']:.1f}s on {timing['device']}."]
+    sentence = write_markdown(rows, comparisons, settings, out / "results.md", checks, notes)
     figs = write_figures(rows, results, settings, out)
     if not figs:
         say("matplotlib missing (install the 'plot' extra): figures skipped")

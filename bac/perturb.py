@@ -3,7 +3,9 @@
 Everything here is pure and takes explicit PRNG keys. Observations are batches of normalised depth
 images `obs [B, H, W, C]` in [0, 1] (dimensionless). A perturbation level (sigma for the noise,
 epsilon for the attacks) is a scalar or a per-sample array `[B]`, traced or not, so one compiled
-evaluation serves every level. Each perturbation returns `(perturbed, noise)` where
+evaluation serves every level. Gaussian noise is given either in metres on the raw depth
+(`gaussian_metres`, the authors' setting) or on the normalised image (`gaussian`); attack budgets
+are always normalised. Each perturbation returns `(perturbed, noise)` where
 `noise = perturbed - obs` is the perturbation actually applied (after clipping / projection); the
 SNR is computed from that.
 
@@ -43,6 +45,33 @@ def gaussian(
     perturbed = obs + raw
     if clip:
         perturbed = jnp.clip(perturbed, 0.0, 1.0)
+    return perturbed, perturbed - obs
+
+
+NOISE_SPACES = ("metres", "normalised")
+
+
+def depth_to_obs(depth: jax.Array, max_depth: float) -> jax.Array:
+    """The env's observation pipeline (envs/env.py `Env._obs`): planar depth in metres divided
+    by max_depth (the camera's far plane, 8 m), with no clipping. depth [B, ...] -> [B, ...]."""
+    return depth / max_depth
+
+
+def gaussian_metres(
+    key: jax.Array, obs: jax.Array, sigma: jax.Array, max_depth: float
+) -> tuple[jax.Array, jax.Array]:
+    """The authors' noise: N(0, sigma^2) with sigma in METRES added to the raw depth image,
+    which then goes through the observation pipeline (depth / max_depth) unclipped.
+
+    obs [B, ...] normalised depth (depth / max_depth); sigma scalar or [B] in metres (>= 0);
+    max_depth in metres. The applied noise in normalised units is N(0, (sigma / max_depth)^2),
+    and the perturbed observation may leave [0, 1] (the pipeline does not clip).
+    Returns (perturbed [B, ...], noise = perturbed - obs [B, ...]), both normalised.
+    """
+    sigma_m = _per_sample(sigma, obs).astype(obs.dtype)
+    depth = obs * jnp.asarray(max_depth, obs.dtype)
+    noisy_depth = depth + sigma_m * jax.random.normal(key, obs.shape, obs.dtype)
+    perturbed = depth_to_obs(noisy_depth, jnp.asarray(max_depth, obs.dtype))
     return perturbed, perturbed - obs
 
 

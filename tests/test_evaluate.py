@@ -107,6 +107,7 @@ def toy_model(name="bayes", scale=1.0):
 SETTINGS = ev.EvalSettings(
     episodes=12, max_steps=50, seeds=(0, 1, 2), gaussian_sigmas=(0.0, 0.05, 0.5),
     fgsm_epsilons=(0.2,), pgd_epsilons=(0.2,), pgd_steps=3, clip=False,
+    noise_space="normalised",
 )
 
 
@@ -212,7 +213,7 @@ def test_attacks_stay_in_budget_and_no_nan(toy_results):
 
 MAP_SETTINGS = ev.EvalSettings(
     episodes=12, max_steps=5, seeds=(0, 1, 2), gaussian_sigmas=(0.0,), fgsm_epsilons=(),
-    pgd_epsilons=(), clip=False,
+    pgd_epsilons=(), clip=False, noise_space="normalised",
 )
 
 
