@@ -186,3 +186,37 @@ def test_no_nan_at_strongest_levels(actor):
         pm, pc = apply(params, x)
         for arr in (x, pm, pc, loss(x, action)):
             assert bool(jnp.all(jnp.isfinite(arr)))
+
+
+# ------------------------------------------------------------------------- noise in metres
+
+
+def test_gaussian_metres_std_mean_and_no_clipping():
+    # sigma in metres on the raw depth -> std sigma / 8 on the normalised image; images near
+    # 0 and near 1 keep zero-mean noise (no clipping), and values leave [0, 1].
+    obs = jnp.concatenate([jnp.full((32, 32, 32, 1), 0.01), jnp.full((32, 32, 32, 1), 0.99)])
+    sigma = jnp.concatenate([jnp.full((32,), 0.4), jnp.full((32,), 2.0)])
+    out, noise = jax.jit(perturb.gaussian_metres, static_argnums=3)(
+        jax.random.PRNGKey(5), obs, sigma, 8.0)
+    n = np.asarray(noise, np.float64)
+    for sl, s_m in ((slice(0, 32), 0.4), (slice(32, 64), 2.0)):
+        x = n[sl].ravel()
+        se = (s_m / 8.0) / np.sqrt(x.size)
+        assert abs(x.mean()) < 4 * se  # no clipping bias
+        assert x.std() == pytest.approx(s_m / 8.0, rel=0.01)
+    np.testing.assert_allclose(np.asarray(out) - np.asarray(obs), n, atol=1e-7)
+    assert float(out.min()) < 0.0 and float(out.max()) > 1.0
+
+
+def test_depth_to_obs_is_the_env_pipeline():
+    # The metres noise goes through the env's own normalisation: envs/env.py Env._obs.
+    from types import SimpleNamespace
+
+    from envs import env as env_mod
+
+    depth = np.random.default_rng(1).uniform(0.05, 8.0, (32, 32)).astype(np.float32)
+    fake_env = SimpleNamespace(max_depth=env_mod.FAR)
+    want = np.asarray(env_mod.Env._obs(fake_env, jnp.asarray(depth)))[..., 0]
+    got = np.asarray(perturb.depth_to_obs(jnp.asarray(depth), env_mod.FAR))
+    np.testing.assert_array_equal(got, want)
+    assert env_mod.FAR == 8.0
