@@ -344,13 +344,19 @@ def make_policy_step(
 
     def policy_step(params, key, obs, level, kind):
         noise_key, sel_key = jax.random.split(key)
-        clean_action, _, clean_pm, clean_pc = select(params, sel_key, obs)
+        clean_action, clean_overridden, clean_pm, clean_pc = select(params, sel_key, obs)
         branch = jnp.minimum(kind, 1)  # 0: gaussian, 1: fgsm or pgd
         observed, noise = jax.lax.switch(
             branch, (gaussian_branch, attack_branch), params, kind, noise_key, clean_action,
             obs, level
         )
         action, overridden, pm, pc = select(params, sel_key, observed)
+        # An unperturbed batch (sigma = 0, eps = 0) is the clean batch: reuse its outputs so
+        # the two forward passes' float rounding (fused differently by XLA) cannot differ.
+        same = jnp.all(observed == obs)
+        action, overridden, pm, pc = jax.tree.map(
+            lambda p, c: jnp.where(same, c, p), (action, overridden, pm, pc),
+            (clean_action, clean_overridden, clean_pm, clean_pc))
         changed = jnp.argmax(pm, -1) != jnp.argmax(clean_pm, -1)
         shift = 0.5 * jnp.sum(jnp.abs(pm - clean_pm), -1)
         return StepOut(action.astype(jnp.int32), _chosen_variance(pc, action), overridden,

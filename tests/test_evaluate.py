@@ -242,7 +242,8 @@ def _write_all(results, out: Path) -> tuple[list[dict], list[dict], str]:
     rows = ev.summarise(results)
     ev.write_csv(rows, out / "results.csv")
     ev.write_episodes_csv(results, out / "episodes.csv")
-    ev.write_markdown(rows, ev.compare_models(results), SETTINGS, out / "results.md")
+    ev.write_markdown(rows, ev.compare_models(results), SETTINGS, out / "results.md",
+                      ev.sanity_checks(rows, results))
     ev.write_mcap(rows, results, "verdict", out)
     read = [list(csv.DictReader(open(out / n))) for n in ("results.csv", "episodes.csv")]
     return read[0], read[1], (out / "results.md").read_text()
@@ -324,6 +325,212 @@ def test_settings_reject_bad_values():
     with pytest.raises(ValueError, match="eval.attack_loss"):
         ev.EvalSettings(attack_loss="kl")
     assert ev.EvalSettings(gaussian_sigmas=(0.3,)).levels("gaussian") == (0.0, 0.3)
+
+
+# ------------------------------------------------------------ does the policy use its input
+
+
+def _row(rows, model, pert, level):
+    (r,) = [x for x in rows if (x["model"], x["perturbation"], x["level"]) == (model, pert, level)]
+    return r
+
+
+def test_no_action_change_or_shift_when_clean(toy_results):
+    rows = ev.summarise(toy_results)
+    for m in ("bayes", "det"):
+        clean = _row(rows, m, "gaussian", 0.0)
+        assert clean["action_change_rate"] == 0.0 and clean["prob_shift"] == 0.0
+        noisy = _row(rows, m, "gaussian", 0.5)
+        assert 0.0 <= noisy["action_change_rate"] <= 1.0 and noisy["prob_shift"] > 0.0
+    # perturbed vs clean scores of the same states are identical at sigma = 0: AUROC 1/2
+    assert _row(rows, "bayes", "gaussian", 0.0)["noise_detection_auroc"] == pytest.approx(0.5)
+    assert all(r["noise_detection_auroc"] is None for r in rows if r["model"] == "det")
+
+
+def test_variance_quantiles_against_numpy(toy_results):
+    # At sigma = 0 the chosen action's variance of every scored step is known (numpy policy);
+    # the median / p90 columns are its quantiles.
+    r = _get(toy_results, "bayes", "gaussian", 0.0)
+    vals = _numpy_chosen_vars(W.astype(np.float64), r.length)
+    row = _row(ev.summarise(toy_results), "bayes", "gaussian", 0.0)
+    assert row["action_variance_median"] == pytest.approx(np.median(vals), rel=1e-4)
+    assert row["action_variance_p90"] == pytest.approx(np.quantile(vals, 0.9), rel=1e-4)
+
+
+class ToyDepthEnv(ToyEnv):
+    """ToyEnv whose observations are depth / 8 m (so metres noise applies); the episode ends
+    by the env's own truncation (info["truncated"]) iff its limit is even."""
+
+    max_depth = 8.0
+
+    def step(self, state, action):
+        new, obs, reward, done, info = super().step(state, action)
+        info["truncated"] = done & ~info["collision"]
+        return new, obs, reward, done, info
+
+
+def test_metres_noise_in_evaluator_and_env_truncations():
+    settings = ev.EvalSettings(**{**_fields(SETTINGS), "noise_space": "metres", "clip": True,
+                                  "gaussian_sigmas": (0.0, 0.8), "fgsm_epsilons": (),
+                                  "pgd_epsilons": ()})
+    clean, noisy = ev.evaluate_model(ToyDepthEnv(), toy_model("det", 0.0), settings)
+    # applied noise power: (0.8 m / 8 m)^2 per pixel and step, unclipped
+    pixels = 16 * noisy.length.sum()
+    assert noisy.noise_sq.sum() / pixels == pytest.approx(0.1**2, rel=0.1)
+    assert noisy.level_space == "metres"
+    # every episode ends before the step cap: truncated exactly where the env truncated
+    assert noisy.length.max() < settings.max_steps
+    np.testing.assert_array_equal(clean.truncated, ~clean.collided)
+    assert clean.truncated.any() and not clean.truncated.all()
+    row = ev.summarise([clean, noisy])[0]
+    assert row["truncated_rate"] == pytest.approx(np.mean(~clean.collided))
+    with pytest.raises(ValueError, match="noise_space"):
+        ev.evaluate_model(ToyEnv(), toy_model("det", 0.0), settings)  # no max_depth
+
+
+class ToyActionEnv(ToyEnv):
+    """Rewards depend on the action: reward (action + 1) per step; action 0 ends the episode
+    at once in a collision. Fixed actions thus score 1, 2 L, 3 L (L = the episode's limit)."""
+
+    def step(self, state, action):
+        new, obs, reward, done, info = super().step(state, action)
+        crash = action == 0
+        done = done | crash
+        reward = reward * (action + 1).astype(jnp.float32)
+        limit = jnp.where(crash, jax.random.randint(state.key, (), 2, 9), new.limit)
+        new = new._replace(t=jnp.where(crash, 0, new.t), limit=limit,
+                           episode=state.episode + done)
+        return new, self.obs_at(new.t), reward, done, {"collision": info["collision"] | crash}
+
+
+def test_constant_baseline_equals_direct_rollout():
+    env = ToyActionEnv()
+    settings = ev.EvalSettings(**{**_fields(SETTINGS), "gaussian_sigmas": (0.0,)})
+    best, fixed = ev.evaluate_constant(env, settings)
+    env_keys, _ = ev.episode_keys(settings)
+    reset = ev.make_eval_reset(env)
+    step = jax.jit(env.step)
+    for action, res in enumerate(fixed):
+        want = []
+        for key in env_keys.reshape(-1, *env_keys.shape[2:]):
+            state, _ = reset(jax.random.split(key)[0])
+            total, done, t = 0.0, False, 0
+            while not done and t < settings.max_steps:
+                state, _, reward, done, _ = step(state, jnp.int32(action))
+                total, t = total + float(reward), t + 1
+            want.append(total)
+        np.testing.assert_allclose(res.episode_return, want, rtol=1e-6)
+    assert best.model == "constant" and best.perturbation == "gaussian" and best.level == 0.0
+    np.testing.assert_array_equal(best.episode_return, fixed[2].episode_return)
+
+
+def _fake_run(model, level, returns, change=0.0, seed=0):
+    n = len(returns)
+    z = np.zeros(n)
+    return ev.LevelResult(model, "gaussian", level, np.zeros(n, int), np.asarray(returns, float),
+                          np.ones(n, int), z.astype(bool), z.astype(bool), z, z, z + 1, z,
+                          np.zeros((4, 4)), change_count=z + change, prob_shift_sum=z,
+                          train_seed=seed)
+
+
+def _verdict_of(results):
+    rows = ev.summarise(results)
+    return ev.verdict(rows, ev.compare_models(results), ev.sanity_checks(rows, results))
+
+
+def test_verdict_checks_in_order():
+    base = np.linspace(10, 20, 40)
+    const = _fake_run("constant", 0.0, base - 5)
+    ok = [_fake_run("bayes", 0.0, base), _fake_run("det", 0.0, base),
+          _fake_run("bayes", 0.5, base - 1, change=0.5), _fake_run("det", 0.5, base - 8, 0.5),
+          const]
+    text = _verdict_of(ok)
+    assert text.index("Check 1") < text.index("Check 2") < text.index("Bayes degrades less")
+    assert "FAILS" not in text and "no claim" not in text
+    # det no better than the constant action: check 1 fails, no robustness claim either way
+    bad1 = [*ok[:4], _fake_run("constant", 0.0, base + 0.1)]
+    text = _verdict_of(bad1)
+    assert "det FAILS" in text and "bayes FAILS" in text and "no claim about robustness" in text
+    assert "degrades" not in text
+    # det's greedy action never changes at the largest sigma (0.5% of steps): check 2 fails
+    bad2 = [*ok[:3], _fake_run("det", 0.5, base - 8, change=0.005), const]
+    text = _verdict_of(bad2)
+    assert text.index("Check 2") < text.index("det FAILS") and "bayes FAILS" not in text
+    assert "no claim about robustness" in text and "degrades less" not in text
+
+
+def test_seed_is_the_unit():
+    # two training seeds per model: ci95 is the t interval over the two seed means
+    base = np.linspace(10, 20, 40)
+    res = [_fake_run("bayes", 0.0, base, seed=0), _fake_run("bayes", 0.0, base + 2, seed=1),
+           _fake_run("bayes", 0.5, base - 1, seed=0), _fake_run("bayes", 0.5, base - 2, seed=1)]
+    rows = ev.summarise(res)
+    clean, noisy = _row(rows, "bayes", "gaussian", 0.0), _row(rows, "bayes", "gaussian", 0.5)
+    assert clean["train_seeds"] == 2 and clean["ci_method"] == "t over training seeds"
+    assert clean["mean_reward"] == pytest.approx(16.0)
+    assert clean["ci95"] == pytest.approx(12.706 * np.std([15, 17], ddof=1) / np.sqrt(2),
+                                          rel=1e-4)
+    assert noisy["drop"] == pytest.approx(2.5)  # drops 1 and 4, paired within each seed
+    assert noisy["drop_ci95"] == pytest.approx(12.706 * np.std([1, 4], ddof=1) / np.sqrt(2),
+                                               rel=1e-4)
+    x = np.concatenate([base, base + 2])
+    assert clean["episode_ci95"] == pytest.approx(1.959964 * x.std(ddof=1) / np.sqrt(80))
+
+
+def _numpy_chosen_vars(w, lengths):
+    """Chosen-action variance at every step of clean toy episodes (numpy policy, override)."""
+    vals = []
+    for length in lengths:
+        for t in range(length):
+            x = np.asarray(ToyEnv.obs_at(t), np.float64).reshape(-1)
+            p = np.exp(x @ w - (x @ w).max())
+            p /= p.sum()
+            var = p - p**2
+            a = int(np.argmax(p))
+            over = var[a] > 0.1 and var.min() < 0.1
+            vals.append(var[int(np.argmin(var))] if over else var[a])
+    return np.asarray(vals)
+
+
+def test_several_training_seeds_in_one_compilation():
+    w2 = W[::-1].copy()
+    model = toy_model("bayes", 1.0)
+    settings = ev.EvalSettings(**{**_fields(SETTINGS), "gaussian_sigmas": (0.0,),
+                                  "fgsm_epsilons": (), "pgd_epsilons": ()})
+    params2 = {"w": jnp.asarray(w2), "scale": jnp.float32(1.0)}
+    first, second = ev.evaluate_model(ToyEnv(), model, settings,
+                                      seed_params=[model.params, params2])
+    assert (first.train_seed, second.train_seed) == (0, 1)
+    for r, w in ((first, W), (second, w2)):
+        want = _numpy_chosen_vars(w.astype(np.float64), r.length)
+        assert r.action_var_sum.sum() == pytest.approx(want.sum(), rel=1e-4)
+    assert abs(first.action_var_sum.sum() - second.action_var_sum.sum()) > 1e-3
+
+
+def test_expand_run_dirs(tmp_path):
+    for s in (10, 2):
+        (tmp_path / "multi" / f"seed-{s}" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "single" / "checkpoints").mkdir(parents=True)
+    got = ev.expand_run_dirs("bayes", [str(tmp_path / "multi"), str(tmp_path / "single")])
+    assert got == [tmp_path / "multi" / "seed-2", tmp_path / "multi" / "seed-10",
+                   tmp_path / "single"]
+    with pytest.raises(ValueError, match="twice"):
+        ev.expand_run_dirs("det", [str(tmp_path / "single")] * 2)
+
+
+def test_eval_starts_differ_from_training_starts():
+    import envs
+
+    env = envs.make("empty", spawn_table=8, lidar_beams=16, mapping=False)
+    train_poses = np.asarray(env._spawns[0])  # what training's resets draw from (key 0)
+    eval_poses = np.asarray(ev.eval_spawn_poses(env))
+    assert eval_poses.shape == train_poses.shape
+    dist = np.abs(eval_poses[:, None, :] - train_poses[None, :, :]).max(-1)
+    assert dist.min() > 1e-3  # no evaluation start is a training start
+    # an evaluation reset (the evaluator's first key of seed 0) starts at an evaluation pose
+    env_keys, _ = ev.episode_keys(ev.EvalSettings(episodes=2, seeds=(0, 1)))
+    state, _ = jax.jit(ev.make_eval_reset(env))(jax.random.split(env_keys[0, 0])[0])
+    assert np.abs(eval_poses - np.asarray(state.qpos)).max(-1).min() < 1e-5
 
 
 # ----------------------------------------------------------------------- end to end (CLI)
