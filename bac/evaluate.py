@@ -682,8 +682,7 @@ def evaluate_constant(env: Any, settings: EvalSettings) -> tuple[LevelResult, li
     """The `constant` baseline: each fixed action a in 0..A-1 run on clean observations in the
     same episodes as the agents (same env keys, hence same starts); returns (best, all), best
     being the fixed action of highest mean episode reward (model "constant", gaussian, 0)."""
-    clean = dataclasses.replace(settings, gaussian_sigmas=(0.0,), levels_per_batch=1,
-                                noise_space="normalised", clip=False)
+    clean = dataclasses.replace(settings, gaussian_sigmas=(0.0,), levels_per_batch=1)
     n = int(env.num_actions)
     model = _fixed_action_model(n)
     params = [jnp.int32(a) for a in range(n)]
@@ -947,12 +946,12 @@ def sanity_checks(rows: Sequence[dict], results: Sequence[LevelResult],
                 how = f"one-sided t-test over {len(runs)} training seeds"
             else:
                 d = runs[0].episode_return.astype(np.float64) - c_ret
-                how = f"one-sided paired t-test over {d.size} episodes (one training seed)"
+                how = f"one-sided paired t-test over {d.size} episodes, one training seed"
             p = stats.one_sided_p(d)
             ok = bool(p < alpha)
             checks.append(Check("beats constant", m, ok,
                                 f"{_fmt2(float(np.mean([r.episode_return.mean() for r in runs])))}"
-                                f" vs {_fmt2(float(c_ret.mean()))}, p = {_fmt_p(p)} ({how})"))
+                                f" vs {_fmt2(float(c_ret.mean()))}, p = {_fmt_p(p)}, {how}"))
         top = sigmas[-1] if sigmas else None
         rate = row.get((m, "gaussian", top), {}).get("action_change_rate") if top else None
         if top is None or top == 0.0 or rate is None:

@@ -593,9 +593,17 @@ def test_cli_writes_every_output(runs, tmp_path):
     keys = {(r["model"], r["perturbation"], float(r["level"])) for r in rows}
     assert keys == {(m, p, lv) for m in ("bayes", "det")
                     for p, lv in (("gaussian", 0.0), ("gaussian", 0.5), ("fgsm", 0.2),
-                                  ("pgd", 0.2))}
+                                  ("pgd", 0.2))} | {("constant", "gaussian", 0.0)}
     for r in rows:
+        assert r["level_space"] == ("metres" if r["perturbation"] == "gaussian"
+                                    else "normalised")
+        assert r["ci_method"] == "normal over episodes" and r["train_seeds"] == "1"
         for c in ev.CSV_COLUMNS[3:]:
+            if c in ev.TEXT_COLUMNS:
+                continue
+            if c == "noise_detection_auroc" and r["model"] != "bayes":
+                assert r[c] == ""  # no predictive variance: no detection score
+                continue
             v = float(r[c])  # the map columns too: the empty world maps by default
             assert not math.isnan(v), (r["perturbation"], r["level"], c)
             assert math.isfinite(v) or (c == "snr_db" and float(r["level"]) == 0.0)
@@ -605,6 +613,9 @@ def test_cli_writes_every_output(runs, tmp_path):
         assert int(r["episodes"]) == 4
     md = (out / "results.md").read_text()
     assert "Bayes" in md and "| model |" in md
+    verdict = md.splitlines()[2]
+    assert verdict.startswith("Check 1") and "Check 2" in verdict
+    assert "training variance is NOT covered" in md and "| constant |" in md
     json.loads((out / "timing.json").read_text())
     _check_mcap(out / "eval-000.mcap")
 
@@ -621,7 +632,7 @@ def _check_mcap(path: Path):
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             if schema.name == "foxglove.RawImage":
                 jsonschema.validate(msg, raw_image)
-    assert counts["/eval/metrics"] == 8
+    assert counts["/eval/metrics"] == 9  # 8 levels + the constant baseline
     msgs = _metrics_messages(path.parent)
     assert all(0.0 <= m[c] <= 1.0 for m in msgs for c in ev.MAP_COLUMNS)
     assert sum(v for k, v in counts.items() if k.startswith("/eval/frames/")) == 8
