@@ -15,6 +15,13 @@ perturbation and level. Several levels run side by side in one call (`levels_per
 
 Keys: episode j of seed s uses the same env key at every level and for both models, so start
 states and noise draws are common random numbers and clean-vs-noisy differences are paired.
+Starts come from an evaluation spawn table drawn with a key family distinct from the training
+table's (eval_spawn_poses). At every step the policy runs on the clean AND the perturbed image of
+the same state (same selection key), which gives action_change_rate, prob_shift and the per-step
+variances behind noise_detection_auroc. Gaussian sigma is in metres on the raw depth by default
+(eval.noise_space); attack budgets are normalised. Several training seeds of one model (one
+compilation, params swapped) are the statistical unit of summarise / compare_models, and a
+`constant` baseline (the best fixed action, same episodes) gates the verdict (sanity_checks).
 
 Batch-norm: the authors' actor normalises with the batch's own statistics, so what forms a batch
 matters. With `batch_stats = "across_envs"` (default) a batch is one GROUP: the
@@ -1233,6 +1240,7 @@ EPILOG = """\
 examples:
   python -m bac eval-noise                                   # trains bayes + det first
   python -m bac eval-noise --bayes runs/bayes --det runs/det --out runs/eval
+  python -m bac eval-noise --bayes runs/b1 runs/b2 --det runs/det-3seeds   # seeds as the unit
   python -m bac eval-noise --bayes runs/bayes --det runs/det \\
       --set eval.episodes=50 --set eval.pgd_epsilons=[0.01,0.1]
 
@@ -1292,7 +1300,8 @@ def _load_config(args):
 
 
 def _train_both(args, out: Path, say) -> dict[str, Path]:
-    """Train bayes and det with the default training config; returns their run dirs."""
+    """Train bayes and det with the default training config (train.seeds seeds each, as
+    configured); returns their run dirs (the parent of the seed-<s>/ dirs when seeds > 1)."""
     import bac
     from bac import config as config_mod
 
@@ -1302,7 +1311,8 @@ def _train_both(args, out: Path, say) -> dict[str, Path]:
     sets = [s for s in args.overrides if not s.strip().startswith("eval.")]
     runs = {}
     for kind in MODELS:
-        cfg = config_mod.load(path, [*sets, f"agent.kind={kind}", "train.seeds=1"])
+        # train.seeds from the config / --set: every seed directory is then evaluated
+        cfg = config_mod.load(path, [*sets, f"agent.kind={kind}"])
         say(f"no run directories given: training {kind} ({cfg.train.total_env_steps} env steps)")
         runs[kind] = Path(bac.train(cfg, out / f"train-{kind}", quiet=args.quiet))
     return runs
