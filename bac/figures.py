@@ -142,10 +142,12 @@ def robustness_vs_level(rows: Sequence[dict], path: Path) -> None:
 
 
 def uncertainty_vs_level(rows: Sequence[dict], path: Path) -> None:
-    """Mean variance of the chosen action and uncertainty-override rate vs level."""
+    """Mean variance of the chosen action, uncertainty-override rate and the rate at which the
+    greedy action differs from the clean image's vs level."""
     per_level(
         rows,
         [("action_variance", None, "chosen-action variance"),
-         ("override_rate", None, "override rate")],
+         ("override_rate", None, "override rate"),
+         ("action_change_rate", None, "greedy-action change rate")],
         path,
     )
