@@ -105,6 +105,19 @@ def write(out: Path, dest: Path, arms, evals) -> Path:
     if (out / "card.txt").is_file():
         shutil.copy(out / "card.txt", dest / "card.txt")
     _summary(out, dest, arms, evals, arm_curves)
+    names = list(evals)
+    main_rows = read_rows(out / "eval" / names[0] / "results.csv") if names else []
+    authors_rows = read_rows(out / "eval" / names[1] / "results.csv") if len(names) > 1 else []
+    verdict = _verdict_of(out / "eval" / names[0] / "results.md") if names else ""
+    lines = ["# Paper-scale reproduction: Bayes vs DET A2C under observation noise", "",
+             "Every number below is read from eval-main/results.csv (Bayes, paper loss, and "
+             "DET) and eval-authors/results.csv (Bayes, authors' loss); SUMMARY.md has the "
+             "stages, card and wall times, learning_curves.png the training curves.", "",
+             *answers(main_rows, authors_rows, verdict), ""]
+    (dest / "results.md").write_text("\n".join(lines))
+    for name in ("results.csv", "episodes.csv"):
+        if names and (out / "eval" / names[0] / name).is_file():
+            shutil.copy(out / "eval" / names[0] / name, dest / name)
     return dest
 
 
@@ -127,3 +140,102 @@ def _summary(out: Path, dest: Path, arms, evals, arm_curves) -> None:
     lines += ["", "Learning curves: learning_curves.png. Noise sweeps: "
               + ", ".join(f"{n}/results.md" for n in evals) + "."]
     (dest / "SUMMARY.md").write_text("\n".join(lines) + "\n")
+
+
+# --------------------------------------------------------------------------------------------
+# results.md of the reproduction: plain answers, each read from the sweeps' results.csv
+
+
+def read_rows(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def _num(x) -> float | None:
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return None
+
+
+def _row(rows, model, perturbation, level) -> dict | None:
+    return next((r for r in rows if r["model"] == model and r["perturbation"] == perturbation
+                 and abs(float(r["level"]) - level) < 1e-12), None)
+
+
+def _pm(r: dict | None, key: str, ci: str) -> str:
+    if r is None or _num(r.get(key)) is None:
+        return "—"
+    half = _num(r.get(ci))
+    return f"{float(r[key]):.1f}" + (f" ± {half:.1f}" if half is not None else "")
+
+
+def answers(main_rows: list[dict], authors_rows: list[dict], main_verdict: str) -> list[str]:
+    """The reproduction's results.md body: one section per question, numbers from the CSVs."""
+    models = {"Bayes (paper loss)": (main_rows, "bayes"), "DET": (main_rows, "det"),
+              "Bayes (authors' loss)": (authors_rows, "bayes")}
+    const = {name: _row(rows, "constant", "gaussian", 0.0) for name, (rows, _) in models.items()}
+    lines = ["## 1. Did each arm learn the task?", "",
+             "| arm | clean reward | best constant action | collision rate (clean) | "
+             "episode length |", "|---|---|---|---|---|"]
+    for name, (rows, model) in models.items():
+        r = _row(rows, model, "gaussian", 0.0)
+        lines.append(f"| {name} | {_pm(r, 'mean_reward', 'ci95')} | "
+                     f"{_pm(const[name], 'mean_reward', 'ci95')} | "
+                     f"{_pm(r, 'collision_rate', 'collision_ci95')} | "
+                     f"{_pm(r, 'episode_length', 'nan')} |")
+    lines += ["", "## 2. Does the Bayesian A2C keep its reward under Gaussian noise while DET "
+              "drops?", "", main_verdict, "",
+              "| σ (m) | Bayes drop | DET drop | Bayes action change | DET action change | "
+              "Bayes AUROC |", "|---|---|---|---|---|---|"]
+    sigmas = sorted({float(r["level"]) for r in main_rows if r["perturbation"] == "gaussian"})
+    for s in sigmas:
+        b, d = _row(main_rows, "bayes", "gaussian", s), _row(main_rows, "det", "gaussian", s)
+        lines.append(f"| {s:g} | {_pm(b, 'drop', 'drop_ci95')} | {_pm(d, 'drop', 'drop_ci95')} "
+                     f"| {_fmt_rate(b, 'action_change_rate')} | "
+                     f"{_fmt_rate(d, 'action_change_rate')} | "
+                     f"{_fmt_rate(b, 'noise_detection_auroc')} |")
+    for pert in ("fgsm", "pgd"):
+        eps = sorted({float(r["level"]) for r in main_rows if r["perturbation"] == pert})
+        if not eps:
+            continue
+        lines += ["", f"{pert.upper()} (ε in normalised units):", "",
+                  "| ε | Bayes drop | DET drop |", "|---|---|---|"]
+        for e in eps:
+            lines.append(f"| {e:g} | {_pm(_row(main_rows, 'bayes', pert, e), 'drop', 'drop_ci95')}"
+                         f" | {_pm(_row(main_rows, 'det', pert, e), 'drop', 'drop_ci95')} |")
+    lines += ["", "## 3. How large is the uncertainty signal?", "",
+              "noise_detection_auroc of the chosen action's predicted variance (0.5 = no "
+              "signal), Gaussian levels:", "",
+              "| σ (m) | Bayes, paper loss | Bayes, authors' loss |", "|---|---|---|"]
+    for s in sigmas:
+        p, a = _row(main_rows, "bayes", "gaussian", s), _row(authors_rows, "bayes", "gaussian", s)
+        lines.append(f"| {s:g} | {_fmt_rate(p, 'noise_detection_auroc')} | "
+                     f"{_fmt_rate(a, 'noise_detection_auroc')} |")
+    lines += ["", "## 4. The paper's loss against the authors' loss", "",
+              "| σ (m) | paper loss: reward | drop | authors' loss: reward | drop |",
+              "|---|---|---|---|---|"]
+    for s in sigmas:
+        p, a = _row(main_rows, "bayes", "gaussian", s), _row(authors_rows, "bayes", "gaussian", s)
+        lines.append(f"| {s:g} | {_pm(p, 'mean_reward', 'ci95')} | {_pm(p, 'drop', 'drop_ci95')}"
+                     f" | {_pm(a, 'mean_reward', 'ci95')} | {_pm(a, 'drop', 'drop_ci95')} |")
+    return lines
+
+
+def _fmt_rate(r: dict | None, key: str) -> str:
+    v = None if r is None else _num(r.get(key))
+    return "—" if v is None else f"{v:.3f}"
+
+
+def _verdict_of(results_md: Path) -> str:
+    """The verdict paragraph results.md opens with (the lines before its first table)."""
+    if not results_md.is_file():
+        return "(no sweep result)"
+    body = []
+    for line in results_md.read_text().splitlines()[1:]:
+        if line.startswith("|"):
+            break
+        body.append(line)
+    return "\n".join(body).strip()
