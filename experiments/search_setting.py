@@ -43,7 +43,7 @@ def train_cmd(name: str, kind: str, steps: int, num_envs: int, out: Path) -> lis
             f"train.num_envs={num_envs}", "log.mcap=false",
             f"train.checkpoint_every_updates={10**6}"]
     return [sys.executable, "-m", "bac", "train", "--quiet", "--config",
-            str(REPO / "experiments/default.toml"), "--out", str(out / f"{name}-{kind}"),
+            str(REPO / "experiments/search_base.toml"), "--out", str(out / f"{name}-{kind}"),
             *[a for s in sets for a in ("--set", s)]]
 
 
@@ -55,7 +55,7 @@ def constant_baselines(name: str, envs_n: int = 64, seed: int = 123) -> dict:
     from bac import config as config_mod
     from bac import runner
 
-    cfg = config_mod.load(REPO / "experiments/default.toml", CANDIDATES[name])
+    cfg = config_mod.load(REPO / "experiments/search_base.toml", CANDIDATES[name])
     env = runner.build_env(cfg)
     max_steps = dict(cfg.env.overrides).get("max_steps", 200)
     keys = jax.random.split(jax.random.PRNGKey(seed), envs_n)
