@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 KL_MODES = ("once", "literal")
@@ -25,22 +26,39 @@ def _check_choice(name, value, choices):
         raise ValueError(f"{name}: must be one of {choices}, got {value!r}")
 
 
-def gaussian_nll(y, mean, cov, jitter=1e-3, include_const=False):
-    """Negative log-likelihood of ``y`` under N(mean, cov + jitter·I), per row.
+# Floor added to the covariance's diagonal relative to its mean eigenvalue (trace / n). float32
+# rounding in forming J Σ Jᵀ is of the order eps·‖Σ‖; an absolute jitter of 1e-3 is below that
+# once the covariance reaches ~1e4, so Cholesky would see an indefinite matrix. 1e-5 is ~100
+# float32 eps: enough to dominate the rounding, far below the eigenvalues it protects.
+REL_JITTER = 1e-5
 
-    0.5·[(y − μ)ᵀ S⁻¹ (y − μ) + log det S] (+ 0.5·n·log 2π if include_const), S = cov + jitter·I,
-    by Cholesky (no pseudo-inverse). This is half the authors' "NLL" (they omit the 0.5). The
-    softmax covariance is singular (its rows sum to 0), hence the jitter.
+
+def _stable_spd(cov, jitter):
+    """sym(cov) + (jitter + REL_JITTER · trace/n) · I: positive definite in float32."""
+    n = cov.shape[-1]
+    s = 0.5 * (cov + jnp.swapaxes(cov, -1, -2))
+    # The trace of a PSD matrix is ≥ 0; clipping keeps the floor ≥ jitter if rounding says less.
+    scale = jnp.maximum(jnp.trace(s, axis1=-2, axis2=-1) / n, 0.0)
+    floor = jitter + REL_JITTER * scale
+    return s + floor[..., None, None] * jnp.eye(n, dtype=cov.dtype)
+
+
+def gaussian_nll(y, mean, cov, jitter=1e-3, include_const=False):
+    """Negative log-likelihood of ``y`` under N(mean, S), S = cov + (jitter + 1e-5·tr(cov)/n)·I.
+
+    0.5·[(y − μ)ᵀ S⁻¹ (y − μ) + log det S] (+ 0.5·n·log 2π if include_const), by Cholesky (no
+    pseudo-inverse). The floor relative to the trace (``REL_JITTER``) keeps S positive definite
+    under float32 rounding for covariances of any scale; for covariances ≲ 1e2 it is below the
+    jitter and the value is that of cov + jitter·I. For action probabilities use
+    ``action_nll``, which also removes the softmax covariance's exact null direction.
 
     Args:
-      y, mean: [..., n]. cov: [..., n, n]. jitter: > 0 (added to the diagonal).
+      y, mean: [..., n]. cov: [..., n, n], symmetric PSD up to rounding. jitter: > 0.
     Returns:
       [...] nats.
     """
     n = mean.shape[-1]
-    s = cov + jitter * jnp.eye(n, dtype=cov.dtype)
-    s = 0.5 * (s + jnp.swapaxes(s, -1, -2))
-    chol = jnp.linalg.cholesky(s)
+    chol = jnp.linalg.cholesky(_stable_spd(cov, jitter))
     r = (y - mean)[..., None]
     z = jax.scipy.linalg.solve_triangular(chol, r, lower=True)[..., 0]
     maha = jnp.sum(z * z, axis=-1)
@@ -49,10 +67,47 @@ def gaussian_nll(y, mean, cov, jitter=1e-3, include_const=False):
     return out + 0.5 * n * jnp.log(2.0 * jnp.pi) if include_const else out
 
 
+def simplex_basis(n, dtype=jnp.float32):
+    """Orthonormal basis [n, n−1] of the complement of the all-ones vector (Helmert columns)."""
+    q = np.zeros((n, n - 1))
+    for k in range(1, n):
+        q[:k, k - 1] = 1.0
+        q[k, k - 1] = -float(k)
+        q[:, k - 1] /= np.sqrt(k * (k + 1))
+    return jnp.asarray(q, dtype)
+
+
+def simplex_nll(y, mean, cov, jitter=1e-3):
+    """Gaussian NLL of a point ``y`` of the probability simplex under (mean, cov), per row.
+
+    Why not a Cholesky of cov + jitter·I in n dimensions: the moments of softmax probabilities
+    are degenerate. Every draw sums to 1, so the covariance has the all-ones vector in its null
+    space (the first-order covariance J Σ Jᵀ does exactly: J·1 = 0) and y − mean is orthogonal to
+    it. With the batch-norm actor the covariance reaches 1e4–1e6, and float32 rounding of the
+    zero eigenvalue is then larger than the jitter: the matrix is indefinite and the NLL NaN.
+    Here the NLL is computed in the (n−1)-dimensional complement of 1 (orthonormal basis Q,
+    ``simplex_basis``), where r = Qᵀ(y − mean) and S = Qᵀ cov Q are what carries information,
+    by ``gaussian_nll`` (whose trace-relative floor absorbs the rounding that remains). Adding
+    0.5·log(jitter) for the dropped direction makes the value equal, in exact arithmetic, to the
+    authors' NLL of cov + jitter·I whenever cov·1 = 0 and 1ᵀ(y − mean) = 0 (the pseudo-inverse
+    / eigenvalue-floor route of their SVD reaches the same number with a decomposition whose
+    gradient is undefined at repeated eigenvalues, which is why it is not used here).
+
+    Args:
+      y, mean: [..., n] (rows summing to 1). cov: [..., n, n]. jitter: > 0.
+    Returns:
+      [...] nats (half the authors' NLL, which omits the 0.5).
+    """
+    q = simplex_basis(mean.shape[-1], mean.dtype)
+    r = (y - mean) @ q
+    s = jnp.swapaxes(q, -1, -2) @ cov @ q
+    return gaussian_nll(r, jnp.zeros_like(r), s, jitter) + 0.5 * jnp.log(jitter)
+
+
 def action_nll(probs_mean, probs_cov, actions, jitter=1e-3):
-    """Gaussian NLL of the one-hot action under (probs_mean, probs_cov): [T]."""
+    """Gaussian NLL of the one-hot action under (probs_mean, probs_cov): [T] (``simplex_nll``)."""
     y = jax.nn.one_hot(actions, probs_mean.shape[-1], dtype=probs_mean.dtype)
-    return gaussian_nll(y, probs_mean, probs_cov, jitter)
+    return simplex_nll(y, probs_mean, probs_cov, jitter)
 
 
 def log_prob(probs, actions):

@@ -18,10 +18,11 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
+from bac import losses
+
 ATTACK_LOSSES = ("ce", "nll")
 # Added to the predictive covariance in the Gaussian NLL, as in the authors' NLL (DESIGN 5.2).
 _NLL_REG = 1e-3
-_PROB_FLOOR = 1e-8
 
 
 def _per_sample(level: jax.Array, x: jax.Array) -> jax.Array:
@@ -59,19 +60,15 @@ def action_loss(
     probs_mean [B, A], probs_cov [B, A, A], action [B] int. Returns [B].
     - "ce":  -log p_mean(a)  (cross-entropy of the mean action probabilities).
     - "nll": Gaussian NLL of the one-hot target under the predictive moments,
-             (y - p)^T (S + 1e-3 I)^-1 (y - p) + log det(S + 1e-3 I), as the authors' actor NLL.
+             (y - p)^T (S + 1e-3 I)^-1 (y - p) + log det(S + 1e-3 I), as the authors' actor NLL,
+             computed stably by `losses.action_nll` (x2: the authors omit the 0.5).
              For a deterministic actor (S = 0) this is 1000 |y - p|^2 + const.
     """
     if kind == "ce":
-        p_a = jnp.take_along_axis(probs_mean, action[:, None], axis=1)[:, 0]
-        return -jnp.log(jnp.maximum(p_a, _PROB_FLOOR))
+        return -losses.log_prob(probs_mean, action)
     if kind == "nll":
-        n = probs_mean.shape[-1]
-        y = jax.nn.one_hot(action, n, dtype=probs_mean.dtype)
-        cov = probs_cov + _NLL_REG * jnp.eye(n, dtype=probs_mean.dtype)
-        resid = y - probs_mean
-        quad = jnp.einsum("bi,bi->b", resid, jnp.linalg.solve(cov, resid[..., None])[..., 0])
-        return quad + jnp.linalg.slogdet(cov)[1]
+        # The authors' NLL omits the 0.5; the stable simplex NLL is shared with training.
+        return 2.0 * losses.action_nll(probs_mean, probs_cov, action, _NLL_REG)
     raise ValueError(f"attack_loss must be one of {ATTACK_LOSSES}, got {kind!r}")
 
 

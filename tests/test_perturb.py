@@ -102,7 +102,10 @@ def test_action_loss_against_closed_forms():
     logits = rng.normal(size=(5, 3))
     p = np.exp(logits) / np.exp(logits).sum(1, keepdims=True)
     a_half = rng.normal(size=(5, 3, 3)) * 0.1
-    cov = a_half @ np.transpose(a_half, (0, 2, 1))
+    # A softmax covariance J A Aᵀ Jᵀ (J = diag(p) − p pᵀ), the only kind the actors produce:
+    # the all-ones vector is in its null space, which the shared stable NLL relies on.
+    jac = np.einsum("bi,ij->bij", p, np.eye(3)) - np.einsum("bi,bj->bij", p, p)
+    cov = jac @ a_half @ np.transpose(a_half, (0, 2, 1)) @ jac
     action = np.array([0, 1, 2, 1, 0])
     ce = perturb.action_loss(jnp.asarray(p), jnp.asarray(cov), jnp.asarray(action), "ce")
     np.testing.assert_allclose(np.asarray(ce), -np.log(p[np.arange(5), action]), rtol=1e-5)
