@@ -7,6 +7,15 @@ rollout of T steps over N vmapped envs (``lax.scan``) and one Adam step of actor
 ``jax.vmap(trainer.train)(keys)`` trains several seeds in one program.
 
 Shapes: N = train.num_envs, T = agent.rollout_steps, obs [N, 32, 32, 1], 3 actions.
+
+One policy acts and learns. The actor's outputs depend on its whole input batch (batch norm uses
+the batch's own statistics), so the update applies it to each rollout step's N observations
+separately (``actor_moments``), exactly as the rollout did, and it never applies dropout (neither
+does the rollout, nor evaluation): the moments the loss scores are those the actions were drawn
+from. Gradient accumulation (``agent.actor_microbatches``) splits along whole rollout steps.
+
+An update whose losses or gradients are not finite is skipped: parameters and optimiser states
+are kept, ``nonfinite_updates`` counts it (cumulative) and the host warns.
 """
 
 from __future__ import annotations
@@ -81,7 +90,7 @@ def _init_stats() -> dict:
     f = jnp.float32
     return {"episodes": jnp.int32(0), "last_episode_reward": f(0.0),
             "moving_average_reward": f(0.0), "cumulative_reward": f(0.0),
-            "has_episode": jnp.bool_(False)}
+            "has_episode": jnp.bool_(False), "nonfinite_updates": jnp.int32(0)}
 
 
 class Transition(NamedTuple):
@@ -122,8 +131,7 @@ def make_rollout(cfg: Config, env, actor, critic):
         action = action.astype(jnp.int32)
         env_state, next_obs, reward, done, info = step_envs(env_state, action)
         next_value = _critic_mean(critic, critic_params, info["final_obs"])
-        chosen_var = jnp.take_along_axis(jnp.diagonal(cov, axis1=-2, axis2=-1),
-                                         action[:, None], axis=-1)[:, 0]
+        chosen_var = policy.chosen_variance(cov, action)
         tr = Transition(obs=obs, action=action, reward=reward.astype(jnp.float32),
                         terminated=info["terminated"], truncated=info["truncated"],
                         next_value=jax.lax.stop_gradient(next_value), chosen_var=chosen_var,
@@ -150,63 +158,101 @@ def _flat(x):
     return x.reshape((-1,) + x.shape[2:])
 
 
-def critic_loss(cfg: Config, critic, params, obs, targets):
+def critic_loss(cfg: Config, critic, params, obs, targets, kl_coef):
     """Critic loss on the flattened batch; returns (loss, values [B]).
 
     det: 0.5 * mean (target - V)^2. bayes: Gaussian NLL of the target under the predictive
-    (mean, var) plus kl_weight * KL of the critic posterior.
+    (mean, var) plus kl_coef * KL of the critic posterior (kl_coef from ``make_kl_coef``).
     """
     mean, var = critic.apply(params, obs)
     if cfg.agent.critic_kind == "det":
         loss, _ = losses.det_critic_loss(mean, targets)
     else:
         kl = variational.kl(params, form=cfg.agent.kl_form)
-        loss, _ = losses.bayes_critic_loss(mean, var, targets, kl, kl_weight=cfg.agent.kl_weight)
+        loss, _ = losses.bayes_critic_loss(mean, var, targets, kl, kl_weight=kl_coef)
     return loss, mean
 
 
-def actor_objective(cfg: Config, actor, params, obs, action, adv, key):
-    """Actor loss of the configured agent (terms from bac.losses); returns (loss, aux).
+AUTHORS_KL_WEIGHT = 1e-3
 
-    obs [B, 32, 32, 1], action [B] int32, adv [B] (held constant). aux: nll, kl, entropy.
+
+def make_kl_coef(cfg: Config):
+    """kl_coef(update) -> the factor on the KL in both losses (bound here from agent.kl_scale).
+
+    "per_datum": kl_weight / (transitions seen, this update's included) = kl_weight /
+    ((update + 1)·N·T). The losses are means over the N·T transitions of a batch, so with
+    kl_weight = 1 the objective is the negative ELBO of every transition seen so far, per
+    transition. "authors": kl_weight · 1e-3, the authors' 1e-3·KL as written (kl_weight = 1
+    reproduces it). ``update`` is the number of updates done before this one (traced).
     """
     a = cfg.agent
-    probs, cov = actor.apply(params, obs, key=key, train=True)
+    if a.kl_scale == "authors":
+        def kl_coef(update):
+            return jnp.float32(a.kl_weight * AUTHORS_KL_WEIGHT)
+    else:
+        def kl_coef(update):
+            seen = (update.astype(jnp.float32) + 1.0) * float(cfg.steps_per_update)
+            return jnp.float32(a.kl_weight) / seen
+    return kl_coef
+
+
+def actor_moments(actor, params, obs):
+    """The actor applied to each rollout step's batch, as when acting (no dropout).
+
+    obs [T, N, 32, 32, 1] -> (probs [T, N, A], cov [T, N, A, A]); batch norm normalises over the
+    N envs of each step, exactly as ``make_rollout`` does.
+    """
+    return jax.vmap(lambda o: actor.apply(params, o))(obs)
+
+
+def actor_objective(cfg: Config, actor, params, obs, action, adv, kl_coef):
+    """Actor loss of the configured agent (terms from bac.losses); returns (loss, aux).
+
+    obs [T, N, 32, 32, 1], action [T, N] int32, adv [T, N] (held constant); kl_coef scalar.
+    aux: nll, kl, kl_term, entropy.
+    """
+    a = cfg.agent
+    probs, cov = actor_moments(actor, params, obs)
+    probs, cov, action, adv = _flat(probs), _flat(cov), _flat(action), _flat(adv)
     if a.kind == "det":
         loss, aux = losses.det_actor_loss(probs, action, adv, entropy_coef=a.entropy_coef)
         nll = -jnp.mean(losses.log_prob(probs, action))
-        return loss, {"nll": nll, "kl": jnp.float32(0.0), "entropy": aux["entropy"]}
+        zero = jnp.float32(0.0)
+        return loss, {"nll": nll, "kl": zero, "kl_term": zero, "entropy": aux["entropy"]}
     kl = variational.kl(params, form=a.kl_form)
     if a.loss == "paper":
-        loss, aux = losses.bayes_actor_loss(probs, cov, action, adv, kl, kl_weight=a.kl_weight,
+        loss, aux = losses.bayes_actor_loss(probs, cov, action, adv, kl, kl_weight=kl_coef,
                                             kl_mode=a.kl_mode)
     else:
-        loss, aux = losses.authors_actor_loss(probs, cov, action, adv, kl, kl_weight=a.kl_weight)
+        loss, aux = losses.authors_actor_loss(probs, cov, action, adv, kl, kl_weight=kl_coef)
     loss = loss - a.entropy_coef * aux["entropy"]
-    return loss, {"nll": aux["nll"], "kl": kl, "entropy": aux["entropy"]}
+    return loss, {"nll": aux["nll"], "kl": kl, "kl_term": aux["kl_term"],
+                  "entropy": aux["entropy"]}
 
 
 # --------------------------------------------------------------------------------------------
 # update
 
 
-def actor_grads(cfg: Config, actor, params, obs, action, adv, key):
-    """((loss, aux), grads) of ``actor_objective`` over the batch [B, ...].
+def actor_grads(cfg: Config, actor, params, obs, action, adv, kl_coef):
+    """((loss, aux), grads) of ``actor_objective`` over a rollout [T, N, ...].
 
-    With ``agent.actor_microbatches = M > 1`` the batch is split into M equal parts whose
-    gradients are averaged (lax.scan: 1/M of the activation memory); batch-norm statistics are
-    then per part.
+    With ``agent.actor_microbatches = M > 1`` the T steps are split into M parts of T/M whole
+    steps whose gradients are averaged (lax.scan: 1/M of the activation memory). Each part holds
+    all N envs of its steps, so batch norm sees what it saw when acting and the result equals
+    the unsplit gradient.
     """
     m = cfg.agent.actor_microbatches
 
-    def grad_of(obs, action, adv, key):
+    def grad_of(obs, action, adv):
         return jax.value_and_grad(
-            lambda p: actor_objective(cfg, actor, p, obs, action, adv, key), has_aux=True)(params)
+            lambda p: actor_objective(cfg, actor, p, obs, action, adv, kl_coef),
+            has_aux=True)(params)
 
     if m == 1:
-        return grad_of(obs, action, adv, key)
+        return grad_of(obs, action, adv)
     split = lambda x: x.reshape((m, x.shape[0] // m) + x.shape[1:])  # noqa: E731
-    parts = (split(obs), split(action), split(adv), jax.random.split(key, m))
+    parts = (split(obs), split(action), split(adv))
     shapes = jax.eval_shape(grad_of, *(x[0] for x in parts))
     zero = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
@@ -215,6 +261,27 @@ def actor_grads(cfg: Config, actor, params, obs, action, adv, key):
         return jax.tree.map(lambda a, b: a + b / m, acc, out), None
 
     return jax.lax.scan(body, zero, parts)[0]
+
+
+def _all_finite(*trees) -> jax.Array:
+    """True when every floating leaf of the trees is finite (bool scalar)."""
+    ok = jnp.bool_(True)
+    for leaf in jax.tree.leaves(trees):
+        if jnp.issubdtype(leaf.dtype, jnp.inexact):
+            ok = ok & jnp.all(jnp.isfinite(leaf))
+    return ok
+
+
+def _keep_if(ok, new, old):
+    """``new`` where ``ok`` (bool scalar) else ``old``, leaf by leaf."""
+    return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
+
+
+def chosen_variance_stats(chosen_var) -> dict:
+    """Distribution of the chosen action's predicted variance over a rollout [T, N]."""
+    v = chosen_var.reshape(-1)
+    return {"chosen_var_median": jnp.median(v), "chosen_var_p90": jnp.quantile(v, 0.9),
+            "chosen_var_max": jnp.max(v)}
 
 
 def _episode_stats(stats: dict, traj: Transition, ema: float, num_envs: int):
@@ -253,31 +320,41 @@ def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx):
     """update(ts) -> (ts, metrics {name: scalar}, trace {env-0 arrays}); pure and jit-able."""
     a = cfg.agent
     rollout = make_rollout(cfg, env, actor, critic)
+    kl_coef_of = make_kl_coef(cfg)
 
     def update(ts: TrainState):
-        key, k_roll, k_loss = jax.random.split(ts.key, 3)
+        key, k_roll, _ = jax.random.split(ts.key, 3)  # (third: the old loss key, unused)
         env_state, obs, traj = rollout(ts.actor_params, ts.critic_params, ts.env_state,
                                        ts.obs, k_roll)
         flat_obs = _flat(traj.obs)
-        targets = _flat(_targets(cfg, traj))
+        targets = _targets(cfg, traj)
+        kl_coef = kl_coef_of(ts.update)
 
         # Critic first: its forward pass also gives V(s_t) for the advantages.
         (c_loss, values), c_grads = jax.value_and_grad(
-            lambda p: critic_loss(cfg, critic, p, flat_obs, targets), has_aux=True
-        )(ts.critic_params)
-        adv = targets - jax.lax.stop_gradient(values)
+            lambda p: critic_loss(cfg, critic, p, flat_obs, _flat(targets), kl_coef),
+            has_aux=True)(ts.critic_params)
+        adv = targets - jax.lax.stop_gradient(values).reshape(targets.shape)
         if a.normalize_advantages:
             adv = returns.standardise(adv)
-        (a_loss, aux), a_grads = actor_grads(cfg, actor, ts.actor_params, flat_obs,
-                                             _flat(traj.action), adv, k_loss)
+        (a_loss, aux), a_grads = actor_grads(cfg, actor, ts.actor_params, traj.obs,
+                                             traj.action, adv, kl_coef)
 
         a_upd, actor_opt = actor_tx.update(a_grads, ts.actor_opt, ts.actor_params)
         c_upd, critic_opt = critic_tx.update(c_grads, ts.critic_opt, ts.critic_params)
+        # A non-finite loss or gradient would poison the parameters and Adam's moments for
+        # good: skip the step (the rollout still happened) and count it.
+        finite = _all_finite(a_loss, c_loss, a_grads, c_grads, a_upd, c_upd)
         stats = _episode_stats(ts.stats, traj, cfg.log.moving_average, cfg.train.num_envs)
-        new = TrainState(actor_params=optax.apply_updates(ts.actor_params, a_upd),
-                         critic_params=optax.apply_updates(ts.critic_params, c_upd),
-                         actor_opt=actor_opt, critic_opt=critic_opt, env_state=env_state,
-                         obs=obs, key=key, update=ts.update + 1, stats=stats)
+        stats["nonfinite_updates"] = ts.stats["nonfinite_updates"] + (~finite).astype(jnp.int32)
+        new = TrainState(
+            actor_params=_keep_if(finite, optax.apply_updates(ts.actor_params, a_upd),
+                                  ts.actor_params),
+            critic_params=_keep_if(finite, optax.apply_updates(ts.critic_params, c_upd),
+                                   ts.critic_params),
+            actor_opt=_keep_if(finite, actor_opt, ts.actor_opt),
+            critic_opt=_keep_if(finite, critic_opt, ts.critic_opt), env_state=env_state,
+            obs=obs, key=key, update=ts.update + 1, stats=stats)
         metrics = {
             "update": new.update.astype(jnp.float32),
             "env_steps": new.update.astype(jnp.float32) * cfg.steps_per_update,
@@ -287,7 +364,10 @@ def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx):
             "episodes": stats["episodes"].astype(jnp.float32),
             "reward_per_step": jnp.mean(traj.reward),
             "actor_loss": a_loss, "critic_loss": c_loss, "nll": aux["nll"], "kl": aux["kl"],
+            "kl_term": aux["kl_term"], "kl_coef": kl_coef,
+            "nonfinite_updates": stats["nonfinite_updates"].astype(jnp.float32),
             "entropy": aux["entropy"], "action_variance": jnp.mean(traj.chosen_var),
+            **chosen_variance_stats(traj.chosen_var),
             "override_rate": jnp.mean(traj.overridden.astype(jnp.float32)),
             "collision_rate": jnp.mean(traj.collision.astype(jnp.float32)),
             "value_mean": jnp.mean(values), "advantage_mean": jnp.mean(adv),

@@ -64,9 +64,15 @@ class AgentConfig:
     actor_batch_norm: bool = _spec(True, doc="batch norm after every actor conv (authors)")
     actor_init_std: float = _spec(0.05, lo=0.0, lo_open=True, doc="std of the weight-mean init")
     actor_rho_init: float = _spec(-6.9, doc="initial rho (variance softplus(rho)) of Bayes layers")
-    actor_microbatches: int = _spec(1, lo=1, doc="split the actor's T*N batch into this many "
-                                    "gradient-accumulated parts (memory; batch-norm per part)")
-    kl_weight: float = _spec(1e-3, lo=0.0, doc="weight of the KL term (Bayes)")
+    actor_microbatches: int = _spec(1, lo=1, doc="split the update's T rollout steps into this "
+                                    "many gradient-accumulated parts (memory); must divide T")
+    softmax_moments: str = _spec("taylor", choices=("taylor", "mean_field"),
+                                 doc="Bayes actor softmax moments: first-order (paper) or "
+                                 "mean-field (variances bounded by p(1-p))")
+    kl_scale: str = _spec("per_datum", choices=("per_datum", "authors"),
+                          doc="KL term: KL / transitions seen so far (per-datum ELBO) or "
+                          "the authors' 1e-3 * KL; either times kl_weight")
+    kl_weight: float = _spec(1.0, lo=0.0, doc="extra factor on the scaled KL term (Bayes)")
     kl_mode: str = _spec("once", choices=("once", "literal"),
                          doc="paper loss: KL once, or inside the advantage weight (Eq. 2)")
     kl_form: str = _spec("closed", choices=("closed", "authors"),
@@ -247,10 +253,10 @@ def from_dict(data: dict) -> Config:
     sections = {name: _section(name, cls, data.get(name, {}))
                 for name, cls in _SECTION_TYPES.items()}
     cfg = Config(**sections)
-    batch = cfg.train.num_envs * cfg.agent.rollout_steps
-    if batch % cfg.agent.actor_microbatches:
-        raise UserError(f"agent.actor_microbatches: must divide num_envs * rollout_steps "
-                        f"({batch}), got {cfg.agent.actor_microbatches}")
+    if cfg.agent.rollout_steps % cfg.agent.actor_microbatches:
+        # Parts are whole rollout steps, so batch norm sees the same N envs as when acting.
+        raise UserError(f"agent.actor_microbatches: must divide agent.rollout_steps "
+                        f"({cfg.agent.rollout_steps}), got {cfg.agent.actor_microbatches}")
     if cfg.log.segment_updates < cfg.log.every_updates:
         raise UserError("log.segment_updates: must be >= log.every_updates "
                         f"({cfg.log.every_updates}), got {cfg.log.segment_updates}")

@@ -4,7 +4,8 @@ Layouts (``make_actor(layout=...)``), input [B, 32, 32, 1]:
 - "authors" (their TF code, DESIGN §5.2): 10 convs, channels [32,32,32,32,64,64,64,128,128,128],
   kernels [5,3,3,3,3,3,3,3,3,1], no biases; conv1 VALID (32→28), the rest SAME; each conv is
   followed by ELU then batch norm; 2×2/2 SAME max-pools after convs 1,3,5,7,9 (28→14→7→4→2→1);
-  dropout 0.2 after pools 2–5; conv10 gives 1×1×128; Bayesian FC 128→3; softmax.
+  dropout 0.2 after pools 2–5; conv10 gives 1×1×128; Bayesian FC 128→3; softmax (first-order
+  moments by default, or the bounded mean-field moments: ``softmax="mean_field"``).
 - "paper" (the paper's text): 3×32 5×5, 3×64 3×3, 3×128 1×1, FC. The text names no pooling;
   we pool 2×2/2 SAME after each group (after convs 3, 6, 9: 28→14→7→4), conv1 VALID, ELU + batch
   norm after every conv, dropout 0.2 after pools 2 and 3, FC 4·4·128 → 3.
@@ -66,6 +67,7 @@ class ActorConfig:
     mean_std: float = 0.05
     rho_init: float = -6.9
     fuse: bool = False  # True: one grouped conv for the mean and the W̄² variance term
+    softmax: str = "taylor"  # moments of the softmax: a key of gaussian.SOFTMAX_MOMENTS
     obs_shape: tuple[int, int, int] = OBS_SHAPE
 
 
@@ -219,7 +221,7 @@ def actor_forward(cfg: ActorConfig, params, obs, *, bayes: bool, key=None, train
     if bayes:
         v = v.reshape(v.shape[0], -1)
         logit_m, logit_cov = gaussian.dense_cov(m, v, fc["mean"], variational.variance(fc))
-        out = gaussian.softmax(logit_m, logit_cov)
+        out = gaussian.SOFTMAX_MOMENTS[cfg.softmax](logit_m, logit_cov)
     else:
         p = jax.nn.softmax(m @ fc["w"], axis=-1)
         out = (p, jnp.zeros(p.shape + p.shape[-1:], p.dtype))
@@ -233,7 +235,9 @@ def make_actor(kind="bayes", layout="authors", **opts) -> Network:
       kind: "bayes" (moment propagation) or "det" (plain weights, zero covariance).
       layout: "authors" or "paper" (module docstring).
       **opts: ActorConfig fields (activation, batch_norm, bn_eps, variance, mean_std, rho_init,
-        fuse, num_actions), plus ``channels`` (per-conv widths, e.g. narrower for tests).
+        fuse, softmax ("taylor": the paper's first-order moments; "mean_field": bounded
+        variances, ``gaussian.softmax_mean_field``), num_actions), plus ``channels``
+        (per-conv widths, e.g. narrower for tests).
     """
     if kind not in ("bayes", "det"):
         raise ValueError(f"kind: must be 'bayes' or 'det', got {kind!r}")
@@ -242,6 +246,9 @@ def make_actor(kind="bayes", layout="authors", **opts) -> Network:
     cfg = _replace(ActorConfig(convs=convs), opts, "make_actor")
     if cfg.variance not in variational.VARIANCE_MODES:
         raise ValueError(f"variance: must be one of {variational.VARIANCE_MODES}")
+    if cfg.softmax not in gaussian.SOFTMAX_MOMENTS:
+        raise ValueError(f"softmax: must be one of {tuple(gaussian.SOFTMAX_MOMENTS)}, "
+                         f"got {cfg.softmax!r}")
     bayes = kind == "bayes"
 
     def init(key):

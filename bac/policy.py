@@ -15,6 +15,15 @@ def normalise(probs_mean):
     return p / jnp.sum(p, axis=-1, keepdims=True)
 
 
+def chosen_variance(probs_cov, action):
+    """Predicted variance of the chosen action's probability: diag(cov)[a], [B].
+
+    probs_cov [B, A, A], action [B] int. Shared by training metrics and evaluation.
+    """
+    var = jnp.diagonal(probs_cov, axis1=-2, axis2=-1)
+    return jnp.take_along_axis(var, action[:, None].astype(jnp.int32), axis=-1)[:, 0]
+
+
 def select_action(key, probs_mean, probs_cov, mode="sample", uncertainty_override=False,
                   threshold=0.3):
     """Pick one action per row.
@@ -40,7 +49,7 @@ def select_action(key, probs_mean, probs_cov, mode="sample", uncertainty_overrid
     if not uncertainty_override:
         return action, jnp.zeros(action.shape, bool)
     var = jnp.diagonal(probs_cov, axis1=-2, axis2=-1)
-    chosen_var = jnp.take_along_axis(var, action[:, None], axis=-1)[:, 0]
+    chosen_var = chosen_variance(probs_cov, action)
     safest = jnp.argmin(var, axis=-1).astype(jnp.int32)
     safest_var = jnp.min(var, axis=-1)
     overridden = (chosen_var > threshold) & (safest_var < threshold)

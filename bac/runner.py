@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import signal
 import time
+import warnings
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -49,7 +50,7 @@ def build_networks(cfg: Config):
 
     a = cfg.agent
     opts = {"batch_norm": a.actor_batch_norm, "mean_std": a.actor_init_std,
-            "rho_init": a.actor_rho_init}
+            "rho_init": a.actor_rho_init, "softmax": a.softmax_moments}
     if a.actor_channels:
         opts["channels"] = a.actor_channels
     try:
@@ -275,6 +276,9 @@ def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after):
     logs: list[RunLog] = []
     main = parallel.is_main_process()  # other processes compute but write nothing
     progress = Progress(total, done, cfg.steps_per_update * n_seeds, quiet or not main)
+    counts = ts.stats.get("nonfinite_updates") if isinstance(ts.stats, dict) else None
+    nonfinite = ([0] * n_seeds if counts is None
+                 else [int(c) for c in np.asarray(parallel.to_host(counts))])
     try:
         with _StopFlag() as stop:
             logs = [None] * len(dirs) if main else []  # opened once metric names are known
@@ -288,6 +292,9 @@ def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after):
                     logs = _open_logs(cfg, dirs, metrics, meta, resume, done,
                                       getattr(comp.env, "control_dt", 0.1),
                                       getattr(getattr(comp.env, "mapper", None), "geometry", None))
+                if "nonfinite_updates" in metrics:
+                    nonfinite = _warn_nonfinite(metrics, nonfinite, logs if main else [],
+                                                progress)
                 walls = _walls(comp, ts.env_state, n_seeds)
                 for i, lg in enumerate(logs if main else []):
                     lg.record(_seed_slice(metrics, i), _seed_slice(trace, i), walls[i],
@@ -316,6 +323,23 @@ def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after):
             if lg is not None:
                 lg.close()
     return ts
+
+
+def _warn_nonfinite(metrics, seen: list[int], logs, progress) -> list[int]:
+    """Warn (stderr, progress line, each seed's MCAP /log) when a chunk skipped non-finite
+    updates; ``seen`` is the cumulative count per seed before the chunk. Returns the new counts."""
+    counts = np.asarray(metrics["nonfinite_updates"])  # [S, U], cumulative
+    now = [int(c) for c in counts[:, -1]]
+    for i, (before, after) in enumerate(zip(seen, now, strict=True)):
+        if after > before:
+            msg = (f"seed {i}: skipped {after - before} update(s) with a non-finite loss or "
+                   f"gradient in updates up to {int(metrics['update'][i][-1])} "
+                   f"({after} in total); parameters kept")
+            warnings.warn(msg, RuntimeWarning, stacklevel=2)
+            progress.write("warning: " + msg)
+            if i < len(logs) and logs[i] is not None:
+                logs[i].log(int(metrics["update"][i][-1]), msg, "warning")
+    return now
 
 
 def _open_logs(cfg, dirs, metrics, meta, resume, done, dt_s, map_geometry=None) -> list[RunLog]:

@@ -339,3 +339,62 @@ def test_check_grads():
         check_grads(gaussian.dense_cov, (dm, dv, dw, dwv), **kw)
         a = f64(3, 3, 3)
         check_grads(gaussian.softmax, (f64(3, 3), np.einsum("bij,bkj->bik", a, a)), **kw)
+
+
+# ----------------------------------------------------------------------------- mean-field softmax
+
+
+def _softmax_mc(m, s, n=100_000, seed=0):
+    """Monte Carlo mean and variance of softmax(z), z ~ N(m, s) (numpy, float64)."""
+    z = np.random.default_rng(seed).multivariate_normal(m, s, size=n)
+    p = np.exp(z - z.max(1, keepdims=True))
+    p /= p.sum(1, keepdims=True)
+    return p.mean(0), p.var(0)
+
+
+@pytest.mark.parametrize("scale", [0.3, 1.0, 3.0, 10.0, 30.0])
+def test_softmax_mean_field_bounded_and_close_to_monte_carlo(scale):
+    """Tolerances (3 actions, |m| ≤ 3, logit std 0.3–30, correlated logits): mean within 0.1
+    and variance within 0.05 (absolute) of Monte Carlo (1e5 draws: MC se ≤ 0.002), variance
+    ≤ p(1 − p) always. The first-order Taylor fails the variance test from scale 3 on (its
+    variances exceed 1 while no probability's can exceed 0.25)."""
+    rng = np.random.default_rng(int(scale * 10))
+    taylor_err = []
+    for i in range(4):
+        m = rng.uniform(-3, 3, 3)
+        b = rng.standard_normal((3, 3))
+        s = scale**2 * (0.5 * np.eye(3) + 0.5 * b @ b.T / 3)
+        p, cov = gaussian.softmax_mean_field(jnp.asarray(m, jnp.float32),
+                                             jnp.asarray(s, jnp.float32))
+        p, cov = np.asarray(p, np.float64), np.asarray(cov, np.float64)
+        var = np.diag(cov)
+        assert np.all(var <= p * (1 - p) + 1e-7) and np.all(var >= 0)
+        np.testing.assert_allclose(p.sum(), 1.0, atol=1e-6)
+        assert np.all(np.linalg.eigvalsh(cov) >= -1e-6 * max(var.max(), 1e-12))
+        mc_p, mc_v = _softmax_mc(m, s, seed=i)
+        np.testing.assert_allclose(p, mc_p, atol=0.1)
+        np.testing.assert_allclose(var, mc_v, atol=0.05)
+        _, tc = gaussian.softmax(jnp.asarray(m, jnp.float32), jnp.asarray(s, jnp.float32))
+        taylor_err.append(np.max(np.abs(np.diag(np.asarray(tc)) - mc_v)))
+    if scale >= 3:
+        assert max(taylor_err) > 0.05  # the test can tell the two approximations apart
+
+
+def test_softmax_mean_field_limits_and_gradients():
+    """Small covariance: the mean-field moments approach the first-order ones; huge: each
+    variance tends to its Bernoulli bound p(1 − p). Gradients finite in float32 at both ends."""
+    m = jnp.array([[0.5, -0.2, 1.0]], jnp.float32)
+    a = jnp.asarray(RNG.standard_normal((3, 3)), jnp.float32)
+    s = a @ a.T + 0.1 * jnp.eye(3)
+    pt, ct = gaussian.softmax(m, 1e-6 * s)
+    pm, cm = gaussian.softmax_mean_field(m, 1e-6 * s)
+    _close(pm, pt, rtol=1e-4, atol=1e-6)
+    _close(cm, ct, rtol=2e-2, atol=1e-10)
+    pm, cm = gaussian.softmax_mean_field(m, 1e8 * s)
+    v = np.diag(np.asarray(cm[0]))
+    bound = np.asarray(pm[0]) * (1 - np.asarray(pm[0]))
+    np.testing.assert_allclose(v, bound, rtol=1e-2)
+    for c in (1e-6 * s, s, 1e8 * s, jnp.zeros((1, 3, 3))):
+        g = jax.grad(lambda mm, cc: jnp.sum(gaussian.softmax_mean_field(mm, cc)[1]) + jnp.sum(
+            gaussian.softmax_mean_field(mm, cc)[0] ** 2), argnums=(0, 1))(m, c)
+        assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
