@@ -2,6 +2,7 @@
 
     python experiments/check_uncertainty.py                 # authors' layout, 10k samples
     python experiments/check_uncertainty.py --samples 2000 --levels 1e-3
+    python experiments/check_uncertainty.py --softmax taylor,mean_field   # the two softmaxes
 
 For a batch of observations, the actor's propagated predictive mean and variance of the action
 probabilities are compared with Monte Carlo over posterior weight samples (each sample is a
@@ -9,7 +10,9 @@ deterministic network). Batch norm: "frozen" uses, for every weight sample, the 
 of the mean pass (the model that moment propagation assumes, isolating the first-order Taylor and
 mean-field errors); "live" lets every weight sample use its own batch statistics (the stochastic
 network the posterior actually defines). Levels are posterior variances σ² (ρ = softplus⁻¹(σ²));
-"authors" means ρ = −6.9 (σ² ≈ 1e-3).
+"authors" means ρ = −6.9 (σ² ≈ 1e-3). ``--softmax`` lists the softmax moment approximations to
+compare against the same Monte Carlo draws: "taylor" (the paper's first order) and "mean_field"
+(``bac.gaussian.softmax_mean_field``, variances bounded by p(1 − p)).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bac import networks, variational
+from bac import gaussian, networks, variational
 
 
 def parse_args(argv=None):
@@ -35,7 +38,12 @@ def parse_args(argv=None):
     p.add_argument("--bn", default="frozen,live", help="comma-separated: frozen, live")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rows", type=int, default=6, help="observations shown in detail")
+    p.add_argument("--softmax", default="taylor,mean_field",
+                   help="comma-separated softmax moments: taylor, mean_field")
     args = p.parse_args(argv)
+    for name in args.softmax.split(","):
+        if name not in gaussian.SOFTMAX_MOMENTS:
+            raise SystemExit(f"--softmax: unknown {name!r} ({', '.join(gaussian.SOFTMAX_MOMENTS)})")
     for mode in args.bn.split(","):
         if mode not in ("frozen", "live"):
             raise SystemExit(f"--bn: unknown mode {mode!r} (frozen, live)")
@@ -92,40 +100,49 @@ def main(argv=None) -> int:
     print(f"layout={args.layout} samples={args.samples} batch={args.batch} "
           f"device={jax.devices()[0].platform}")
     summary = []
+    variants = args.softmax.split(",")
     for level in args.levels.split(","):
         rho = -6.9 if level == "authors" else variational.softplus_inverse(float(level))
-        net = networks.make_actor("bayes", args.layout, rho_init=rho)
-        params = net.init(k_init)
+        nets = {v: networks.make_actor("bayes", args.layout, rho_init=rho, softmax=v)
+                for v in variants}
+        params = nets[variants[0]].init(k_init)  # the softmax choice does not change params
         var_w = float(jax.nn.softplus(rho))
-        p, cov, stats = networks.actor_forward(net.config, params, obs, bayes=True,
-                                               return_bn_stats=True)
-        p = np.asarray(p, np.float64)
-        v = np.asarray(jnp.diagonal(cov, axis1=1, axis2=2), np.float64)
+        props = {}
+        for v, net in nets.items():
+            p, cov, stats = networks.actor_forward(net.config, params, obs, bayes=True,
+                                                   return_bn_stats=True)
+            props[v] = (np.asarray(p, np.float64),
+                        np.asarray(jnp.diagonal(cov, axis1=1, axis2=2), np.float64))
+        cfg0 = nets[variants[0]].config
         for mode in args.bn.split(","):
             t0 = time.time()
-            mc_p, mc_v = monte_carlo(net.config, params, obs, k_mc, args.samples, args.chunk,
+            mc_p, mc_v = monte_carlo(cfg0, params, obs, k_mc, args.samples, args.chunk,
                                      stats if mode == "frozen" else None)
             dt = time.time() - t0
-            e_mean, ratio = rel(p, mc_p), v / np.maximum(mc_v, 1e-30)
-            # Standard error of the MC mean: sqrt(var / n).
-            se = np.sqrt(mc_v / args.samples)
-            print(f"\nσ²_w = {var_w:.3g} (rho {rho:.2f}), batch norm {mode}, MC {dt:.0f} s")
-            print(f"{'obs':>3} {'act':>3} | {'p prop':>8} {'p MC':>8} {'rel err':>8} | "
-                  f"{'var prop':>10} {'var MC':>10} {'prop/MC':>8}")
-            for i in range(min(args.rows, args.batch)):
-                for a in range(p.shape[1]):
-                    print(f"{i:>3} {a:>3} | {p[i, a]:>8.4f} {mc_p[i, a]:>8.4f} "
-                          f"{e_mean[i, a]:>8.3f} | {v[i, a]:>10.3e} {mc_v[i, a]:>10.3e} "
-                          f"{ratio[i, a]:>8.3g}")
-            summary.append((var_w, mode, np.median(e_mean), np.max(e_mean),
-                            np.median(ratio), np.min(ratio), np.max(ratio),
-                            np.median(v), np.median(mc_v), np.max(se)))
-    print("\nsummary over all observations × actions")
-    print(f"{'σ²_w':>8} {'BN':>6} | {'mean rel err med':>16} {'max':>7} | {'var prop/MC med':>15} "
-          f"{'min':>8} {'max':>8} | {'var prop med':>12} {'var MC med':>10} | {'MC se(p)':>8}")
-    for row in summary:
-        print(f"{row[0]:>8.3g} {row[1]:>6} | {row[2]:>16.3g} {row[3]:>7.3g} | {row[4]:>15.3g} "
-              f"{row[5]:>8.3g} {row[6]:>8.3g} | {row[7]:>12.3e} {row[8]:>10.3e} | {row[9]:>8.2e}")
+            se = np.sqrt(mc_v / args.samples)  # standard error of the MC mean
+            for v, (p, var) in props.items():
+                e_mean, ratio = rel(p, mc_p), var / np.maximum(mc_v, 1e-30)
+                print(f"\nσ²_w = {var_w:.3g} (rho {rho:.2f}), batch norm {mode}, softmax {v}, "
+                      f"MC {dt:.0f} s")
+                print(f"{'obs':>3} {'act':>3} | {'p prop':>8} {'p MC':>8} {'rel err':>8} | "
+                      f"{'var prop':>10} {'var MC':>10} {'prop/MC':>8}")
+                for i in range(min(args.rows, args.batch)):
+                    for a in range(p.shape[1]):
+                        print(f"{i:>3} {a:>3} | {p[i, a]:>8.4f} {mc_p[i, a]:>8.4f} "
+                              f"{e_mean[i, a]:>8.3f} | {var[i, a]:>10.3e} {mc_v[i, a]:>10.3e} "
+                              f"{ratio[i, a]:>8.3g}")
+                summary.append((var_w, mode, v, np.median(e_mean), np.max(np.abs(p - mc_p)),
+                                np.median(ratio), np.min(ratio), np.max(ratio),
+                                np.max(np.abs(var - mc_v)), np.median(var), np.median(mc_v),
+                                np.max(var), np.max(se)))
+    print("\nsummary over all observations × actions (a probability's variance is ≤ 0.25)")
+    print(f"{'σ²_w':>8} {'BN':>6} {'softmax':>10} | {'mean rel err med':>16} {'max |Δp|':>8} | "
+          f"{'var prop/MC med':>15} {'min':>8} {'max':>8} {'max |Δvar|':>10} | "
+          f"{'var prop med':>12} {'var MC med':>10} {'var prop max':>12} | {'MC se(p)':>8}")
+    for r in summary:
+        print(f"{r[0]:>8.3g} {r[1]:>6} {r[2]:>10} | {r[3]:>16.3g} {r[4]:>8.3g} | {r[5]:>15.3g} "
+              f"{r[6]:>8.3g} {r[7]:>8.3g} {r[8]:>10.3g} | {r[9]:>12.3e} {r[10]:>10.3e} "
+              f"{r[11]:>12.3e} | {r[12]:>8.2e}")
     return 0
 
 

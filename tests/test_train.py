@@ -190,20 +190,21 @@ def test_seeds_write_one_run_dir_each_and_resume_in_process(tmp_path):
 
 
 def test_actor_microbatches_average_to_the_full_batch_gradient():
-    """Without batch-norm, M equal microbatches give the full-batch gradient (mean loss)."""
-    cfg1 = config.load(None, ["agent.kind=det", "train.num_envs=4", "agent.rollout_steps=5"])
-    cfg2 = config.load(None, ["agent.kind=det", "train.num_envs=4", "agent.rollout_steps=5",
+    """M equal microbatches of whole rollout steps give the full-batch gradient (mean loss)."""
+    cfg1 = config.load(None, ["agent.kind=det", "train.num_envs=5", "agent.rollout_steps=4"])
+    cfg2 = config.load(None, ["agent.kind=det", "train.num_envs=5", "agent.rollout_steps=4",
                               "agent.actor_microbatches=4"])
     net = LinearNet(3)
     params = net.init(jax.random.PRNGKey(0))
-    obs = jax.random.uniform(jax.random.PRNGKey(1), (20, 32, 32, 1))
-    action = jax.random.randint(jax.random.PRNGKey(2), (20,), 0, 3)
-    adv = jax.random.normal(jax.random.PRNGKey(3), (20,))
-    (l1, _), g1 = a2c.actor_grads(cfg1, net, params, obs, action, adv, jax.random.PRNGKey(4))
-    (l2, _), g2 = a2c.actor_grads(cfg2, net, params, obs, action, adv, jax.random.PRNGKey(4))
+    obs = jax.random.uniform(jax.random.PRNGKey(1), (4, 5, 32, 32, 1))
+    action = jax.random.randint(jax.random.PRNGKey(2), (4, 5), 0, 3)
+    adv = jax.random.normal(jax.random.PRNGKey(3), (4, 5))
+    coef = jnp.float32(0.0)
+    (l1, _), g1 = a2c.actor_grads(cfg1, net, params, obs, action, adv, coef)
+    (l2, _), g2 = a2c.actor_grads(cfg2, net, params, obs, action, adv, coef)
     assert float(l1) == pytest.approx(float(l2), rel=1e-5)
     for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
     with pytest.raises(ValueError, match="actor_microbatches"):
         config.load(None, ["train.num_envs=4", "agent.rollout_steps=5",
-                           "agent.actor_microbatches=3"])
+                           "agent.actor_microbatches=2"])

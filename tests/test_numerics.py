@@ -1,0 +1,241 @@
+"""Issue 12 §1, §2, §6: NLL numerics with the batch-norm actor, non-finite updates skipped, one
+policy for acting and learning, the KL term's scale."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bac import a2c, config, losses, networks, runner, variational
+
+QUARTER = [8, 8, 8, 8, 16, 16, 16, 32, 32, 32]  # the authors' layout at a quarter of the width
+
+
+def _near_identical(key, n=8):
+    """n copies of one depth ramp with 1e-3 pixel noise: batch norm sees almost no spread."""
+    base = jnp.linspace(0.2, 0.8, 32)[None, :, None] * jnp.ones((32, 32, 1))
+    return base[None] + 1e-3 * jax.random.normal(key, (n, 32, 32, 1))
+
+
+def _naive_nll(y, mean, cov, jitter=1e-3):
+    """The former NLL: float32 Cholesky of cov + jitter·I in all n dimensions."""
+    s = cov + jitter * jnp.eye(mean.shape[-1])
+    chol = jnp.linalg.cholesky(s)
+    z = jax.scipy.linalg.solve_triangular(chol, (y - mean)[..., None], lower=True)[..., 0]
+    return 0.5 * (jnp.sum(z * z, -1) + 2 * jnp.sum(jnp.log(jnp.diagonal(chol, 0, -2, -1)), -1))
+
+
+def test_near_identical_images_give_finite_loss_and_gradients():
+    """Authors' batch-norm layout at init, 8 near-identical images: the propagated covariance is
+    ~1e5 and numerically indefinite, so the former NLL is NaN; the training loss and its
+    gradient with respect to every parameter are finite."""
+    cfg = config.load(None, ["agent.kind=bayes", "agent.loss=paper"])
+    actor = networks.make_actor("bayes", "authors", channels=QUARTER)
+    params = actor.init(jax.random.PRNGKey(0))
+    obs = _near_identical(jax.random.PRNGKey(1))
+    action = jnp.array([0, 1, 2, 0, 1, 2, 0, 1], jnp.int32)
+    p, cov = actor.apply(params, obs)
+    assert float(jnp.max(jnp.diagonal(cov, axis1=1, axis2=2))) > 1e4
+    y = jax.nn.one_hot(action, 3)
+    assert not np.all(np.isfinite(np.asarray(_naive_nll(y, p, cov))))  # the case is hard
+    adv = jnp.linspace(-1.0, 1.0, 8)
+    (loss, aux), grads = jax.value_and_grad(
+        lambda prm: a2c.actor_objective(cfg, actor, prm, obs[None], action[None], adv[None],
+                                        jnp.float32(1e-5)), has_aux=True)(params)
+    assert np.isfinite(float(loss)) and np.isfinite(float(aux["nll"]))
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
+
+
+def test_simplex_nll_matches_float64_reference_at_huge_scale():
+    """Softmax covariances of scale 1e6 in float32 against the full-dimensional jittered NLL in
+    float64 (numpy, exact enough there): equal within 1e-3 relative."""
+    rng = np.random.default_rng(3)
+    logits = rng.standard_normal((64, 3))
+    p = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
+    jac = np.einsum("bi,ij->bij", p, np.eye(3)) - np.einsum("bi,bj->bij", p, p)
+    a = rng.standard_normal((64, 3, 3))
+    cov = 1e7 * np.einsum("bij,bjk,blk->bil", jac, a @ np.swapaxes(a, 1, 2), jac)
+    actions = rng.integers(0, 3, 64)
+    r = np.eye(3)[actions] - p
+    s = cov + 1e-3 * np.eye(3)
+    want = 0.5 * (np.einsum("bi,bi->b", r, np.linalg.solve(s, r[..., None])[..., 0])
+                  + np.linalg.slogdet(s)[1])
+    got = losses.action_nll(jnp.asarray(p, jnp.float32), jnp.asarray(cov, jnp.float32),
+                            jnp.asarray(actions))
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-3)
+    assert not np.all(np.isfinite(np.asarray(_naive_nll(
+        jnp.asarray(np.eye(3)[actions], jnp.float32), jnp.asarray(p, jnp.float32),
+        jnp.asarray(cov, jnp.float32)))))
+
+
+# ------------------------------------------------------------------------------ KL scale
+
+
+def test_kl_term_is_on_the_scale_of_the_nll_at_init():
+    """The real authors' layout at init: KL ≈ 1e6 nats. Per datum (the default) at the paper's
+    batch (4096 envs × 16 steps) the KL term is within 10× of the mean NLL on a small batch;
+    the authors' 1e-3·KL is more than 30× it."""
+    cfg = config.load("experiments/paper_bayes.toml")
+    assert cfg.agent.kl_scale == "per_datum"
+    actor = networks.make_actor("bayes", "authors")
+    params = actor.init(jax.random.PRNGKey(0))
+    kl = float(variational.kl(params))
+    assert kl > 1e5
+    obs = jax.random.uniform(jax.random.PRNGKey(2), (16, 32, 32, 1))
+    p, cov = actor.apply(params, obs)
+    nll = float(jnp.mean(losses.action_nll(p, cov, jnp.arange(16) % 3)))
+    coef = float(a2c.make_kl_coef(cfg)(jnp.int32(0)))
+    assert coef == pytest.approx(1.0 / (4096 * 16))
+    assert 0.1 < coef * kl / abs(nll) < 10.0, (coef * kl, nll)
+    authors = config.load("experiments/paper_bayes.toml", ["agent.kl_scale=authors"])
+    assert float(a2c.make_kl_coef(authors)(jnp.int32(5))) == pytest.approx(1e-3)
+    assert 1e-3 * kl > 30 * abs(nll)
+    # Per datum, the divisor is every transition seen so far, this update's included.
+    assert float(a2c.make_kl_coef(cfg)(jnp.int32(9))) == pytest.approx(1.0 / (10 * 4096 * 16))
+
+
+# ------------------------------------------------------------------------------ one policy
+
+
+@dataclasses.dataclass(frozen=True)
+class NoiseEnv:
+    """Every step shows a fresh random image; reward 1 for action 0; episodes of 3 steps."""
+
+    num_actions: int = 3
+    walls: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((1, 5), np.float32))
+
+    def reset(self, key, pose=None):
+        return {"t": jnp.int32(0), "key": key}, jax.random.uniform(key, (32, 32, 1))
+
+    def step(self, state, action):
+        key, k = jax.random.split(state["key"])
+        t = state["t"] + 1
+        obs = jax.random.uniform(k, (32, 32, 1))
+        reward = jnp.where(action == 0, 1.0, 0.0).astype(jnp.float32)
+        truncated = t >= 3
+        info = {"pose": jnp.zeros(3), "collision": jnp.bool_(False), "final_obs": obs,
+                "terminated": jnp.bool_(False), "truncated": truncated,
+                "episode_return": reward, "reward_terms": {"r": reward}}
+        return ({"t": jnp.where(truncated, 0, t), "key": key}, obs, reward, truncated, info)
+
+
+@pytest.fixture(scope="module")
+def rollout_setup():
+    cfg = config.load(None, ["agent.kind=bayes", "train.num_envs=4", "agent.rollout_steps=4"])
+    env = NoiseEnv()
+    actor = networks.make_actor("bayes", "authors", channels=[4] * 7 + [8] * 3)
+    critic = networks.make_critic("det")
+    a_par = actor.init(jax.random.PRNGKey(0))
+    c_par = critic.init(jax.random.PRNGKey(1))
+    state, obs = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(2), 4))
+    rollout = jax.jit(a2c.make_rollout(cfg, env, actor, critic))
+    _, _, traj = rollout(a_par, c_par, state, obs, jax.random.PRNGKey(3))
+    return cfg, actor, a_par, traj
+
+
+def test_update_scores_the_moments_the_rollout_acted_on(rollout_setup):
+    """With batch norm, the update's moments of the rollout's observations equal the ones the
+    actions were drawn from (float tolerance); scoring the flattened T·N batch, as before,
+    does not."""
+    _, actor, params, traj = rollout_setup
+    probs, cov = jax.jit(a2c.actor_moments, static_argnums=0)(actor, params, traj.obs)
+    np.testing.assert_allclose(np.asarray(probs), np.asarray(traj.probs), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(cov), np.asarray(traj.cov), rtol=1e-4,
+                               atol=1e-6 * float(jnp.max(jnp.abs(traj.cov))))
+    flat_p, _ = actor.apply(params, traj.obs.reshape((-1, 32, 32, 1)))
+    assert np.max(np.abs(np.asarray(flat_p).reshape(probs.shape) - np.asarray(traj.probs))) > 1e-3
+
+
+def test_microbatches_along_steps_equal_the_full_gradient_with_batch_norm(rollout_setup):
+    cfg, actor, params, traj = rollout_setup
+    cfg2 = config.load(None, ["agent.kind=bayes", "train.num_envs=4", "agent.rollout_steps=4",
+                              "agent.actor_microbatches=2"])
+    adv = jax.random.normal(jax.random.PRNGKey(5), traj.action.shape)
+    coef = jnp.float32(1e-4)
+    (l1, _), g1 = a2c.actor_grads(cfg, actor, params, traj.obs, traj.action, adv, coef)
+    (l2, _), g2 = a2c.actor_grads(cfg2, actor, params, traj.obs, traj.action, adv, coef)
+    assert float(l1) == pytest.approx(float(l2), rel=1e-4)
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-3,
+                                   atol=1e-4 * float(np.max(np.abs(np.asarray(a)))) + 1e-12)
+
+
+# ------------------------------------------------------------------------------ non-finite
+
+
+@dataclasses.dataclass(frozen=True)
+class NaNAboveNet:
+    """Linear softmax on the mean pixel that returns NaN probabilities for bright images."""
+
+    def init(self, key):
+        return {"w": 0.01 * jax.random.normal(key, (1, 3)), "b": jnp.zeros(3)}
+
+    def apply(self, params, obs, *, key=None, train=False):
+        x = jnp.mean(obs, axis=(1, 2, 3))[:, None]
+        p = jax.nn.softmax(x @ params["w"] + params["b"])
+        return jnp.where(x > 0.99, jnp.nan, p), jnp.zeros(p.shape + (3,))
+
+
+@dataclasses.dataclass(frozen=True)
+class ValueNet:
+    def init(self, key):
+        return {"w": jnp.zeros((1, 1)), "b": jnp.zeros(1)}
+
+    def apply(self, params, obs, *, key=None, train=False):
+        x = jnp.mean(obs, axis=(1, 2, 3))[:, None]
+        v = (x @ params["w"] + params["b"])[:, 0]
+        return v, jnp.zeros_like(v)
+
+
+def test_nonfinite_updates_are_skipped_counted_and_warned(tmp_path):
+    """Random images have mean pixel ≈ 0.5, so NaN needs obs of 1: every env shows all-ones
+    on a fixed step. Then every update's loss is NaN: the parameters stay at their initial
+    values, ``nonfinite_updates`` in metrics.csv counts each update, and the host warns."""
+
+    @dataclasses.dataclass(frozen=True)
+    class BrightEnv(NoiseEnv):
+        def step(self, state, action):
+            new, obs, reward, done, info = NoiseEnv.step(self, state, action)
+            return new, jnp.where(new["t"] == 2, 1.0, obs), reward, done, info
+
+    cfg = config.load(None, ["agent.kind=det", "train.num_envs=2", "agent.rollout_steps=3",
+                             "train.total_env_steps=24", "log.mcap=false", "log.every_updates=2",
+                             "log.segment_updates=2", "train.checkpoint_every_updates=4"])
+    comp = runner.Components(BrightEnv(), NaNAboveNet(), ValueNet())
+    with pytest.warns(RuntimeWarning, match="non-finite"):
+        runner.train(cfg, tmp_path / "run", components=comp, quiet=True)
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert [float(r["nonfinite_updates"]) for r in rows] == [1.0, 2.0, 3.0, 4.0]
+    ckpt = np.load(tmp_path / "run" / "checkpoints" / "ckpt-00000004.npz")
+    init = NaNAboveNet().init(jax.random.split(jax.random.PRNGKey(0), 4)[0])
+    np.testing.assert_array_equal(ckpt["['actor_params']['w']"], np.asarray(init["w"]))
+
+
+# ------------------------------------------------------------------------------ paper configs
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["paper_bayes", "paper_det"])
+def test_paper_configs_train_with_finite_metrics(tmp_path, name):
+    """The paper configs (authors' batch-norm layout, circuit 2) at CPU size: a few updates, every
+    metric finite, no skipped update, chosen-action variance columns present."""
+    sets = ["train.num_envs=2", "agent.rollout_steps=4", "agent.actor_microbatches=2",
+            "agent.actor_channels=[4,4,4,4,8,8,8,16,16,16]", "train.total_env_steps=24",
+            "log.mcap=false", "log.every_updates=3", "log.segment_updates=3",
+            "train.checkpoint_every_updates=3"]
+    cfg = config.load(f"experiments/{name}.toml", sets)
+    assert cfg.agent.actor_batch_norm and cfg.agent.actor_layout == "authors"
+    runner.train(cfg, tmp_path / "run", quiet=True)
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert len(rows) == 3
+    bad = [(k, v) for r in rows for k, v in r.items() if not math.isfinite(float(v))]
+    assert not bad, bad
+    assert all(float(r["nonfinite_updates"]) == 0 for r in rows)
+    for col in ("chosen_var_median", "chosen_var_p90", "chosen_var_max", "kl_term"):
+        assert col in rows[0]
