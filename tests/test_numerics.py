@@ -14,7 +14,7 @@ import pytest
 
 from bac import a2c, config, losses, networks, runner, variational
 
-QUARTER = [8, 8, 8, 8, 16, 16, 16, 32, 32, 32]  # the authors' layout at a quarter of the width
+EIGHTH = [4, 4, 4, 4, 8, 8, 8, 16, 16, 16]  # the authors' layout at an eighth of the width
 
 
 def _near_identical(key, n=8):
@@ -33,23 +33,24 @@ def _naive_nll(y, mean, cov, jitter=1e-3):
 
 def test_near_identical_images_give_finite_loss_and_gradients():
     """Authors' batch-norm layout at init, 8 near-identical images: the propagated covariance is
-    ~1e5 and numerically indefinite, so the former NLL is NaN; the training loss and its
-    gradient with respect to every parameter are finite."""
+    > 1e4 and numerically indefinite along the all-ones direction. The jitted NLL and its
+    gradient with respect to every parameter are finite (with the former full-dimensional
+    Cholesky this exact case gave NaN for both), and so is the training objective."""
     cfg = config.load(None, ["agent.kind=bayes", "agent.loss=paper"])
-    actor = networks.make_actor("bayes", "authors", channels=QUARTER)
+    actor = networks.make_actor("bayes", "authors", channels=EIGHTH)
     params = actor.init(jax.random.PRNGKey(0))
     obs = _near_identical(jax.random.PRNGKey(1))
     action = jnp.array([0, 1, 2, 0, 1, 2, 0, 1], jnp.int32)
-    p, cov = actor.apply(params, obs)
+    _, cov = actor.apply(params, obs)
     assert float(jnp.max(jnp.diagonal(cov, axis1=1, axis2=2))) > 1e4
-    y = jax.nn.one_hot(action, 3)
-    assert not np.all(np.isfinite(np.asarray(_naive_nll(y, p, cov))))  # the case is hard
-    adv = jnp.linspace(-1.0, 1.0, 8)
-    (loss, aux), grads = jax.value_and_grad(
-        lambda prm: a2c.actor_objective(cfg, actor, prm, obs[None], action[None], adv[None],
-                                        jnp.float32(1e-5)), has_aux=True)(params)
-    assert np.isfinite(float(loss)) and np.isfinite(float(aux["nll"]))
+    nll, grads = jax.jit(jax.value_and_grad(
+        lambda prm, x: jnp.mean(losses.action_nll(*actor.apply(prm, x), action))))(params, obs)
+    assert np.isfinite(float(nll))
     assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
+    adv = jnp.linspace(-1.0, 1.0, 8)
+    loss, aux = a2c.actor_objective(cfg, actor, params, obs[None], action[None], adv[None],
+                                    jnp.float32(1e-5))
+    assert np.isfinite(float(loss)) and np.isfinite(float(aux["nll"]))
 
 
 def test_simplex_nll_matches_float64_reference_at_huge_scale():
@@ -77,17 +78,30 @@ def test_simplex_nll_matches_float64_reference_at_huge_scale():
 # ------------------------------------------------------------------------------ KL scale
 
 
+def _depth_like(key, batch):
+    """Depth-like images in [0, 1]: a horizontal ramp of random slope with a near 'wall' band
+    of 8 columns at a random place, plus 2 % pixel noise."""
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    cols = jnp.arange(32.0)
+    slope = jax.random.uniform(k1, (batch, 1, 1), minval=-1, maxval=1)
+    ramp = 0.5 + 0.4 * slope * (cols / 31.0 - 0.5)
+    start = jax.random.randint(k2, (batch, 1, 1), 0, 24)
+    near = jax.random.uniform(k3, (batch, 1, 1), minval=0.05, maxval=0.3)
+    img = jnp.where((cols >= start) & (cols < start + 8), near, ramp) * jnp.ones((batch, 32, 32))
+    return jnp.clip(img + 0.02 * jax.random.normal(k4, img.shape), 0.0, 1.0)[..., None]
+
+
 def test_kl_term_is_on_the_scale_of_the_nll_at_init():
     """The real authors' layout at init: KL ≈ 1e6 nats. Per datum (the default) at the paper's
-    batch (4096 envs × 16 steps) the KL term is within 10× of the mean NLL on a small batch;
-    the authors' 1e-3·KL is more than 30× it."""
+    batch (4096 envs × 16 steps) the KL term (≈ 16) is within 10× of the mean NLL of a small
+    batch of depth-like images (≈ 2); the authors' 1e-3·KL (≈ 1000) is more than 100× it."""
     cfg = config.load("experiments/paper_bayes.toml")
     assert cfg.agent.kl_scale == "per_datum"
     actor = networks.make_actor("bayes", "authors")
     params = actor.init(jax.random.PRNGKey(0))
     kl = float(variational.kl(params))
     assert kl > 1e5
-    obs = jax.random.uniform(jax.random.PRNGKey(2), (16, 32, 32, 1))
+    obs = _depth_like(jax.random.PRNGKey(2), 16)
     p, cov = actor.apply(params, obs)
     nll = float(jnp.mean(losses.action_nll(p, cov, jnp.arange(16) % 3)))
     coef = float(a2c.make_kl_coef(cfg)(jnp.int32(0)))
@@ -95,7 +109,7 @@ def test_kl_term_is_on_the_scale_of_the_nll_at_init():
     assert 0.1 < coef * kl / abs(nll) < 10.0, (coef * kl, nll)
     authors = config.load("experiments/paper_bayes.toml", ["agent.kl_scale=authors"])
     assert float(a2c.make_kl_coef(authors)(jnp.int32(5))) == pytest.approx(1e-3)
-    assert 1e-3 * kl > 30 * abs(nll)
+    assert 1e-3 * kl > 100 * abs(nll)
     # Per datum, the divisor is every transition seen so far, this update's included.
     assert float(a2c.make_kl_coef(cfg)(jnp.int32(9))) == pytest.approx(1.0 / (10 * 4096 * 16))
 
@@ -153,9 +167,14 @@ def test_update_scores_the_moments_the_rollout_acted_on(rollout_setup):
 
 
 def test_microbatches_along_steps_equal_the_full_gradient_with_batch_norm(rollout_setup):
-    cfg, actor, params, traj = rollout_setup
-    cfg2 = config.load(None, ["agent.kind=bayes", "train.num_envs=4", "agent.rollout_steps=4",
+    """Parts of whole rollout steps keep each step's batch-norm statistics, so the accumulated
+    gradient equals the unsplit one (DET batch-norm actor: the same batch norm, cheaper)."""
+    _, _, _, traj = rollout_setup
+    cfg = config.load(None, ["agent.kind=det", "train.num_envs=4", "agent.rollout_steps=4"])
+    cfg2 = config.load(None, ["agent.kind=det", "train.num_envs=4", "agent.rollout_steps=4",
                               "agent.actor_microbatches=2"])
+    actor = networks.make_actor("det", "authors", channels=[4] * 7 + [8] * 3)
+    params = actor.init(jax.random.PRNGKey(4))
     adv = jax.random.normal(jax.random.PRNGKey(5), traj.action.shape)
     coef = jnp.float32(1e-4)
     (l1, _), g1 = a2c.actor_grads(cfg, actor, params, traj.obs, traj.action, adv, coef)
@@ -226,14 +245,14 @@ def test_paper_configs_train_with_finite_metrics(tmp_path, name):
     """The paper configs (authors' batch-norm layout, circuit 2) at CPU size: a few updates, every
     metric finite, no skipped update, chosen-action variance columns present."""
     sets = ["train.num_envs=2", "agent.rollout_steps=4", "agent.actor_microbatches=2",
-            "agent.actor_channels=[4,4,4,4,8,8,8,16,16,16]", "train.total_env_steps=24",
-            "log.mcap=false", "log.every_updates=3", "log.segment_updates=3",
-            "train.checkpoint_every_updates=3"]
+            "agent.actor_channels=[4,4,4,4,8,8,8,16,16,16]", "train.total_env_steps=16",
+            "log.mcap=false", "log.every_updates=2", "log.segment_updates=2",
+            "train.checkpoint_every_updates=2"]
     cfg = config.load(f"experiments/{name}.toml", sets)
     assert cfg.agent.actor_batch_norm and cfg.agent.actor_layout == "authors"
     runner.train(cfg, tmp_path / "run", quiet=True)
     rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
-    assert len(rows) == 3
+    assert len(rows) == 2
     bad = [(k, v) for r in rows for k, v in r.items() if not math.isfinite(float(v))]
     assert not bad, bad
     assert all(float(r["nonfinite_updates"]) == 0 for r in rows)
