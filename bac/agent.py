@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import numpy as np
+import jax.numpy as jnp
 
 from bac import checkpoint, policy
 from bac import config as config_mod
@@ -22,8 +22,13 @@ class Agent:
     """Actor network + parameters + the run's config.
 
     ``act(key, obs)`` with obs [B, 32, 32, 1] float32 in [0, 1] returns
-    (action [B] int32, probs_mean [B, 3], probs_cov [B, 3, 3]). Action selection follows
-    ``config.agent`` (action_mode, uncertainty_override, override_threshold) unless overridden.
+    (action [B] int32, probs_mean [B, 3], probs_cov [B, 3, 3]); one unbatched observation
+    [32, 32, 1] (what ``env.reset`` / ``env.step`` give) returns (action int32 scalar,
+    probs_mean [3], probs_cov [3, 3]). Action selection follows ``config.agent``
+    (action_mode, uncertainty_override, override_threshold) unless overridden.
+
+    An unbatched observation is a batch of one; with batch norm on (``actor_batch_norm``) the
+    statistics are then those of that single image, as they are for a batch at training time.
     """
 
     config: Config
@@ -32,19 +37,36 @@ class Agent:
     step: int
     run_dir: Path
 
+    def _batched(self, obs):
+        """(obs as [B, 32, 32, 1], whether it was one unbatched observation)."""
+        obs = jnp.asarray(obs)
+        if obs.ndim == 3:
+            return obs[None], True
+        if obs.ndim != 4:
+            raise ValueError(f"obs: expected [32, 32, 1] or [B, 32, 32, 1], got shape "
+                             f"{tuple(obs.shape)}")
+        return obs, False
+
     def moments(self, obs):
-        """(probs_mean [B, 3], probs_cov [B, 3, 3]) for obs [B, 32, 32, 1]."""
-        return self.actor.apply(self.actor_params, obs)
+        """(probs_mean [B, 3], probs_cov [B, 3, 3]) for obs [B, 32, 32, 1]; unbatched obs
+        [32, 32, 1] gives ([3], [3, 3])."""
+        batch, single = self._batched(obs)
+        probs, cov = self.actor.apply(self.actor_params, batch)
+        return (probs[0], cov[0]) if single else (probs, cov)
 
     def act(self, key, obs, *, mode: str | None = None, uncertainty_override: bool | None = None,
             threshold: float | None = None):
+        """(action, probs_mean, probs_cov) for obs [B, 32, 32, 1] or one obs [32, 32, 1]."""
         a = self.config.agent
-        probs, cov = self.moments(obs)
+        batch, single = self._batched(obs)
+        probs, cov = self.actor.apply(self.actor_params, batch)
         action, _ = policy.select_action(
             key, probs, cov, mode=a.action_mode if mode is None else mode,
             uncertainty_override=(a.uncertainty_override if uncertainty_override is None
                                   else uncertainty_override),
             threshold=a.override_threshold if threshold is None else threshold)
+        if single:
+            return action[0], probs[0], cov[0]
         return action, probs, cov
 
     def make_env(self):
@@ -77,7 +99,6 @@ def load(run_dir: str | Path, step: int | None = None) -> Agent:
     if step not in steps:
         raise UserError(f"{d}: no checkpoint at step {step} (have {steps})")
     template = actor.init(jax.random.PRNGKey(0))
-    with np.load(ckpt / f"ckpt-{step:08d}.npz", allow_pickle=False) as z:
-        arrays = {k[len(_PREFIX):]: z[k] for k in z.files if k.startswith(_PREFIX)}
-    params = checkpoint.unflatten(template, arrays)
+    checkpoint.read_meta(ckpt, step)  # a corrupt checkpoint is one line, not a traceback
+    params = checkpoint.unflatten(template, checkpoint.read_arrays(ckpt, step, _PREFIX))
     return Agent(config=cfg, actor=actor, actor_params=params, step=step, run_dir=d)

@@ -12,6 +12,8 @@ import json
 import os
 import platform
 import re
+import zipfile
+import zlib
 from pathlib import Path
 
 import jax
@@ -20,6 +22,17 @@ import numpy as np
 from bac.errors import UserError
 
 _NAME = re.compile(r"^ckpt-(\d{8})\.json$")
+# What reading a truncated or overwritten .npz / .json raises (JSONDecodeError is a ValueError).
+_READ_ERRORS = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
+
+
+class CorruptCheckpoint(UserError):
+    """A checkpoint file that exists but cannot be read (truncated, overwritten, not ours)."""
+
+
+def _reason(e: Exception) -> str:
+    text = str(e).splitlines()[0] if str(e) else ""
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
 
 
 def package_versions() -> dict:
@@ -120,13 +133,37 @@ def list_steps(ckpt_dir: str | Path) -> list[int]:
 
 
 def read_meta(ckpt_dir: str | Path, step: int) -> dict:
-    return json.loads((Path(ckpt_dir) / f"ckpt-{step:08d}.json").read_text())
+    """The JSON metadata of checkpoint ``step``; CorruptCheckpoint when it cannot be read."""
+    path = Path(ckpt_dir) / f"ckpt-{step:08d}.json"
+    try:
+        meta = json.loads(path.read_text())
+    except _READ_ERRORS as e:
+        raise CorruptCheckpoint(f"{path}: corrupt or truncated checkpoint ({_reason(e)})") \
+            from None
+    if not isinstance(meta, dict) or meta.get("step") != step:
+        raise CorruptCheckpoint(f"{path}: corrupt checkpoint metadata (no matching step)")
+    return meta
+
+
+def read_arrays(ckpt_dir: str | Path, step: int, prefix: str = "") -> dict[str, np.ndarray]:
+    """Every array of checkpoint ``step`` whose name starts with ``prefix`` (prefix removed).
+
+    Raises CorruptCheckpoint (one line, naming the file) when the ``.npz`` cannot be read.
+    """
+    path = Path(ckpt_dir) / f"ckpt-{step:08d}.npz"
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k[len(prefix):]: z[k] for k in z.files if k.startswith(prefix)}
+    except _READ_ERRORS as e:
+        raise CorruptCheckpoint(f"{path}: corrupt or truncated checkpoint ({_reason(e)})") \
+            from None
 
 
 def load(ckpt_dir: str | Path, template, step: int | None = None):
     """Load the checkpoint at ``step`` (default: latest) into ``template``'s structure.
 
-    Returns (tree, meta). Raises UserError when there is none or it does not fit.
+    Returns (tree, meta). Raises UserError when there is none or it does not fit, and
+    CorruptCheckpoint when its files cannot be read.
     """
     d = Path(ckpt_dir)
     steps = list_steps(d)
@@ -135,6 +172,5 @@ def load(ckpt_dir: str | Path, template, step: int | None = None):
     step = steps[-1] if step is None else step
     if step not in steps:
         raise UserError(f"{d}: no checkpoint at step {step}")
-    with np.load(d / f"ckpt-{step:08d}.npz", allow_pickle=False) as z:
-        arrays = {k: z[k] for k in z.files}
-    return unflatten(template, arrays), read_meta(d, step)
+    meta = read_meta(d, step)
+    return unflatten(template, read_arrays(d, step)), meta

@@ -21,13 +21,21 @@ examples:
   python -m bac train --config experiments/default.toml --set agent.kind=det \\
       --set agent.learning_rate=3e-4 --set eval.gaussian_sigmas=[0.0,0.3]
   python -m bac train --resume runs/bayes          # continue from the latest checkpoint
+  python -m bac train --resume runs/bayes --set train.total_env_steps=400000   # extend it
 
 A run directory holds config.toml (resolved), checkpoints/, metrics.csv and train-NNN.mcap
 (open in Foxglove with experiments/foxglove_layout.json). SIGINT/SIGTERM stop after the
-current chunk, save a checkpoint and finish the MCAP files.
+current chunk, save a checkpoint, finish the MCAP files and exit with status 130 / 143.
+--resume continues from the newest intact checkpoint (a truncated one is skipped, with a
+message); with --resume only train.total_env_steps and log.* keys may be --set.
+Exit status: 0 done, 2 bad input (one line on stderr, nothing on disk changed), 130/143
+stopped by SIGINT/SIGTERM.
 
-config keys (section.key = default), settable in the TOML file or with --set:
+config keys (section.key = default  [allowed values]  meaning), settable in the TOML file
+or with --set:
 """
+
+QUIET_HELP = "plain log lines instead of a progress bar (for logs and CI)"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -53,10 +61,10 @@ def _add_train(sub) -> None:
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
                    help="override a config key, VALUE parsed as TOML (repeatable), "
                         "e.g. --set train.num_envs=64")
-    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its latest "
-                   "checkpoint (its own config.toml is used)")
-    p.add_argument("--quiet", action="store_true", help="plain log lines instead of a progress "
-                   "bar")
+    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its newest "
+                   "intact checkpoint (its own config.toml is used; --set may only change "
+                   "train.total_env_steps and log.*)")
+    p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     p.set_defaults(func=run_train)
 
 
@@ -107,31 +115,40 @@ def _train_config(args):
     if args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
         raise UserError("--out: not allowed with --resume (the run continues in its own "
                         "directory)")
-    if args.overrides:
-        raise UserError("--set: not allowed with --resume (a resumed run keeps its config)")
-    cfg = runner.resume_config(Path(args.resume))
     if args.config is not None:
         given = config_mod.load(args.config)
-        if config_mod.config_hash(given) != config_mod.config_hash(cfg):
+        if config_mod.config_hash(given) != config_mod.config_hash(
+                runner.resume_config(Path(args.resume))):
             raise UserError(f"--config {args.config}: differs from {args.resume}/config.toml; "
                             "omit --config to resume")
+    cfg = runner.resume_config(Path(args.resume), args.overrides)
     return cfg, args.resume, True
 
 
 def run_train(args) -> int:
+    """``train``: the run ends with a one-line summary (or says it was already finished)."""
     from bac import runner
 
     cfg, out, resume = _train_config(args)
-    run_dir = runner.train(cfg, out, resume=resume, quiet=args.quiet)
-    print(f"run directory: {run_dir}", file=sys.stderr)
+    runner.train(cfg, out, resume=resume, quiet=args.quiet)
     return 0
+
+
+def stopped_status(e) -> int:
+    """Print a stopped run's one line; its exit status is 128 + the signal (130, 143)."""
+    print(f"{PROG}: {e}; continue with --resume {e.run_dir}", file=sys.stderr)
+    return 128 + int(e.signum)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = make_parser()
     args = parser.parse_args(argv)
+    from bac.runner import Stopped
+
     try:
         return int(args.func(args) or 0)
+    except Stopped as e:
+        return stopped_status(e)
     except UserError as e:
         print(f"{PROG}: error: {e}", file=sys.stderr)
         return 2

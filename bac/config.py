@@ -10,6 +10,7 @@ Any unknown key, wrong type or out-of-range value raises ``bac.errors.UserError`
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import hashlib
 import math
 import tomllib
@@ -96,7 +97,9 @@ class TrainConfig:
 
 @dataclass(frozen=True)
 class LogConfig:
-    every_updates: int = _spec(10, lo=1, doc="updates per host chunk: MCAP frames, progress, CSV")
+    every_updates: int = _spec(10, lo=1, doc="updates per host chunk: MCAP frames, progress, "
+                               "CSV (at most: the largest divisor of the run's updates, so one "
+                               "chunk program compiles)")
     mcap: bool = _spec(True, doc="write MCAP logs")
     image_every_updates: int = _spec(1, lo=1, doc="env-0 depth frame + trajectory every K updates")
     segment_updates: int = _spec(2000, lo=1, doc="updates per MCAP segment file")
@@ -214,6 +217,19 @@ def _check_range(key: str, meta: dict, value) -> None:
 _FIELD_TYPES = {"str": str, "int": int, "float": float, "bool": bool, "tuple": tuple}
 
 
+def suggest(word: str, candidates, prefix: str = "") -> str:
+    """" (did you mean <prefix><nearest>?)" for a misspelt ``word``, or "" when none is close."""
+    close = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.6)
+    return f"; did you mean {prefix}{close[0]}?" if close else ""
+
+
+def _env_keys() -> list[str]:
+    """The override keys ``envs.make`` accepts (from the env's own config)."""
+    from envs.env import EnvConfig as EnvSettings
+
+    return [f.name for f in dataclasses.fields(EnvSettings) if f.name != "world"]
+
+
 def _section(name: str, cls, table: Any):
     if not isinstance(table, dict):
         raise UserError(f"{name}: expected a table of keys, got {table!r}")
@@ -222,7 +238,11 @@ def _section(name: str, cls, table: Any):
     if name == "env":
         extra = {k: v for k, v in table.items() if k not in known or k == "overrides"}
         table = {k: v for k, v in table.items() if k not in extra}
+        env_keys = _env_keys()
         for k, v in extra.items():
+            if k not in env_keys:
+                raise UserError(f"env.{k}: unknown key{suggest(k, env_keys + ['name'], 'env.')} "
+                                f"(known: name, {', '.join(env_keys)})")
             if isinstance(v, dict):
                 raise UserError(f"env.{k}: nested tables are not supported as env overrides")
         kwargs["overrides"] = tuple(sorted(
@@ -230,7 +250,8 @@ def _section(name: str, cls, table: Any):
     for key, value in table.items():
         if key not in known:
             close = ", ".join(sorted(known))
-            raise UserError(f"{name}.{key}: unknown key (known: {close})")
+            raise UserError(f"{name}.{key}: unknown key{suggest(key, known, name + '.')} "
+                            f"(known: {close})")
         f = known[key]
         ftype = _FIELD_TYPES[f.type] if isinstance(f.type, str) else f.type
         value = _coerce(f"{name}.{key}", ftype, value, f.metadata.get("ints", False))
@@ -243,7 +264,8 @@ def from_dict(data: dict) -> Config:
     """Build and validate a Config from a parsed TOML document."""
     for key in data:
         if key not in SECTIONS:
-            raise UserError(f"{key}: unknown section (known: {', '.join(SECTIONS)})")
+            raise UserError(f"{key}: unknown section{suggest(key, SECTIONS)} "
+                            f"(known: {', '.join(SECTIONS)})")
     sections = {name: _section(name, cls, data.get(name, {}))
                 for name, cls in _SECTION_TYPES.items()}
     cfg = Config(**sections)
@@ -266,8 +288,8 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     if len(path) != 2 or not all(path):
         raise UserError(f"--set {text}: key must be section.key (e.g. agent.learning_rate)")
     if path[0] not in SECTIONS:
-        raise UserError(f"--set {text}: unknown section {path[0]!r} "
-                        f"(known: {', '.join(SECTIONS)})")
+        raise UserError(f"--set {text}: unknown section {path[0]!r}"
+                        f"{suggest(path[0], SECTIONS)} (known: {', '.join(SECTIONS)})")
     try:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
@@ -354,17 +376,47 @@ def with_seed(cfg: Config, seed: int) -> Config:
     return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed, seeds=1))
 
 
-def describe_fields() -> str:
-    """Help text listing every key with its default, for ``--help``."""
+def _allowed(f) -> str:
+    """The values a field accepts, from its ``_spec`` metadata: "{a|b}", "[0, 1]", "> 0"."""
+    m = f.metadata
+    ftype = _FIELD_TYPES[f.type] if isinstance(f.type, str) else f.type
+    if m.get("choices"):
+        return "{" + "|".join(m["choices"]) + "}"
+    if ftype is bool:
+        return "true|false"
+    if ftype is str:
+        return "string"
+    lo, hi = m.get("lo"), m.get("hi")
+    kind = "int" if ftype is int or m.get("ints") else "number"
+    if lo is not None and hi is not None:
+        rng = f"in {'(' if m.get('lo_open') else '['}{lo!r}, {hi!r}]"
+    elif lo is not None:
+        rng = f"{'>' if m.get('lo_open') else '>='} {lo!r}"
+    elif hi is not None:
+        rng = f"<= {hi!r}"
+    else:
+        rng = ""
+    if ftype is tuple:
+        return f"list of {kind}s {rng}".rstrip()
+    return f"{kind} {rng}".rstrip()
+
+
+def describe_fields(sections=SECTIONS) -> str:
+    """Help text listing every key of ``sections`` with default, allowed values and meaning.
+
+    ``[env]`` lists ``name`` and every ``envs.make`` override (from the env's own table).
+    """
     lines = []
-    for name, cls in _SECTION_TYPES.items():
-        for f in dataclasses.fields(cls):
+    for name in sections:
+        for f in dataclasses.fields(_SECTION_TYPES[name]):
             if f.name == "overrides":
                 continue
-            d = f.default
             doc = f.metadata.get("doc", "")
-            lines.append(f"  {name}.{f.name} = {_toml_value(d)}  {doc}".rstrip())
+            lines.append(f"  {name}.{f.name} = {_toml_value(f.default)}  [{_allowed(f)}]  "
+                         f"{doc}".rstrip())
         if name == "env":
-            lines.append("  env.<key> = ...  any envs.make override (max_steps, size, spawn, "
-                         "actions, rewards, ...)")
+            from envs.env import describe_overrides
+
+            for key, default, allowed, doc in describe_overrides():
+                lines.append(f"  env.{key} = {_toml_value(default)}  [{allowed}]  {doc}".rstrip())
     return "\n".join(lines)

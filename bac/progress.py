@@ -1,8 +1,14 @@
-"""Progress display: a tqdm bar, or plain log lines with ``quiet=True``."""
+"""Progress display: a tqdm bar, or plain log lines with ``quiet=True``.
+
+``quiet`` means "plain lines, no progress bar" everywhere in the CLI (train and eval-noise);
+``silent`` (the non-zero processes of a multi-host run) prints nothing.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import sys
+import threading
 import time
 
 from tqdm import tqdm
@@ -15,40 +21,103 @@ def _fmt_rate(x: float) -> str:
 class Progress:
     """Shows updates done / total, env-steps/s, reward and ETA.
 
-    ``advance(n_updates, env_steps_per_s, reward)`` after every host chunk.
+    ``compiling(n)`` around the first chunk's compile shows "compiling… (Ns)" with the elapsed
+    time; ``advance(n_updates, env_steps_per_s, reward)`` after every host chunk. The ETA and
+    the bar's rate start after the first chunk, so neither counts the compile or the first
+    run's warm-up.
     """
 
     def __init__(self, total: int, initial: int, steps_per_update: int, quiet: bool,
-                 every_s: float = 10.0, stream=None):
-        self.total, self.done, self.quiet = total, initial, quiet
+                 every_s: float = 10.0, stream=None, silent: bool = False):
+        self.total, self.done, self.quiet, self.silent = total, initial, quiet, silent
         self.steps_per_update = steps_per_update
         self.stream = stream or sys.stderr
         self.every_s = every_s
         self._t0 = self._last_print = time.monotonic()
-        self._start = initial
-        self.bar = None if quiet else tqdm(total=total, initial=initial, unit="upd",
-                                           dynamic_ncols=True, file=self.stream,
-                                           smoothing=0.1)
+        self._start = None  # updates done when the ETA clock started (after the first chunk)
+        self.bar = None
 
+    # -- compile
+    def _live(self) -> bool:
+        """Redraw one line in place (a terminal, no --quiet)?"""
+        isatty = getattr(self.stream, "isatty", None)
+        return not self.quiet and bool(isatty and isatty())
+
+    @contextlib.contextmanager
+    def compiling(self, n_updates: int, tick_s: float | None = None):
+        """Show "compiling… (Ns)" while the body runs, then the compile time."""
+        if self.silent:
+            yield
+            return
+        live = self._live()
+        tick = tick_s if tick_s is not None else (1.0 if live else self.every_s)
+        t0 = time.monotonic()
+        stop = threading.Event()
+        what = f"compiling the training step ({n_updates} updates per chunk)…"
+
+        def show():
+            while not stop.wait(tick):
+                msg = f"{what} ({time.monotonic() - t0:.0f}s)"
+                if live:
+                    self.stream.write("\r" + msg)
+                    self.stream.flush()
+                else:
+                    print(msg, file=self.stream, flush=True)
+
+        if live:
+            self.stream.write(f"{what} (0s)")
+            self.stream.flush()
+        else:
+            print(what, file=self.stream, flush=True)
+        thread = threading.Thread(target=show, daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            thread.join()
+            line = f"compiled in {time.monotonic() - t0:.1f}s"
+            if live:
+                self.stream.write("\r\x1b[2K" + line + "\n")
+                self.stream.flush()
+            else:
+                print(line, file=self.stream, flush=True)
+
+    # -- progress
     def advance(self, n: int, rate: float, reward: float) -> None:
         self.done += n
+        if self.silent:
+            return
+        now = time.monotonic()
+        if self._start is None:  # first chunk done: start the clocks now
+            self._start, self._t0 = self.done, now
+            if not self.quiet:
+                self.bar = tqdm(total=self.total, initial=self.done, unit="upd",
+                                dynamic_ncols=True, file=self.stream, smoothing=0.1)
         if self.bar is not None:
             self.bar.set_postfix_str(f"env-steps/s={_fmt_rate(rate)} reward={reward:.2f}",
                                      refresh=False)
-            self.bar.update(n)
+            if self.done > self._start:
+                self.bar.update(n)
+            else:
+                self.bar.refresh()
             return
-        now = time.monotonic()
-        if now - self._last_print < self.every_s and self.done < self.total:
+        if now - self._last_print < self.every_s and self.done < self.total \
+                and self.done != self._start:
             return
         self._last_print = now
-        elapsed = now - self._t0
-        per = elapsed / max(1, self.done - self._start)
-        eta = per * (self.total - self.done)
+        if self.done > self._start:
+            per = (now - self._t0) / (self.done - self._start)
+            eta = f"{per * (self.total - self.done):.0f}s"
+        else:
+            eta = "…"  # known after the second chunk
         print(f"update {self.done}/{self.total}  env_steps {self.done * self.steps_per_update}"
-              f"  env-steps/s {_fmt_rate(rate)}  reward {reward:.3f}  eta {eta:.0f}s",
+              f"  env-steps/s {_fmt_rate(rate)}  reward {reward:.3f}  eta {eta}",
               file=self.stream, flush=True)
 
     def write(self, line: str) -> None:
+        if self.silent:
+            return
         if self.bar is not None:
             self.bar.write(line, file=self.stream)
         else:
@@ -57,3 +126,4 @@ class Progress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+            self.bar = None

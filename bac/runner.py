@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import signal
+import sys
 import time
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -92,18 +93,58 @@ def check_fresh_out(out: Path) -> None:
                         "(use --resume to continue it, or pick another --out)")
 
 
-def resume_config(run_dir: Path) -> Config:
-    """The resolved config a run directory was started with."""
+RESUME_KEYS = "train.total_env_steps and log.* keys"
+
+
+def _resume_settable(section: str, key: str) -> bool:
+    """Keys a resumed run may change: its length and how it logs, not what it computes."""
+    return section == "log" or (section, key) == ("train", "total_env_steps")
+
+
+def resume_config(run_dir: Path, overrides=()) -> Config:
+    """The resolved config a run directory was started with, with ``overrides`` applied.
+
+    ``overrides`` (``--set`` texts) may only touch ``train.total_env_steps`` (extend the run)
+    and ``log.*``; anything else, or a length below the updates already done, is a UserError.
+    Nothing is written here.
+    """
     if not run_dir.is_dir():
         raise UserError(f"--resume {run_dir}: no such run directory")
     path = run_dir / "config.toml"
     if not path.is_file():
         raise UserError(f"--resume {run_dir}: not a run directory (no config.toml)")
     cfg = config_mod.load(path)
-    for d in seed_dirs(cfg, run_dir):
+    dirs = seed_dirs(cfg, run_dir)
+    for d in dirs:
         if not checkpoint.list_steps(d / "checkpoints"):
             raise UserError(f"--resume {run_dir}: no checkpoint in {d / 'checkpoints'}")
-    return cfg
+    if not overrides:
+        return cfg
+    for text in overrides:
+        (section, key), _ = config_mod.parse_override(text)
+        if not _resume_settable(section, key):
+            raise UserError(f"--set {section}.{key}: not allowed with --resume (a resumed run "
+                            f"keeps its config; only {RESUME_KEYS} may change)")
+    new = config_mod.load(path, list(overrides))
+    if new.train.total_env_steps != cfg.train.total_env_steps:
+        if cfg.agent.lr_schedule != "constant":
+            raise UserError(f"train.total_env_steps: cannot change the length of a run with "
+                            f"agent.lr_schedule = {cfg.agent.lr_schedule!r} (its decay is fixed "
+                            f"by the length it started with)")
+        done = min(max(checkpoint.list_steps(d / "checkpoints")) for d in dirs)
+        if new.num_updates < done:
+            raise UserError(f"train.total_env_steps: {new.train.total_env_steps} is less than "
+                            f"the {done * cfg.steps_per_update} env steps ({done} updates) "
+                            f"{run_dir} has done")
+    return new
+
+
+def resume_hash(cfg: Config) -> str:
+    """Config hash without the keys a resume may change (run length, logging, placement)."""
+    length = config_mod.TrainConfig.total_env_steps
+    neutral = dataclasses.replace(cfg, log=config_mod.LogConfig(),
+                                  train=dataclasses.replace(cfg.train, total_env_steps=length))
+    return config_mod.config_hash(neutral)
 
 
 # --------------------------------------------------------------------------------------------
@@ -114,11 +155,14 @@ def _seed_slice(tree, i: int):
     return jax.tree.map(lambda x: x[i], tree)
 
 
+def _seed_cfg(cfg: Config, i: int) -> Config:
+    """The config of seed ``i``'s run directory (its own config.toml)."""
+    return cfg if cfg.train.seeds == 1 else config_mod.with_seed(cfg, cfg.train.seed + i)
+
+
 def _seed_hash(cfg: Config, i: int) -> str:
     """Config hash of seed ``i``'s run directory (its own config.toml)."""
-    if cfg.train.seeds == 1:
-        return config_mod.config_hash(cfg)
-    return config_mod.config_hash(config_mod.with_seed(cfg, cfg.train.seed + i))
+    return config_mod.config_hash(_seed_cfg(cfg, i))
 
 
 def save_all(cfg: Config, dirs: list[Path], ts, meta: dict) -> None:
@@ -127,32 +171,77 @@ def save_all(cfg: Config, dirs: list[Path], ts, meta: dict) -> None:
         return
     step = int(np.asarray(host.update)[0])
     for i, d in enumerate(dirs):
-        m = {**meta, "seed": cfg.train.seed + i, "config_hash": _seed_hash(cfg, i)}
+        m = {**meta, "seed": cfg.train.seed + i, "config_hash": _seed_hash(cfg, i),
+             "resume_hash": resume_hash(_seed_cfg(cfg, i))}
         checkpoint.save(d / "checkpoints", step, _seed_slice(host, i)._asdict(), m,
                         keep=cfg.train.keep_checkpoints)
 
 
-def load_all(cfg: Config, dirs: list[Path], template):
-    """Latest common checkpoint of every seed, stacked like ``template``; returns (ts, meta)."""
+def _check_meta(cfg: Config, i: int, d: Path, meta: dict) -> None:
+    """The checkpoint was written by this run (up to the keys a resume may change)."""
+    if "resume_hash" in meta:
+        ok, have, want = (meta["resume_hash"] == resume_hash(_seed_cfg(cfg, i)),
+                          meta["resume_hash"], resume_hash(_seed_cfg(cfg, i)))
+    else:  # written before resume hashes existed: the full hash must match
+        ok, have, want = (meta.get("config_hash") == _seed_hash(cfg, i),
+                          meta.get("config_hash"), _seed_hash(cfg, i))
+    if not ok:
+        raise UserError(f"--resume: {d / 'checkpoints'} was written with another config "
+                        f"(hash {have}, config.toml {want})")
+
+
+def newest_intact(cfg: Config, dirs: list[Path]):
+    """The newest checkpoint step every seed has intact, with its arrays and metadata.
+
+    Returns (step, [arrays per seed], [meta per seed], skipped) where ``skipped`` lists the
+    one-line reasons newer checkpoints were passed over (truncated or corrupt files).
+    """
     steps = [set(checkpoint.list_steps(d / "checkpoints")) for d in dirs]
-    common = sorted(set.intersection(*steps))
+    common = sorted(set.intersection(*steps), reverse=True)
     if not common:
         raise UserError("--resume: the seed directories share no checkpoint step")
-    step = common[-1]
-    trees, metas = [], []
+    skipped = []
+    for step in common:
+        try:
+            metas = [checkpoint.read_meta(d / "checkpoints", step) for d in dirs]
+            arrays = [checkpoint.read_arrays(d / "checkpoints", step) for d in dirs]
+        except checkpoint.CorruptCheckpoint as e:
+            skipped.append(str(e))
+            continue
+        return step, arrays, metas, skipped
+    raise UserError(f"--resume: no intact checkpoint ({len(skipped)} unreadable; newest: "
+                    f"{skipped[0]})")
+
+
+def load_all(cfg: Config, dirs: list[Path], template, found=None):
+    """Newest intact common checkpoint of every seed, stacked like ``template``.
+
+    ``found``: a ``newest_intact`` result already read. Returns (ts, meta).
+    """
+    step, arrays, metas, _ = found if found is not None else newest_intact(cfg, dirs)
+    trees = []
     for i, d in enumerate(dirs):
-        tree, meta = checkpoint.load(d / "checkpoints", _seed_slice(template, i)._asdict(), step)
-        if meta.get("config_hash") != _seed_hash(cfg, i):
-            raise UserError(f"--resume: {d / 'checkpoints'} was written with another config "
-                            f"(hash {meta.get('config_hash')}, config.toml {_seed_hash(cfg, i)})")
+        _check_meta(cfg, i, d, metas[i])
+        tree = checkpoint.unflatten(_seed_slice(template, i)._asdict(), arrays[i])
         trees.append(a2c.TrainState(**tree))
-        metas.append(meta)
     ts = jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
     return ts, metas[0]
 
 
 # --------------------------------------------------------------------------------------------
 # signals
+
+
+class Stopped(Exception):  # noqa: N818 - it is an outcome, not a failure
+    """A run stopped by SIGINT/SIGTERM after saving its checkpoint; ``signum`` says which.
+
+    The CLI turns it into exit status 128 + signum (130 for SIGINT, 143 for SIGTERM).
+    """
+
+    def __init__(self, signum: int, run_dir: Path, update: int):
+        super().__init__(f"stopped by signal {signum} at update {update}; checkpoint saved in "
+                         f"{run_dir}")
+        self.signum, self.run_dir, self.update = signum, run_dir, update
 
 
 class _StopFlag:
@@ -199,12 +288,37 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
           stop_after_updates: int | None = None) -> Path:
     """Train (or resume) a run; returns the run directory (the parent when seeds > 1).
 
+    With ``resume``, ``cfg`` may be None (the run's own config.toml) or that config with only
+    ``train.total_env_steps`` (to extend the run) or ``log.*`` changed; training continues from
+    the newest intact checkpoint (saying so when newer ones are unreadable). A finished run
+    prints that it is finished and returns at once.
+
+    Raises ``Stopped`` when SIGINT/SIGTERM ended the run early (after saving a checkpoint).
     ``components`` overrides the env and networks (tests); ``stop_after_updates`` ends the loop
     early after that many updates in total (tests of resume), as if interrupted.
     """
+    t_start = time.perf_counter()
+    if out_dir is None and cfg is None:
+        raise UserError("train: a config or a run directory to resume is required")
     out = Path(out_dir) if out_dir is not None else default_out_dir(cfg)
+    found = None
     if resume:
-        cfg = resume_config(out)
+        on_disk = resume_config(out)
+        if cfg is None:
+            cfg = on_disk
+        elif resume_hash(cfg) != resume_hash(on_disk):
+            raise UserError(f"--resume {out}: the config differs from {out / 'config.toml'} in "
+                            f"more than {RESUME_KEYS}")
+        found = newest_intact(cfg, seed_dirs(cfg, out))
+        for reason in found[3]:
+            _say(f"skipping unreadable checkpoint: {reason}")
+        if found[3]:
+            _say(f"resuming from the newest intact checkpoint, update {found[0]}")
+        if found[0] >= cfg.num_updates:
+            _say(f"{out}: run is finished ({found[0]} of {cfg.num_updates} updates, "
+                 f"{found[0] * cfg.steps_per_update} env-steps); extend it with --resume {out} "
+                 f"--set train.total_env_steps=N")
+            return out
     else:
         check_fresh_out(out)
     t = cfg.train
@@ -217,27 +331,42 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
     meta = {"t0_ns": time.time_ns(), "config_toml": config_mod.to_toml(cfg),
             "devices": mesh.size}
     if resume:
-        ts, old = load_all(cfg, dirs, ts)
+        ts, old = load_all(cfg, dirs, ts, found)
         ts = jax.device_put(ts, shardings)
         meta["t0_ns"] = old.get("t0_ns", meta["t0_ns"])
         if parallel.is_main_process():
+            if config_mod.to_toml(cfg) != (out / "config.toml").read_text():
+                _write_configs(cfg, out, dirs)  # extended or re-logged: the files say so
             for d in dirs:
                 truncate_csv(d / "metrics.csv", int(old["step"]))
     elif parallel.is_main_process():
         _write_configs(cfg, out, dirs)
     runner = Chunks(trainer, shardings, parallel.replicated(mesh))
-    _run_loop(cfg, comp, runner, ts, dirs, meta, quiet, resume, stop_after_updates)
+    _run_loop(cfg, comp, runner, ts, dirs, meta, quiet, resume, stop_after_updates, out,
+              t_start)
     return out
+
+
+def _say(line: str) -> None:
+    """One line to stderr (process 0 only)."""
+    if parallel.is_main_process():
+        print(f"bac: {line}", file=sys.stderr, flush=True)
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Replace ``path`` atomically (a kill leaves the old file or the new one)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
 
 
 def _write_configs(cfg: Config, out: Path, dirs: list[Path]) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.toml").write_text(config_mod.to_toml(cfg))
+    _write_text(out / "config.toml", config_mod.to_toml(cfg))
     if cfg.train.seeds > 1:
         for i, d in enumerate(dirs):
             d.mkdir(parents=True, exist_ok=True)
-            (d / "config.toml").write_text(
-                config_mod.to_toml(config_mod.with_seed(cfg, cfg.train.seed + i)))
+            _write_text(d / "config.toml", config_mod.to_toml(_seed_cfg(cfg, i)))
 
 
 def init_state(cfg: Config, trainer, mesh):
@@ -247,39 +376,62 @@ def init_state(cfg: Config, trainer, mesh):
     return jax.jit(jax.vmap(trainer.init), out_shardings=shardings)(keys), shardings
 
 
+def chunk_updates(remaining: int, every: int) -> int:
+    """Updates per host chunk: the largest divisor of ``remaining`` not above ``every``.
+
+    Every chunk then has the same length, so the chunk program compiles once (a shorter last
+    chunk would compile a second program, which costs as much as the first).
+    """
+    every = max(1, min(every, remaining))
+    return next(n for n in range(every, 0, -1) if remaining % n == 0)
+
+
 class Chunks:
     """jit(vmap(run n updates)) over the device mesh, compiled once per chunk length.
 
     The state keeps its shardings (envs split over devices, the rest replicated); metrics and
-    traces come back replicated, so every process can read them.
+    traces come back replicated, so every process can read them. ``compile(n, ts)`` compiles
+    ahead of time (so the caller can time it); ``__call__(n)`` returns the program.
     """
 
     def __init__(self, trainer, shardings, replicated):
         self.trainer, self.shardings, self.replicated = trainer, shardings, replicated
         self.cache: dict = {}
 
+    def _jit(self, n: int):
+        return jax.jit(
+            jax.vmap(lambda ts: self.trainer.run(ts, n)), donate_argnums=0,
+            in_shardings=(self.shardings,),
+            out_shardings=(self.shardings, self.replicated, self.replicated))
+
+    def compile(self, n: int, ts) -> None:
+        if n not in self.cache:
+            self.cache[n] = self._jit(n).lower(ts).compile()
+
     def __call__(self, n: int):
         if n not in self.cache:
-            self.cache[n] = jax.jit(
-                jax.vmap(lambda ts: self.trainer.run(ts, n)), donate_argnums=0,
-                in_shardings=(self.shardings,),
-                out_shardings=(self.shardings, self.replicated, self.replicated))
+            self.cache[n] = self._jit(n)
         return self.cache[n]
 
 
-def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after):
+def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after, out, t_start):
     total = cfg.num_updates
     done = int(np.asarray(jax.device_get(ts.update))[0])
     end = total if stop_after is None else min(total, stop_after)
     n_seeds = cfg.train.seeds
     logs: list[RunLog] = []
     main = parallel.is_main_process()  # other processes compute but write nothing
-    progress = Progress(total, done, cfg.steps_per_update * n_seeds, quiet or not main)
+    progress = Progress(total, done, cfg.steps_per_update * n_seeds, quiet, silent=not main)
+    chunk = chunk_updates(total - done, cfg.log.every_updates)
+    reward = float("nan")
     try:
         with _StopFlag() as stop:
             logs = [None] * len(dirs) if main else []  # opened once metric names are known
+            if done < end:
+                with progress.compiling(chunk):
+                    chunks.compile(chunk, ts)
             while done < end and stop.signum is None:
-                n = min(cfg.log.every_updates, end - done)
+                n = min(chunk, end - done)  # shorter only with stop_after_updates (tests)
                 t = time.perf_counter()
                 ts, metrics, trace = chunks(n)(ts)
                 metrics, trace = jax.device_get((metrics, trace))
@@ -293,7 +445,8 @@ def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after):
                     lg.record(_seed_slice(metrics, i), _seed_slice(trace, i), walls[i],
                               rate / n_seeds)
                 prev, done = done, done + n
-                progress.advance(n, rate, float(np.mean(metrics["moving_average_reward"][:, -1])))
+                reward = float(np.mean(metrics["moving_average_reward"][:, -1]))
+                progress.advance(n, rate, reward)
                 if done == total or prev // cfg.train.checkpoint_every_updates != \
                         done // cfg.train.checkpoint_every_updates:
                     save_all(cfg, dirs, ts, meta)
@@ -305,7 +458,8 @@ def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after):
                     if lg is not None:
                         lg.log(done, f"stopped by signal {stop.signum} at update {done}; "
                                      "checkpoint saved", "warning")
-                progress.write(f"stopped at update {done}/{total}; resume with --resume")
+                progress.close()
+                raise Stopped(stop.signum, out, done)
             elif done >= total:
                 for lg in logs:
                     if lg is not None:
@@ -315,7 +469,20 @@ def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after):
         for lg in logs:
             if lg is not None:
                 lg.close()
+    if done >= total:
+        progress.write(summary_line(cfg, done, time.perf_counter() - t_start, reward, out))
     return ts
+
+
+def summary_line(cfg: Config, done: int, wall_s: float, reward: float, out: Path) -> str:
+    """The line a finished run ends with: env-steps, wall time, final reward, where files are."""
+    seeds = cfg.train.seeds
+    steps = f"{done * cfg.steps_per_update} env-steps" + (f" x {seeds} seeds" if seeds > 1 else "")
+    files = "config.toml, metrics.csv, checkpoints/" + (", train-*.mcap" if cfg.log.mcap else "")
+    where = f"{out}/seed-*/" if seeds > 1 else f"{out}/"
+    avg = " (mean over seeds)" if seeds > 1 else ""
+    return (f"done: {done} updates, {steps} in {wall_s:.0f}s; final moving-average reward "
+            f"{reward:.3f}{avg}; files in {where} ({files})")
 
 
 def _open_logs(cfg, dirs, metrics, meta, resume, done, dt_s, map_geometry=None) -> list[RunLog]:

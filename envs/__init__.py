@@ -3,6 +3,19 @@
 ``envs.make(name, **overrides)`` builds "circuit2", "empty" or "maze"; see ``envs.env``.
 """
 
-from envs.env import ACTION_PRESETS, Env, EnvConfig, EnvState, make, resolve_config
+# Must run before any module imports mujoco.mjx (it prints notices on first import).
+import envs._quiet_mjx  # noqa: F401, I001
+from envs.env import (
+    ACTION_NAMES,
+    ACTION_PRESETS,
+    Box,
+    Discrete,
+    Env,
+    EnvConfig,
+    EnvState,
+    make,
+    resolve_config,
+)
 
-__all__ = ["ACTION_PRESETS", "Env", "EnvConfig", "EnvState", "make", "resolve_config"]
+__all__ = ["ACTION_NAMES", "ACTION_PRESETS", "Box", "Discrete", "Env", "EnvConfig", "EnvState",
+           "make", "resolve_config"]

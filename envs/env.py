@@ -42,6 +42,66 @@ RESOLUTION = 32
 FOVY_DEG = 60.0
 NEAR, FAR = 0.05, 8.0
 WORLDS = ("circuit2", "empty", "maze")
+ACTION_NAMES = ("forward", "left", "right")
+
+
+@dataclass(frozen=True)
+class Discrete:
+    """A Gymnasium-like discrete space {0, ..., n - 1} (no gymnasium dependency).
+
+    n: number of actions; names: what each action index does.
+    """
+
+    n: int
+    names: tuple[str, ...] = ()
+    dtype: Any = np.int32
+
+    def contains(self, x) -> bool:
+        """True for an integer scalar in [0, n)."""
+        a = np.asarray(x)
+        return a.shape == () and np.issubdtype(a.dtype, np.integer) and 0 <= int(a) < self.n
+
+    def sample(self, key) -> jax.Array:
+        """A uniform random action (int32 scalar) from a PRNG key."""
+        return jax.random.randint(key, (), 0, self.n, jnp.int32)
+
+
+@dataclass(frozen=True)
+class Box:
+    """A Gymnasium-like box: arrays of ``shape`` and ``dtype`` with values in [low, high]."""
+
+    shape: tuple[int, ...]
+    low: float
+    high: float
+    dtype: Any = np.float32
+
+    def contains(self, x) -> bool:
+        a = np.asarray(x)
+        return a.shape == self.shape and bool(np.all((a >= self.low) & (a <= self.high)))
+
+    def sample(self, key) -> jax.Array:
+        """Uniform values in [low, high] (float32), from a PRNG key."""
+        return jax.random.uniform(key, self.shape, jnp.float32, self.low, self.high)
+
+
+def check_action(action, num_actions: int) -> None:
+    """Reject an out-of-range or non-integer action where its value is known (eagerly).
+
+    Under ``jit``/``vmap`` the action is a tracer whose value is unknown, so nothing is checked:
+    there an index >= n acts as n - 1 and a negative one counts from the end (JAX indexing).
+    """
+    if isinstance(action, jax.core.Tracer):
+        return
+    a = np.asarray(action)
+    if a.shape != ():
+        raise ValueError(f"action must be a scalar in {{0, ..., {num_actions - 1}}} (vmap "
+                         f"step for a batch), got shape {a.shape}")
+    if a.dtype == bool or not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"action must be an integer in {{0, ..., {num_actions - 1}}}, "
+                         f"got {action!r} ({a.dtype})")
+    if not 0 <= int(a) < num_actions:
+        raise ValueError(f"action must be in {{0, ..., {num_actions - 1}}} "
+                         f"({', '.join(ACTION_NAMES)}), got {int(a)}")
 
 
 @dataclass(frozen=True)
@@ -99,6 +159,50 @@ _NONNEGATIVE = {"odometry_noise": 10.0}  # closed range [0, hi]
 _FLOAT_RANGES = {"map_cell_size": (0.0, 1.0), "clearance": (0.0, 5.0),
                  "collision_distance": (0.0, 1.0), "lidar_max_range": (0.5, 100.0),
                  "size": (1.0, 100.0), "maze_cell": (0.8, 10.0)}
+
+
+_OVERRIDE_DOCS = {
+    "actions": "action preset (forward / left / right twists)",
+    "rewards": "reward preset",
+    "max_steps": "episode length cap (truncation)",
+    "substeps": "physics steps per 0.1 s control step",
+    "spawn": "random free pose, or the world's start pose",
+    "clearance": "min distance (m) of a spawn from any wall",
+    "collision_distance": "lidar range (m) below which a step is a collision",
+    "lidar_beams": "lidar beams over 270 degrees",
+    "lidar_max_range": "lidar max range (m)",
+    "spawn_table": "spawn poses rendered once (0: sample each reset)",
+    "size": "interior side (m) of the room",
+    "maze_cells": "maze cells per side",
+    "maze_cell": "maze cell side (m)",
+    "mapping": "keep an occupancy map (the paper reward's H)",
+    "map_cell_size": "map cell side (m)",
+    "odometry_noise": "relative std of the odometry the map is built at",
+}
+
+
+def describe_overrides() -> list[tuple[str, Any, str, str]]:
+    """(key, default, allowed values, meaning) of every ``make`` override, for help texts."""
+    rows = []
+    for f in dataclasses.fields(EnvConfig):
+        if f.name == "world":
+            continue
+        k = f.name
+        if k in _BOOLS:
+            allowed = "true|false"
+        elif k in _CHOICES:
+            allowed = "{" + "|".join(_CHOICES[k]) + "}"
+        elif k in _INT_RANGES:
+            allowed = "int in [{}, {}]".format(*_INT_RANGES[k])
+        elif k in _NONNEGATIVE:
+            allowed = f"number in [0, {_NONNEGATIVE[k]}]"
+        else:
+            allowed = "number in ({}, {}]".format(*_FLOAT_RANGES[k])
+        doc = _OVERRIDE_DOCS.get(k, "")
+        if k in _WORLD_KEYS:
+            doc += f" ({', '.join(_WORLD_KEYS[k])} only)"
+        rows.append((k, f.default, allowed, doc))
+    return rows
 
 
 def _check_value(key: str, value: Any) -> Any:
@@ -210,7 +314,9 @@ def _make_world(cfg: EnvConfig) -> worlds.World:
 class Env:
     """A differential-drive robot world (static part); see the module docstring.
 
-    Attributes: config, num_actions (3), observation_shape (32, 32, 1), mj_model, mjx_model,
+    Attributes: config, num_actions (3), observation_shape (32, 32, 1), action_space
+    (``Discrete(3)``: forward, left, right), observation_space (``Box`` [32, 32, 1] float32 in
+    [0, 1]: depth / max_depth), mj_model, mjx_model,
     max_depth (m), lidar_angles ([n_beams] rad, robot frame), lidar_max_range (m),
     world_extent (xmin, xmax, ymin, ymax) m, walls ([K, 5] for fixed worlds, None for maze),
     num_walls (K), control_dt (s), camera (sensors.Camera), reward_preset, mapper.
@@ -218,6 +324,8 @@ class Env:
 
     num_actions = 3
     observation_shape = (RESOLUTION, RESOLUTION, 1)
+    action_space = Discrete(3, ACTION_NAMES)
+    observation_space = Box(observation_shape, 0.0, 1.0, np.float32)
     control_dt = 0.1
 
     def __init__(self, config: EnvConfig, mapper=None):
@@ -338,11 +446,19 @@ class Env:
         return state, obs
 
     def step(self, state: EnvState, action):
-        """One 0.1 s control step with auto-reset. action: int scalar in {0, 1, 2}.
+        """One 0.1 s control step with auto-reset. action: int scalar in {0, 1, 2}
+        (0 forward, 1 left, 2 right; see ``action_space``).
 
         Returns (state, obs [32, 32, 1], reward float32, done bool, info) — see CONVENTIONS for
         the info keys; ``reward_terms`` holds every named reward term.
+
+        A concrete action (a Python int or a NumPy / JAX array called eagerly) that is not an
+        integer in range raises ValueError. Under ``jit`` or ``vmap`` the value is not known
+        when the step is traced, so it cannot be checked: there an index >= 3 acts as 2 (right)
+        and a negative one counts from the end, as JAX indexing does. Check traced actions
+        yourself (e.g. on the host with ``action_space.contains``).
         """
+        check_action(action, self.num_actions)
         action = jnp.asarray(action, jnp.int32)
         v, omega = robot.command_to_twist(*jnp.asarray(self._commands)[action])
         d = self._physics(state.qpos, state.qvel, state.walls, v, omega)
