@@ -7,6 +7,9 @@ before the inputs are validated.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import importlib.resources
+import os
 import sys
 from pathlib import Path
 
@@ -138,6 +141,49 @@ def stopped_status(e) -> int:
     """Print a stopped run's one line; its exit status is 128 + the signal (130, 143)."""
     print(f"{PROG}: {e}; continue with --resume {e.run_dir}", file=sys.stderr)
     return 128 + int(e.signum)
+
+
+# --------------------------------------------------------------------------------------------
+# helpers shared by the subcommands (eval-noise's lives in bac.evaluate)
+
+
+def packaged_config(name: str) -> Path:
+    """A config shipped inside the package (``bac/configs/<name>``, the same files as
+    ``experiments/<name>``), found from any working directory."""
+    return Path(os.fspath(importlib.resources.files("bac") / "configs" / name))
+
+
+@contextlib.contextmanager
+def removed_if_left_empty(out: Path):
+    """Create nothing, but on an error inside the block remove ``out`` and the parents the
+    block created if they are still empty (a failed command leaves no empty folder behind)."""
+    out = Path(out)
+    missing = [p for p in (out, *out.parents) if not p.exists()]
+    try:
+        yield out
+    except BaseException:
+        for p in missing:  # deepest first
+            try:
+                p.rmdir()  # only succeeds when empty
+            except OSError:
+                break
+        raise
+
+
+def write_eval_record(out: Path, cfg, agents: dict) -> None:
+    """What an evaluation ran with: ``config.toml`` holds the sweep's ``[eval]`` section only,
+    and ``run-<model>.toml`` each evaluated run's own resolved config, headed by its directory,
+    checkpoint step and config hash."""
+    from bac import config as config_mod
+
+    (out / "config.toml").write_text(
+        "# eval-noise settings; each evaluated run's own config is in run-<model>.toml\n"
+        + config_mod.to_toml(cfg, sections=("eval",)))
+    for name, agent in agents.items():
+        header = (f"# evaluated as {name}: run directory {Path(agent.run_dir).resolve()}, "
+                  f"checkpoint step {agent.step}, config_hash "
+                  f"{config_mod.config_hash(agent.config)}\n")
+        (out / f"run-{name}.toml").write_text(header + config_mod.to_toml(agent.config))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -352,10 +352,14 @@ def to_dict(cfg: Config) -> dict:
     return out
 
 
-def to_toml(cfg: Config) -> str:
-    """The resolved config as TOML text; ``from_dict(tomllib.loads(to_toml(c))) == c``."""
+def to_toml(cfg: Config, sections=SECTIONS) -> str:
+    """The resolved config as TOML text; ``from_dict(tomllib.loads(to_toml(c))) == c``.
+
+    ``sections``: only these sections (the others then load as their defaults)."""
     lines = ["# resolved bac config (every key explicit)"]
     for name, table in to_dict(cfg).items():
+        if name not in sections:
+            continue
         lines.append(f"\n[{name}]")
         lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
     return "\n".join(lines) + "\n"
@@ -401,9 +405,10 @@ def _allowed(f) -> str:
     return f"{kind} {rng}".rstrip()
 
 
-def describe_fields(sections=SECTIONS) -> str:
+def describe_fields(sections=SECTIONS, defaults: Config | None = None) -> str:
     """Help text listing every key of ``sections`` with default, allowed values and meaning.
 
+    ``defaults``: show this config's values instead of the built-in defaults.
     ``[env]`` lists ``name`` and every ``envs.make`` override (from the env's own table).
     """
     lines = []
@@ -412,7 +417,8 @@ def describe_fields(sections=SECTIONS) -> str:
             if f.name == "overrides":
                 continue
             doc = f.metadata.get("doc", "")
-            lines.append(f"  {name}.{f.name} = {_toml_value(f.default)}  [{_allowed(f)}]  "
+            value = f.default if defaults is None else getattr(getattr(defaults, name), f.name)
+            lines.append(f"  {name}.{f.name} = {_toml_value(value)}  [{_allowed(f)}]  "
                          f"{doc}".rstrip())
         if name == "env":
             from envs.env import describe_overrides

@@ -812,8 +812,18 @@ def write_figures(
 # --------------------------------------------------------------------------------------------
 # Command line
 
-DEFAULT_CONFIG = Path("experiments/eval_noise.toml")
-DEFAULT_TRAIN_CONFIG = Path("experiments/default.toml")
+from bac.cli import (  # noqa: E402 - the CLI layer's helpers
+    QUIET_HELP,
+    packaged_config,
+    removed_if_left_empty,
+    write_eval_record,
+)
+from bac.config import describe_fields  # noqa: E402
+from bac.config import load as config_load  # noqa: E402
+
+# Shipped in the package (bac/configs/, the same files as experiments/): found from any folder.
+DEFAULT_CONFIG = packaged_config("eval_noise.toml")
+DEFAULT_TRAIN_CONFIG = packaged_config("default.toml")
 
 EPILOG = """\
 examples:
@@ -823,9 +833,14 @@ examples:
       --set eval.episodes=50 --set eval.pgd_epsilons=[0.01,0.1]
 
 --set keys of the [eval] section steer the sweep; with no run directories the other sections
-(and --train-config) configure the two training runs. Outputs in --out: results.csv,
+(and --train-config) configure the two training runs (see `python -m bac train --help`).
+--out must be new or empty (nothing is overwritten); outputs there: results.csv,
 episodes.csv, results.md, fig3_moving_average.png, fig3_cumulative.png,
-robustness_vs_level.png, uncertainty_vs_level.png, eval-000.mcap, config.toml, timing.json.
+robustness_vs_level.png, uncertainty_vs_level.png, eval-000.mcap, timing.json, config.toml
+(the [eval] settings) and run-bayes.toml / run-det.toml (each evaluated run's own resolved
+config, with its directory, checkpoint step and config hash).
+
+eval keys (eval.key = value in the packaged eval_noise.toml  [allowed values]  meaning):
 """
 
 
@@ -836,31 +851,34 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="Bayes vs DET under Gaussian and adversarial observation noise",
         description="Evaluate a Bayesian and a deterministic agent under test-time Gaussian "
         "noise, FGSM and PGD on the depth image; writes a table, figures and an MCAP.",
-        epilog=EPILOG,
+        epilog=EPILOG + describe_fields(("eval",), config_load(DEFAULT_CONFIG)),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--config", metavar="FILE", default=None,
-                   help=f"TOML config with an [eval] section (default {DEFAULT_CONFIG} if present)")
+                   help="TOML config with an [eval] section (default: the packaged "
+                   "eval_noise.toml, i.e. experiments/eval_noise.toml)")
     p.add_argument("--bayes", metavar="RUN_DIR", help="run directory of the Bayesian agent")
     p.add_argument("--det", metavar="RUN_DIR", help="run directory of the deterministic agent")
     p.add_argument("--out", metavar="DIR",
-                   help="output directory (default runs/eval-noise-<timestamp>)")
+                   help="output directory, new or empty (default "
+                   "runs/eval-noise-<timestamp>)")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
                    help="override a config key, VALUE parsed as TOML (repeatable)")
     p.add_argument("--train-config", metavar="FILE", default=None,
                    help="config used to train both agents when no run directory is given "
-                   f"(default {DEFAULT_TRAIN_CONFIG} if present, with the non-eval --set keys)")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
+                   "(default: the packaged default.toml, i.e. experiments/default.toml, with "
+                   "the non-eval --set keys)")
+    p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     p.set_defaults(func=run)
     return p
 
 
-def _log(quiet: bool) -> Callable[[str], None]:
+def _log() -> Callable[[str], None]:
+    """Progress lines on stderr (always plain lines; --quiet only drops training's bar)."""
     import sys
 
     def say(msg: str) -> None:
-        if not quiet:
-            print(f"eval-noise: {msg}", file=sys.stderr, flush=True)
+        print(f"eval-noise: {msg}", file=sys.stderr, flush=True)
 
     return say
 
@@ -868,9 +886,7 @@ def _log(quiet: bool) -> Callable[[str], None]:
 def _load_config(args):
     from bac import config as config_mod
 
-    path = args.config
-    if path is None and DEFAULT_CONFIG.is_file():
-        path = DEFAULT_CONFIG
+    path = DEFAULT_CONFIG if args.config is None else args.config
     return config_mod.load(path, list(args.overrides))
 
 
@@ -879,9 +895,7 @@ def _train_both(args, out: Path, say) -> dict[str, Path]:
     import bac
     from bac import config as config_mod
 
-    path = args.train_config
-    if path is None and DEFAULT_TRAIN_CONFIG.is_file():
-        path = DEFAULT_TRAIN_CONFIG
+    path = DEFAULT_TRAIN_CONFIG if args.train_config is None else args.train_config
     sets = [s for s in args.overrides if not s.strip().startswith("eval.")]
     runs = {}
     for kind in MODELS:
@@ -955,10 +969,10 @@ def run(args) -> int:
     import json
     import sys
 
-    from bac import config as config_mod
+    from bac import runner
     from bac.errors import UserError
 
-    say = _log(args.quiet)
+    say = _log()
     try:
         cfg = _load_config(args)
         settings = settings_from(cfg.eval)
@@ -966,12 +980,12 @@ def run(args) -> int:
         dirs = {k: _check_run_dir(k, v) for k, v in given.items()}
         stamp = time.strftime("eval-noise-%Y%m%d-%H%M%S")
         out = Path(args.out) if args.out else Path("runs") / stamp
-        if out.exists() and not out.is_dir():
-            raise _user_error(f"--out {out}: exists and is not a directory")
-        if not dirs:
-            out.mkdir(parents=True, exist_ok=True)
-            dirs = _train_both(args, out, say)
-        loaded = {k: load_model(k, d, cfg.eval) for k, d in dirs.items()}
+        runner.check_fresh_out(out, "pick another --out; nothing is overwritten")
+        with removed_if_left_empty(out):
+            if not dirs:
+                out.mkdir(parents=True, exist_ok=True)
+                dirs = _train_both(args, out, say)
+            loaded = {k: load_model(k, d, cfg.eval) for k, d in dirs.items()}
     except UserError as e:
         print(f"bac: error: {e}", file=sys.stderr)
         return 2
@@ -980,7 +994,7 @@ def run(args) -> int:
     if not _same_env([a.config for a in agents]):
         say("warning: the runs were trained in different envs; evaluating in the first one's")
     env = agents[0].make_env()
-    (out / "config.toml").write_text(config_mod.to_toml(cfg))
+    write_eval_record(out, cfg, {name: agent for name, (_, agent) in loaded.items()})
 
     results, timing = [], {"backend": jax.default_backend(), "device": str(jax.devices()[0])}
     t_all = time.perf_counter()

@@ -85,12 +85,14 @@ def default_out_dir(cfg: Config, root: str | Path = "runs") -> Path:
 # run directory checks (before anything is written)
 
 
-def check_fresh_out(out: Path) -> None:
+def check_fresh_out(out: Path,
+                    hint: str = "use --resume to continue it, or pick another --out") -> None:
+    """``out`` is absent or an empty directory (nothing in it would be overwritten)."""
+    out = Path(out)
     if out.exists() and not out.is_dir():
         raise UserError(f"--out {out}: exists and is not a directory")
     if out.is_dir() and any(out.iterdir()):
-        raise UserError(f"--out {out}: directory exists and is not empty "
-                        "(use --resume to continue it, or pick another --out)")
+        raise UserError(f"--out {out}: directory exists and is not empty ({hint})")
 
 
 RESUME_KEYS = "train.total_env_steps and log.* keys"
