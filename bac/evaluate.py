@@ -897,9 +897,14 @@ def _train_both(args, out: Path, say) -> dict[str, Path]:
 
     path = DEFAULT_TRAIN_CONFIG if args.train_config is None else args.train_config
     sets = [s for s in args.overrides if not s.strip().startswith("eval.")]
+    from bac import runner
+
+    cfgs = {kind: config_mod.load(path, [*sets, f"agent.kind={kind}", "train.seeds=1"])
+            for kind in MODELS}
+    for cfg in cfgs.values():
+        runner.check_env(cfg)  # a bad [env] is one line before anything is trained
     runs = {}
-    for kind in MODELS:
-        cfg = config_mod.load(path, [*sets, f"agent.kind={kind}", "train.seeds=1"])
+    for kind, cfg in cfgs.items():
         say(f"no run directories given: training {kind} ({cfg.train.total_env_steps} env steps)")
         runs[kind] = Path(bac.train(cfg, out / f"train-{kind}", quiet=args.quiet))
     return runs

@@ -33,6 +33,21 @@ class Components(NamedTuple):
     critic: Any
 
 
+def _env_error(e: Exception) -> UserError:
+    msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+    return UserError(msg if msg.startswith("env") else f"env: {msg}")
+
+
+def check_env(cfg: Config) -> None:
+    """Validate the ``[env]`` section without building the env (cheap; UserError if bad)."""
+    import envs
+
+    try:
+        envs.resolve_config(cfg.env.name, **config_mod.env_overrides(cfg))
+    except (TypeError, ValueError) as e:
+        raise _env_error(e) from None
+
+
 def build_env(cfg: Config):
     """The environment a config names (``envs.make(name, **overrides)``)."""
     import envs
@@ -40,8 +55,7 @@ def build_env(cfg: Config):
     try:
         return envs.make(cfg.env.name, **config_mod.env_overrides(cfg))
     except (TypeError, ValueError) as e:
-        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-        raise UserError(msg if msg.startswith("env") else f"env: {msg}") from None
+        raise _env_error(e) from None
 
 
 def build_networks(cfg: Config):
