@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +38,11 @@ class Agent:
     step: int
     run_dir: Path
 
+    @functools.cached_property
+    def _apply(self):
+        """The actor's forward pass, jit-compiled once per observation shape."""
+        return jax.jit(self.actor.apply)
+
     def _batched(self, obs):
         """(obs as [B, 32, 32, 1], whether it was one unbatched observation)."""
         obs = jnp.asarray(obs)
@@ -51,7 +57,7 @@ class Agent:
         """(probs_mean [B, 3], probs_cov [B, 3, 3]) for obs [B, 32, 32, 1]; unbatched obs
         [32, 32, 1] gives ([3], [3, 3])."""
         batch, single = self._batched(obs)
-        probs, cov = self.actor.apply(self.actor_params, batch)
+        probs, cov = self._apply(self.actor_params, batch)
         return (probs[0], cov[0]) if single else (probs, cov)
 
     def act(self, key, obs, *, mode: str | None = None, uncertainty_override: bool | None = None,
@@ -59,7 +65,7 @@ class Agent:
         """(action, probs_mean, probs_cov) for obs [B, 32, 32, 1] or one obs [32, 32, 1]."""
         a = self.config.agent
         batch, single = self._batched(obs)
-        probs, cov = self.actor.apply(self.actor_params, batch)
+        probs, cov = self._apply(self.actor_params, batch)
         action, _ = policy.select_action(
             key, probs, cov, mode=a.action_mode if mode is None else mode,
             uncertainty_override=(a.uncertainty_override if uncertainty_override is None

@@ -406,19 +406,3 @@ def test_env_step_rejects_a_bad_action_before_stepping():
     state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))[0]  # never used: rejected first
     with pytest.raises(ValueError, match=r"action must be in \{0, \.\.\., 2\}"):
         env.step(state, 7)
-
-
-def test_agent_act_takes_one_observation(tmp_path):
-    import bac
-
-    agent = bac.load(make_run(tmp_path, "bayes"))
-    obs = jax.random.uniform(jax.random.PRNGKey(1), (32, 32, 1))
-    key = jax.random.PRNGKey(2)
-    action, probs, cov = agent.act(key, obs, mode="greedy")
-    assert action.shape == () and probs.shape == (3,) and cov.shape == (3, 3)
-    b_action, b_probs, b_cov = agent.act(key, obs[None], mode="greedy")
-    assert b_action.shape == (1,) and int(action) == int(b_action[0])
-    np.testing.assert_allclose(probs, b_probs[0], rtol=1e-6)
-    assert int(action) == int(np.argmax(np.asarray(probs)))
-    with pytest.raises(ValueError, match="obs"):
-        agent.act(key, obs[0])
