@@ -14,10 +14,21 @@ def load(run_dir, step=None):
 
 
 def train(config=None, out_dir=None, *, resume=False, quiet=True, overrides=()):
-    """Train from a Config, a TOML path, or None (defaults); returns the run directory."""
+    """Train from a Config, a TOML path, or None (defaults); returns the run directory.
+
+    ``resume=True`` continues ``out_dir`` (config None: its own config.toml; ``overrides`` may
+    then set only train.total_env_steps and log.*). Raises ``bac.runner.Stopped`` when SIGINT
+    or SIGTERM ended the run early (its checkpoint is saved).
+    """
     from bac import config as _config
+    from bac.runner import resume_config
     from bac.runner import train as _train
 
+    if resume and config is None and out_dir is not None:
+        from pathlib import Path
+
+        return _train(resume_config(Path(out_dir), list(overrides)), out_dir, resume=True,
+                      quiet=quiet)
     if config is None or not isinstance(config, _config.Config):
         config = _config.load(config, list(overrides))
     return _train(config, out_dir, resume=resume, quiet=quiet)

@@ -26,9 +26,11 @@ import time
 
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
 
-import envs
+import envs  # first: it imports mujoco.mjx without the missing-Warp notices
+from envs._quiet_mjx import import_mjx
+
+mjx = import_mjx()
 
 
 def _parse_batches(text: str) -> list[int]:
