@@ -894,11 +894,10 @@ def _train_both(args, out: Path, say) -> dict[str, Path]:
     """Train bayes and det with the default training config; returns their run dirs."""
     import bac
     from bac import config as config_mod
+    from bac import runner
 
     path = DEFAULT_TRAIN_CONFIG if args.train_config is None else args.train_config
     sets = [s for s in args.overrides if not s.strip().startswith("eval.")]
-    from bac import runner
-
     cfgs = {kind: config_mod.load(path, [*sets, f"agent.kind={kind}", "train.seeds=1"])
             for kind in MODELS}
     for cfg in cfgs.values():
@@ -994,11 +993,11 @@ def run(args) -> int:
     except UserError as e:
         print(f"bac: error: {e}", file=sys.stderr)
         return 2
-    out.mkdir(parents=True, exist_ok=True)
     agents = [agent for _, agent in loaded.values()]
     if not _same_env([a.config for a in agents]):
         say("warning: the runs were trained in different envs; evaluating in the first one's")
     env = agents[0].make_env()
+    out.mkdir(parents=True, exist_ok=True)  # only now: a failed input check leaves no folder
     write_eval_record(out, cfg, {name: agent for name, (_, agent) in loaded.items()})
 
     results, timing = [], {"backend": jax.default_backend(), "device": str(jax.devices()[0])}
