@@ -1,7 +1,10 @@
 """Command line: ``python -m bac train ...`` and ``python -m bac eval-noise ...``.
 
 Every bad input prints one line to stderr and exits with status 2; nothing on disk is touched
-before the inputs are validated.
+before the inputs are validated (an ``--out`` must be new or empty, and a command that fails
+leaves no empty folder behind). A run stopped by SIGINT / SIGTERM saves its checkpoint and
+exits with 130 / 143. ``--quiet`` means plain log lines instead of a progress bar, for every
+subcommand.
 """
 
 from __future__ import annotations
