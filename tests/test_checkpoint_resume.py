@@ -71,6 +71,11 @@ def test_sigkill_then_resume_is_bit_identical(tmp_path, cli_env):
     p = _cli(["--config", str(cfg), "--out", str(full)], cli_env)
     out, err = p.communicate(timeout=600)
     assert p.returncode == 0, err.decode()[-2000:]
+    lines = err.decode().strip().splitlines()
+    assert lines[0].startswith("compiling") and any(ln.startswith("compiled in") for ln in lines)
+    assert lines[-1].startswith(f"done: {TOTAL_UPDATES} updates, 192 env-steps in ")
+    assert f"files in {full}" in lines[-1] and "moving-average reward" in lines[-1]
+    assert b"Failed to import" not in out + err
 
     p = _cli(["--config", str(cfg), "--out", str(killed)], cli_env)
     deadline = time.monotonic() + 600

@@ -196,47 +196,22 @@ def test_resume_keys_and_length_checks(tmp_path, capsys):
 
 
 @pytest.fixture(scope="module")
-def toy_runs(tmp_path_factory):
-    """A toy run of 20 updates (finished), and the same config trained for 30 from scratch."""
+def toy_long(tmp_path_factory):
+    """The toy config trained for 30 updates (finished): the reference of the tests below."""
     root = tmp_path_factory.mktemp("toy")
     comp = runner.Components(CoinEnv(), LinearNet(3), LinearNet(1))
-    short = config.load(None, [*TOY, "train.total_env_steps=400"])  # 20 updates of 4 x 5
-    long = config.load(None, [*TOY, "train.total_env_steps=600"])  # 30 updates
-    runner.train(short, root / "short", components=comp, quiet=True)
+    long = config.load(None, [*TOY, "train.total_env_steps=600"])  # 30 updates of 4 x 5
     runner.train(long, root / "long", components=comp, quiet=True)
-    return root, comp, long
+    return root / "long", comp, long
 
 
-def test_resume_of_a_finished_run_says_so(toy_runs, capsys):
-    root, _, _ = toy_runs
-    before = snapshot(root / "short")
-    code, err = run_cli(["train", "--resume", str(root / "short")], capsys)
+def test_resume_of_a_finished_run_says_so(toy_long, capsys):
+    run = toy_long[0]
+    before = snapshot(run)
+    code, err = run_cli(["train", "--resume", str(run)], capsys)
     assert code == 0 and len(err) == 1 and "finished" in err[0], err
-    assert "20 of 20 updates" in err[0] and "train.total_env_steps" in err[0]
-    assert snapshot(root / "short") == before
-
-
-def test_extending_a_run_equals_training_it_longer(toy_runs, tmp_path, capsys):
-    import shutil
-
-    root, comp, long = toy_runs
-    run = tmp_path / "run"
-    shutil.copytree(root / "short", run)
-    truncate(run / "checkpoints" / "ckpt-00000020.npz")  # the newest is corrupt: use update 15
-    extended = runner.resume_config(run, ["train.total_env_steps=600"])
-    runner.train(extended, run, resume=True, components=comp, quiet=True)
-    err = capsys.readouterr().err
-    assert "skipping unreadable checkpoint" in err and "ckpt-00000020.npz" in err
-    assert "resuming from the newest intact checkpoint, update 15" in err
-    assert "done: 30 updates, 600 env-steps" in err.strip().splitlines()[-1]
-    assert config.load(run / "config.toml") == long
-    a = dict(np.load(run / "checkpoints" / "ckpt-00000030.npz"))
-    b = dict(np.load(root / "long" / "checkpoints" / "ckpt-00000030.npz"))
-    assert set(a) == set(b) and any("actor_params" in k for k in a)
-    for k in a:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    ours, ref = (_csv_without_rate(d / "metrics.csv") for d in (run, root / "long"))
-    assert len(ours) == 31 and ours == ref  # rows after update 15 redone, none twice
+    assert "30 of 30 updates" in err[0] and "train.total_env_steps" in err[0]
+    assert snapshot(run) == before
 
 
 def _csv_without_rate(path: Path) -> list[list[str]]:
@@ -248,8 +223,11 @@ def _csv_without_rate(path: Path) -> list[list[str]]:
     return [r[:col] + r[col + 1:] for r in rows]
 
 
-def test_sigterm_stops_after_saving(toy_runs, tmp_path, monkeypatch):
-    _, comp, long = toy_runs
+def test_sigterm_then_extend_past_a_corrupt_checkpoint(toy_long, tmp_path, monkeypatch, capsys):
+    """A 20-update run stopped by SIGTERM at update 10, its newest checkpoint then truncated,
+    resumed and extended to 30 updates: equal to the uninterrupted 30-update run."""
+    reference, comp, long = toy_long
+    short = config.load(None, [*TOY, "train.total_env_steps=400"])  # 20 updates
     real = Progress.advance
 
     def advance_then_signal(self, *a, **kw):
@@ -259,11 +237,30 @@ def test_sigterm_stops_after_saving(toy_runs, tmp_path, monkeypatch):
 
     monkeypatch.setattr(Progress, "advance", advance_then_signal)
     handler = signal.getsignal(signal.SIGTERM)
+    run = tmp_path / "run"
     with pytest.raises(runner.Stopped) as e:
-        runner.train(long, tmp_path / "run", components=comp, quiet=True)
+        runner.train(short, run, components=comp, quiet=True)
     assert e.value.signum == signal.SIGTERM and e.value.update == 10
-    assert checkpoint.list_steps(tmp_path / "run" / "checkpoints")[-1] == 10
+    assert checkpoint.list_steps(run / "checkpoints") == [5, 10]
     assert signal.getsignal(signal.SIGTERM) is handler  # the caller's handler is back
+    monkeypatch.setattr(Progress, "advance", real)
+    capsys.readouterr()
+
+    truncate(run / "checkpoints" / "ckpt-00000010.npz")  # the newest is corrupt: use update 5
+    extended = runner.resume_config(run, ["train.total_env_steps=600"])
+    runner.train(extended, run, resume=True, components=comp, quiet=True)
+    err = capsys.readouterr().err
+    assert "skipping unreadable checkpoint" in err and "ckpt-00000010.npz" in err
+    assert "resuming from the newest intact checkpoint, update 5" in err
+    assert "done: 30 updates, 600 env-steps" in err.strip().splitlines()[-1]
+    assert config.load(run / "config.toml") == long
+    a = dict(np.load(run / "checkpoints" / "ckpt-00000030.npz"))
+    b = dict(np.load(reference / "checkpoints" / "ckpt-00000030.npz"))
+    assert set(a) == set(b) and any("actor_params" in k for k in a)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    ours, ref = (_csv_without_rate(d / "metrics.csv") for d in (run, reference))
+    assert len(ours) == 31 and ours == ref  # rows after update 5 redone, none twice
 
 
 @pytest.mark.parametrize("signum, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
