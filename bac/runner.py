@@ -326,19 +326,21 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
             raise UserError(f"--resume {out}: the config differs from {out / 'config.toml'} in "
                             f"more than {RESUME_KEYS}")
         found = newest_intact(cfg, seed_dirs(cfg, out))
-        for reason in found[3]:
-            _say(f"skipping unreadable checkpoint: {reason}")
-        if found[3]:
-            _say(f"resuming from the newest intact checkpoint, update {found[0]}")
+    else:
+        check_fresh_out(out)
+    t = cfg.train
+    # before anything asks JAX which process this is (that would start the backend)
+    parallel.initialize_distributed(t.coordinator_address, t.num_processes, t.process_id)
+    if found is not None:
         if found[0] >= cfg.num_updates:
             _say(f"{out}: run is finished ({found[0]} of {cfg.num_updates} updates, "
                  f"{found[0] * cfg.steps_per_update} env-steps); extend it with --resume {out} "
                  f"--set train.total_env_steps=N")
             return out
-    else:
-        check_fresh_out(out)
-    t = cfg.train
-    parallel.initialize_distributed(t.coordinator_address, t.num_processes, t.process_id)
+        for reason in found[3]:
+            _say(f"skipping unreadable checkpoint: {reason}")
+        if found[3]:
+            _say(f"resuming from the newest intact checkpoint, update {found[0]}")
     mesh = parallel.make_mesh(t.devices, t.num_envs)
     comp = components or build(cfg)  # validates env overrides before anything is written
     dirs = seed_dirs(cfg, out)
