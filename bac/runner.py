@@ -441,6 +441,10 @@ def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after, out,
     main = parallel.is_main_process()  # other processes compute but write nothing
     progress = Progress(total, done, cfg.steps_per_update * n_seeds, quiet, silent=not main)
     chunk = chunk_updates(total - done, cfg.log.every_updates)
+    if 2 * chunk < min(cfg.log.every_updates, total - done):
+        _say(f"chunks of {chunk} updates: the largest divisor of the {total - done} remaining "
+             f"updates up to log.every_updates = {cfg.log.every_updates} (a train."
+             "total_env_steps with a divisor nearer to it gives fewer, longer chunks)")
     reward = float("nan")
     try:
         with _StopFlag() as stop:
