@@ -151,13 +151,17 @@ def test_eval_record_holds_each_runs_own_config(tmp_path):
                                  "train.num_envs=3"]) for k in ("bayes", "det")}
     agents = {k: SimpleNamespace(config=c, run_dir=tmp_path / k, step=40)
               for k, c in own.items()}
+    seed1 = config.with_seed(own["det"], 1)
+    agents["det"] = [agents["det"], SimpleNamespace(config=seed1, run_dir=tmp_path / "d1",
+                                                    step=40)]
     cli.write_eval_record(tmp_path, cfg, agents)
     sweep = tomllib.loads((tmp_path / "config.toml").read_text())
     assert set(sweep) == {"eval"} and sweep["eval"]["episodes"] == 7
-    for k, c in own.items():
-        text = (tmp_path / f"run-{k}.toml").read_text()
+    for stem, c, d in (("run-bayes", own["bayes"], "bayes"), ("run-det-0", own["det"], "det"),
+                       ("run-det-1", seed1, "d1")):
+        text = (tmp_path / f"{stem}.toml").read_text()
         assert config.from_dict(tomllib.loads(text)) == c
-        assert str((tmp_path / k).resolve()) in text.splitlines()[0]
+        assert str((tmp_path / d).resolve()) in text.splitlines()[0]
         assert config.config_hash(c) in text.splitlines()[0] and "step 40" in text
 
 
