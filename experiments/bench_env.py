@@ -33,9 +33,11 @@ from pathlib import Path
 import _repo_path  # noqa: F401  (repo root on sys.path)
 import jax
 import jax.numpy as jnp
-from mujoco import mjx
 
-import envs
+import envs  # first: it imports mujoco.mjx without the missing-Warp notices
+from envs._quiet_mjx import import_mjx
+
+mjx = import_mjx()
 
 PATHS = ("planar", "mjx")
 
