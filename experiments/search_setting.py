@@ -29,6 +29,13 @@ CANDIDATES = {  # name -> --set keys on top of experiments/default.toml
     "room4": ['env.name="empty"', "env.size=4.0", "env.max_steps=500"],
     "circuit2": ['env.name="circuit2"', "env.max_steps=500"],
     "maze": ['env.name="maze"', "env.max_steps=500"],
+    # A2C's usual guards against a policy that saturates on the -100 collision advantage:
+    "circuit2-ent": ['env.name="circuit2"', "env.max_steps=500", "agent.entropy_coef=0.01",
+                     "agent.normalize_advantages=true"],
+    "circuit2-ent-lr": ['env.name="circuit2"', "env.max_steps=500", "agent.entropy_coef=0.01",
+                        "agent.normalize_advantages=true", "agent.learning_rate=1e-3"],
+    "room4-ent": ['env.name="empty"', "env.size=4.0", "env.max_steps=500",
+                  "agent.entropy_coef=0.01", "agent.normalize_advantages=true"],
 }
 
 
@@ -96,6 +103,9 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     jobs = [(n, k) for n in names for k in args.kinds.split(",")]
     running, results, t0 = [], {}, time.monotonic()
+    for n in names:  # first: cheap, and needed even if the trainings run out of time
+        results[f"{n}-constant"] = constant_baselines(n)
+        print(n, "constant", results[f"{n}-constant"], flush=True)
     while jobs or running:
         while jobs and len(running) < args.parallel:
             n, k = jobs.pop(0)
@@ -116,9 +126,6 @@ def main() -> int:
                                            "episode_reward_mean", "steps_per_second")}}
                 print(n, k, json.dumps(results[f"{n}-{k}"]), flush=True)
         time.sleep(1)
-    for n in names:
-        results[f"{n}-constant"] = constant_baselines(n)
-        print(n, "constant", results[f"{n}-constant"], flush=True)
     results["wall_s"] = time.monotonic() - t0
     (args.out / "summary.json").write_text(json.dumps(results, indent=2) + "\n")
     return 0
