@@ -7,9 +7,12 @@ CONFIG ?= experiments/default.toml
 OUT    ?=
 BAYES  ?=
 DET    ?=
+TRAIN_CONFIG ?=
+EVAL_CONFIG  ?=
+SET    ?=
 PYTEST_ARGS ?=
 
-.PHONY: venv test lint bench-env bench-networks bench-train train eval-noise clean
+.PHONY: venv test lint bench-env bench-networks bench-train train eval-noise reproduce clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -38,7 +41,12 @@ train: $(STAMP)
 	$(PY) -m bac train --config $(CONFIG) $(if $(OUT),--out $(OUT),)
 
 eval-noise: $(STAMP)
-	$(PY) -m bac eval-noise $(if $(OUT),--out $(OUT),) $(if $(BAYES),--bayes $(BAYES),) $(if $(DET),--det $(DET),)
+	$(PY) -m bac eval-noise $(if $(OUT),--out $(OUT),) $(if $(BAYES),--bayes $(BAYES),) \
+	  $(if $(DET),--det $(DET),) $(if $(TRAIN_CONFIG),--train-config $(TRAIN_CONFIG),) \
+	  $(if $(EVAL_CONFIG),--config $(EVAL_CONFIG),) $(foreach s,$(SET),--set $(s))
+
+reproduce: $(STAMP)
+	PYTHON=$(PY) bash experiments/reproduce.sh $(or $(STAGE),status) $(or $(OUT),runs/paper) $(if $(SCALE),--scale $(SCALE),)
 
 clean:
 	rm -rf $(VENV) .pytest_cache

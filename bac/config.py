@@ -62,6 +62,10 @@ class AgentConfig:
     normalize_advantages: bool = _spec(False, doc="standardise advantages per batch")
     actor_channels: tuple = _spec([], lo=1, ints=True,
                                   doc="per-conv actor widths; [] = the layout's own")
+    critic_channels: tuple = _spec([], lo=1, ints=True,
+                                   doc="critic conv widths (3); [] = the authors' 32, 64, 64")
+    critic_hidden: tuple = _spec([], lo=1, ints=True,
+                                 doc="critic dense widths; [] = the authors' 400, 200")
     actor_batch_norm: bool = _spec(True, doc="batch norm after every actor conv (authors)")
     actor_init_std: float = _spec(0.05, lo=0.0, lo_open=True, doc="std of the weight-mean init")
     actor_rho_init: float = _spec(-6.9, doc="initial rho (variance softplus(rho)) of Bayes layers")

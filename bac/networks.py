@@ -327,15 +327,26 @@ def critic_forward(cfg: CriticConfig, params, obs, *, bayes: bool):
     return value, (jnp.zeros_like(value) if v is None else v[:, 0])
 
 
-def make_critic(kind="det", **opts) -> Network:
+CRITIC_CHANNELS = (32, 64, 64)  # the authors' critic: 4x4/2, 4x4/2, 3x3/2 VALID convs
+_CRITIC_KERNELS = ((4, 2), (4, 2), (3, 2))
+
+
+def make_critic(kind="det", channels=None, **opts) -> Network:
     """Build a critic: "det" (the authors' CNN) or "bayes" (same layout, Bayesian weights).
 
     Args:
+      channels: widths of its three convs (default the authors' 32, 64, 64); a narrower critic
+        keeps small CPU runs cheap, since the critic costs more than a narrow actor there.
       **opts: CriticConfig fields (hidden, pool, activation, variance, mean_std, rho_init, fuse).
     """
     if kind not in ("bayes", "det"):
         raise ValueError(f"kind: must be 'bayes' or 'det', got {kind!r}")
-    convs = (ConvSpec(32, 4, 2, "VALID"), ConvSpec(64, 4, 2, "VALID"), ConvSpec(64, 3, 2, "VALID"))
+    channels = tuple(channels or CRITIC_CHANNELS)
+    if len(channels) != len(_CRITIC_KERNELS) or min(channels) < 1:
+        raise ValueError(f"channels: the critic has {len(_CRITIC_KERNELS)} convs, expected "
+                         f"{len(_CRITIC_KERNELS)} positive widths, got {list(channels)}")
+    convs = tuple(ConvSpec(c, k, st, "VALID")
+                  for c, (k, st) in zip(channels, _CRITIC_KERNELS, strict=True))
     cfg = _replace(CriticConfig(convs=convs), dict(opts), "make_critic")
     bayes = kind == "bayes"
 

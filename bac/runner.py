@@ -70,7 +70,10 @@ def build_networks(cfg: Config):
         opts["channels"] = a.actor_channels
     try:
         actor = networks.make_actor(kind=a.kind, layout=a.actor_layout, **opts)
-        critic = networks.make_critic(kind=a.critic_kind)
+        critic_opts = {"channels": a.critic_channels or None}
+        if a.critic_hidden:
+            critic_opts["hidden"] = tuple(a.critic_hidden)
+        critic = networks.make_critic(kind=a.critic_kind, **critic_opts)
     except (TypeError, ValueError) as e:
         raise UserError(f"agent: {str(e).splitlines()[0]}") from None
     return actor, critic
