@@ -102,6 +102,7 @@ class Transition(NamedTuple):
     probs: jax.Array  # [N, 3]
     cov: jax.Array  # [N, 3, 3]
     pose: jax.Array  # [N, 3]
+    env0: dict  # env 0's lidar [n_beams] (m) and map_entropy / explored_fraction when mapped
 
 
 def _critic_mean(critic, params, obs):
@@ -129,7 +130,7 @@ def make_rollout(cfg: Config, env, actor, critic):
                         next_value=jax.lax.stop_gradient(next_value), chosen_var=chosen_var,
                         overridden=overridden, done=done, episode_return=info["episode_return"],
                         collision=info["collision"], reward_terms=info["reward_terms"],
-                        probs=probs, cov=cov, pose=info["pose"])
+                        probs=probs, cov=cov, pose=info["pose"], env0=_env0_info(info))
         return (actor_params, critic_params, env_state, next_obs), tr
 
     def rollout(actor_params, critic_params, env_state, obs, key):
@@ -243,10 +244,18 @@ def _targets(cfg: Config, traj: Transition):
     return returns.td_targets(traj.reward, traj.next_value, traj.terminated, a.gamma)
 
 
+def _env0_info(info: dict) -> dict:
+    """The step info of env 0 that the host logs (lidar; map metrics when the env maps)."""
+    keys = ("lidar", "map_entropy", "explored_fraction")
+    return {k: info[k][0] for k in keys if k in info}
+
+
 def _trace(traj: Transition) -> dict:
-    """What the host logs of env 0: poses and dones of every step, last frame and policy."""
+    """What the host logs of env 0: poses and dones of every step, last frame, lidar, map
+    metrics and policy."""
     return {"pose": traj.pose[:, 0], "done": traj.done[:, 0], "depth": traj.obs[-1, 0],
-            "action": traj.action[-1, 0], "probs": traj.probs[-1, 0], "cov": traj.cov[-1, 0]}
+            "action": traj.action[-1, 0], "probs": traj.probs[-1, 0], "cov": traj.cov[-1, 0],
+            **{k: v[-1] for k, v in traj.env0.items()}}
 
 
 def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx):

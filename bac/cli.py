@@ -87,6 +87,9 @@ def make_parser() -> argparse.ArgumentParser:
     sub.required = True
     _add_train(sub)
     _add_eval(sub)
+    from bac import render  # `render RUN --out video.mp4`
+
+    render.add_parser(sub)
     return p
 
 

@@ -416,6 +416,45 @@ class EpisodeStats(NamedTuple):
     clean_var_steps: jax.Array  # [G, M, max_steps] the same on the clean image
     explored_fraction: jax.Array | None = None
     map_accuracy: jax.Array | None = None
+    recording: "Recording | None" = None  # env 0 of each group (not per env: [G, ...])
+
+
+class Recording(NamedTuple):
+    """Env 0's first episode of each group, step by step (leading dim G; steps past the
+    episode's end, length[:, 0], hold the auto-reset episode and are not replayed).
+
+    pose: [G, T, 3] (x m, y m, yaw rad) before each step; frame: [G, T, H, W] uint8, the
+    perturbed observation the policy saw (normalised depth x 255, clipped); action: [G, T];
+    reward: [G, T]; walls: [G, K, 5] the episode's walls (0 x 5 for a wall-less env).
+    """
+
+    pose: jax.Array
+    frame: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    walls: jax.Array
+
+
+def _recording0(state: Any, obs: jax.Array, t_max: int) -> Recording | None:
+    """An empty Recording for env 0 of every group, or None when the env has no pose."""
+    qpos = getattr(state, "qpos", None)
+    if qpos is None or qpos.shape[-1:] != (3,):
+        return None
+    g = obs.shape[0]
+    walls = getattr(state, "walls", None)
+    walls = jnp.zeros((g, 0, 5), jnp.float32) if walls is None else walls[:, 0]
+    return Recording(jnp.zeros((g, t_max, 3), jnp.float32),
+                     jnp.zeros((g, t_max, *obs.shape[2:4]), jnp.uint8),
+                     jnp.zeros((g, t_max), jnp.int32), jnp.zeros((g, t_max), jnp.float32),
+                     walls)
+
+
+def _record_step(rec: Recording, t, state, out, reward) -> Recording:
+    """rec with step t of env 0 of each group: pose before the step, observed frame, action."""
+    frame = jnp.round(jnp.clip(out.observed[:, 0, ..., 0], 0.0, 1.0) * 255).astype(jnp.uint8)
+    return rec._replace(pose=rec.pose.at[:, t].set(state.qpos[:, 0]),
+                        frame=rec.frame.at[:, t].set(frame),
+                        action=rec.action.at[:, t].set(out.action[:, 0]))
 
 
 def _sum_sq(x: jax.Array) -> jax.Array:
@@ -502,7 +541,7 @@ def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
         zm = zf if _has_map(env_step, state, shape) else None
         trace = jnp.full((*shape, settings.max_steps), jnp.nan, jnp.float32)
         acc0 = EpisodeStats(zf, zi, zb, zb, zf, zi, zf, zf, jnp.zeros_like(obs), zi, zf,
-                            trace, trace, zm, zm)
+                            trace, trace, zm, zm, _recording0(state, obs, settings.max_steps))
         init = (jnp.int32(0), state, obs, jnp.ones(shape, bool), acc0)
 
         def cond(carry):
@@ -514,7 +553,13 @@ def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
             keys = jax.vmap(fold, in_axes=(0, None))(run_keys, t) if per_env_keys else fold(
                 group_keys, t)
             out = policy(params, keys, obs, levels, kind)
+            recording = acc.recording
+            if recording is not None:  # env 0's pose before the step, what it saw and did
+                recording = _record_step(recording, t, state, out, None)
             state, next_obs, reward, done, info = env_step(state, out.action)
+            if recording is not None:
+                recording = recording._replace(
+                    reward=recording.reward.at[:, t].set(reward[:, 0].astype(jnp.float32)))
             live = alive.astype(jnp.float32)
             # the env's own truncation (its max_steps), where its info reports it
             env_cut = info["truncated"] if "truncated" in info else jnp.zeros_like(done)
@@ -536,6 +581,7 @@ def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
                 # info at a done step describes the step just ended (before auto-reset)
                 _end_value(acc.explored_fraction, info, "explored_fraction", alive),
                 _end_value(acc.map_accuracy, info, "map_accuracy", alive),
+                recording,
             )
             return t + 1, state, next_obs, alive & ~done, acc
 
@@ -591,6 +637,9 @@ class LevelResult:
     clean_var_steps: np.ndarray | None = None  # [E, T] the same on the clean images
     train_seed: int = 0  # index of the training run (seed directory) the model came from
     level_space: str = "normalised"  # units of `level`: "metres" or "normalised"
+    # env 0 of eval seed 0, its first episode step by step (see Recording): pose [n, 3],
+    # frame [n, H, W] uint8, action [n], reward [n], walls [K, 5]; None: env without a pose
+    recording: dict | None = None
 
 
 def evaluate_model(
@@ -676,13 +725,20 @@ def _level_result(out: EpisodeStats, i: int, n_seeds: int, model: str, perturbat
     per = {}
     for f in EpisodeStats._fields:
         x = getattr(out, f)
-        if f == "first_frame" or x is None:
+        if f in ("first_frame", "recording") or x is None:
             continue
         x = x[sl]
         per[f] = x.reshape(-1, x.shape[-1]) if f.endswith("var_steps") else x.reshape(-1)
     frame = out.first_frame[i * n_seeds, 0, :, :, 0]
+    rec = None
+    if out.recording is not None:  # eval seed 0's first env: group i * n_seeds
+        g = i * n_seeds
+        n = int(out.length[g, 0])
+        rec = {"pose": out.recording.pose[g, :n], "frame": out.recording.frame[g, :n],
+               "action": out.recording.action[g, :n], "reward": out.recording.reward[g, :n],
+               "walls": out.recording.walls[g]}
     return LevelResult(model, perturbation, level, seed_index, frame=frame,
-                       train_seed=train_seed, level_space=level_space, **per)
+                       train_seed=train_seed, level_space=level_space, recording=rec, **per)
 
 
 def evaluate_constant(env: Any, settings: EvalSettings) -> tuple[LevelResult, list[LevelResult]]:
@@ -1147,48 +1203,122 @@ _EVAL_METRICS_SCHEMA = {
 }
 
 
-def _frame_topic(model: str, perturbation: str) -> str:
-    return f"/eval/frames/{model}/{perturbation}"
+_EVAL_LABEL_SCHEMA = {
+    "title": "bac.EvalLabel", "type": "object",
+    "properties": {"model": {"type": "string"}, "perturbation": {"type": "string"},
+                   "level": {"type": "number"}, "level_space": {"type": "string"},
+                   "train_seed": {"type": "integer"}, "episode_return": {"type": "number"},
+                   "length": {"type": "integer"}, "text": {"type": "string"}},
+}
+_EVAL_STEP_SCHEMA = {
+    "title": "bac.EvalStep", "type": "object",
+    "properties": {"step": {"type": "integer"}, "reward": {"type": "number"},
+                   "episode_return": {"type": "number"}, "action": {"type": "integer"},
+                   "level": {"type": "number"}},
+}
+EVAL_TOPICS = {
+    "/eval/label": "bac.EvalLabel",  # at each episode's start: which model/perturbation/level
+    "/eval/metrics": "bac.EvalMetrics",  # the results.csv row of that episode's level
+    "/eval/step": "bac.EvalStep",  # every step: reward, return so far, action
+    "/eval/depth": "foxglove.RawImage",  # every step: the perturbed depth the policy saw
+    "/tf": "foxglove.FrameTransform",  # every step: world -> base_link
+    "/world/walls": "foxglove.SceneUpdate",  # at each episode's start: walls and robot
+    "/eval/trajectory": "foxglove.SceneUpdate",  # the episode's path so far
+    "/log": "foxglove.Log",  # the labels as log lines, and the verdict at the end
+}
+_EPISODE_GAP_S = 1.0  # pause between replayed episodes
+
+
+def _unit(level_space: str) -> str:
+    return "m" if level_space == "metres" else "normalised"
+
+
+def _label_text(r: LevelResult) -> str:
+    sym = "σ" if r.perturbation == "gaussian" else "ε"
+    n = 0 if r.recording is None else len(r.recording["reward"])
+    ret = 0.0 if r.recording is None else float(np.sum(r.recording["reward"]))
+    return (f"{LABELS_FOR_LOG.get(r.model, r.model)} · {r.perturbation} {sym} = "
+            f"{_fmt_level(r.level)} {_unit(r.level_space)} · training seed {r.train_seed}, "
+            f"eval seed 0, episode 0: {n} steps, return {ret:.2f}")
+
+
+LABELS_FOR_LOG = {"bayes": "Bayes", "det": "DET", "constant": "constant"}
 
 
 def write_mcap(
-    rows: Sequence[dict], results: Sequence[LevelResult], sentence: str, out_dir: Path
+    rows: Sequence[dict], results: Sequence[LevelResult], sentence: str, out_dir: Path,
+    dt_s: float = 0.1, start_ns: int | None = None, trajectory_every: int = 5,
 ) -> Path:
-    """eval-000.mcap: /eval/metrics (one message per row), one noisy frame per level as
-    foxglove.RawImage on /eval/frames/<model>/<perturbation>, and the verdict on /log.
+    """eval-000.mcap: a real-time replay of one episode per (model, perturbation, level).
 
-    Log time of a level = (perturbation index * 100 + level index) s, so each perturbation's
-    sweep is its own stretch of the timeline and both models share time stamps.
+    The episodes (env 0 of eval seed 0, first training seed; LevelResult.recording) follow one
+    another, each taking its length x dt_s seconds of log time from start_ns (default: now),
+    with a _EPISODE_GAP_S pause between them. At each episode's start: /eval/label (and the
+    same text on /log), its level's /eval/metrics row and the walls with the robot; every step:
+    /tf, /eval/depth (the perturbed image, colour-mapped with the fixed range 0 .. max_depth),
+    /eval/step (reward, episode return so far, action); every trajectory_every steps the path.
+    A level without a recording (env without poses) gets its label, metrics and first frame.
+    Rows of models without episodes here (the constant baseline) and the verdict (/log) close
+    the file.
     """
     from bac import mcap_log
 
-    results = [r for r in results if r.train_seed == 0]  # one frame per level: the first seed's
-    topics = {"/eval/metrics": "bac.EvalMetrics", "/log": "foxglove.Log"}
-    for r in results:
-        topics[_frame_topic(r.model, r.perturbation)] = "foxglove.RawImage"
-    schemas = {**mcap_log.SCHEMAS, "bac.EvalMetrics": _EVAL_METRICS_SCHEMA}
-    writer = mcap_log.SegmentedMcapWriter(out_dir, "eval", schemas, topics)
-    level_index = {}
-    for p in PERTURBATIONS:
-        levels = sorted({r.level for r in results if r.perturbation == p})
-        level_index.update({(p, lv): i for i, lv in enumerate(levels)})
+    schemas = {**mcap_log.SCHEMAS, "bac.EvalMetrics": _EVAL_METRICS_SCHEMA,
+               "bac.EvalLabel": _EVAL_LABEL_SCHEMA, "bac.EvalStep": _EVAL_STEP_SCHEMA}
+    writer = mcap_log.SegmentedMcapWriter(out_dir, "eval", schemas, EVAL_TOPICS)
+    order = {p: i for i, p in enumerate(PERTURBATIONS)}
+    episodes = sorted((r for r in results if r.train_seed == 0),
+                      key=lambda r: (r.model, order.get(r.perturbation, 99), r.level))
+    row_of = {(r["model"], r["perturbation"], r["level"]): r for r in rows}
+    dt_ns = int(round(dt_s * 1e9))
+    t = int(time.time_ns() if start_ns is None else start_ns)
 
-    def ns(perturbation: str, level: float) -> int:
-        i = PERTURBATIONS.index(perturbation) * 100 + level_index[(perturbation, level)]
-        return i * 1_000_000_000
+    def metrics_msg(row):  # metrics the env lacks (no map) are left out: no null type
+        return {k: (v if isinstance(v, str) else mcap_log.finite(v))
+                for k, v in row.items() if v is not None}
 
+    written = set()
     try:
+        for r in episodes:
+            key = (r.model, r.perturbation, r.level)
+            text = _label_text(r)
+            rec = r.recording
+            label = {"model": r.model, "perturbation": r.perturbation,
+                     "level": mcap_log.finite(r.level), "level_space": r.level_space,
+                     "train_seed": int(r.train_seed),
+                     "episode_return": mcap_log.finite(0.0 if rec is None
+                                                       else float(np.sum(rec["reward"]))),
+                     "length": 0 if rec is None else len(rec["reward"]), "text": text}
+            writer.write("/eval/label", label, t)
+            writer.write("/log", mcap_log.log_msg(t, text, name="bac.evaluate"), t)
+            if key in row_of:
+                writer.write("/eval/metrics", metrics_msg(row_of[key]), t)
+                written.add(key)
+            if rec is None or len(rec["reward"]) == 0:
+                writer.write("/eval/depth", mcap_log.depth_image_msg(t, r.frame, color=True), t)
+                t += dt_ns + int(_EPISODE_GAP_S * 1e9)
+                continue
+            writer.write("/world/walls", mcap_log.walls_msg(t, rec["walls"]), t)
+            ret = 0.0
+            for k in range(len(rec["reward"])):
+                writer.write("/tf", mcap_log.frame_transform_msg(t, rec["pose"][k]), t)
+                writer.write("/eval/depth", mcap_log.depth_image_msg(
+                    t, rec["frame"][k].astype(np.float32) / 255.0, color=True), t)
+                ret += float(rec["reward"][k])
+                writer.write("/eval/step", {
+                    "step": k, "reward": mcap_log.finite(rec["reward"][k]),
+                    "episode_return": mcap_log.finite(ret), "action": int(rec["action"][k]),
+                    "level": mcap_log.finite(r.level)}, t)
+                if k % trajectory_every == 0 or k == len(rec["reward"]) - 1:
+                    writer.write("/eval/trajectory",
+                                 mcap_log.trajectory_msg(t, rec["pose"][: k + 1, :2]), t)
+                t += dt_ns
+            t += int(_EPISODE_GAP_S * 1e9)
         for row in rows:
-            # metrics the env lacks (no map) are left out: the schema has no null type
-            msg = {k: (v if isinstance(v, str) else mcap_log.finite(v))
-                   for k, v in row.items() if v is not None}
-            writer.write("/eval/metrics", msg, ns(row["perturbation"], row["level"]))
-        for r in results:
-            t = ns(r.perturbation, r.level)
-            img = mcap_log.depth_image_msg(t, r.frame, frame_id=f"{r.perturbation}_{r.level:g}")
-            writer.write(_frame_topic(r.model, r.perturbation), img, t)
-        end = (len(PERTURBATIONS) * 100) * 1_000_000_000
-        writer.write("/log", mcap_log.log_msg(end, sentence, name="bac.evaluate"), end)
+            key = (row["model"], row["perturbation"], row["level"])
+            if key not in written:
+                writer.write("/eval/metrics", metrics_msg(row), t)
+        writer.write("/log", mcap_log.log_msg(t, sentence, name="bac.evaluate"), t)
     finally:
         writer.close()
     return writer.paths[0]
@@ -1207,26 +1337,37 @@ def write_figures(
 ) -> list[Path]:
     """Fig. 3 (moving average, cumulative), robustness_vs_level, uncertainty_vs_level PNGs.
 
-    Fig. 3's noisy curves use the Gaussian level nearest eval.fig3_sigma. Returns the paths
-    written (none when matplotlib, the 'plot' extra, is missing).
+    Fig. 3's noisy curves use the Gaussian level nearest eval.fig3_sigma; each (training seed,
+    evaluation seed) pair is its own run of episodes (never chained). With several training
+    seeds the level figures draw each seed's summary thinly. Returns the paths written (none
+    when matplotlib, the 'plot' extra, is missing; a level figure without data is skipped).
     """
     from bac import figures
 
     if not figures.available():
         return []
-    gauss = [r for r in results if r.perturbation == "gaussian" and r.train_seed == 0]
+    gauss = [r for r in results if r.perturbation == "gaussian"]
     sigma = _nearest(sorted({r.level for r in gauss if r.level > 0} or {0.0}), settings.fig3_sigma)
-    curves = {}
+    curves: dict[tuple[str, str], list[np.ndarray]] = {}
     for r in gauss:
-        if r.level == 0.0:
-            curves[(r.model, "clean")] = r.episode_return
-        if r.level == sigma:
-            curves[(r.model, "noisy")] = r.episode_return
-    paths = [out_dir / n for n in ("fig3_moving_average.png", "fig3_cumulative.png",
-                                   "robustness_vs_level.png", "uncertainty_vs_level.png")]
-    figures.fig3(curves, f"σ = {sigma:g}", paths[0], paths[1], settings.ma_window)
-    figures.robustness_vs_level(rows, paths[2])
-    figures.uncertainty_vs_level(rows, paths[3])
+        cond = "clean" if r.level == 0.0 else "noisy" if r.level == sigma else None
+        if cond is None:
+            continue
+        for s in np.unique(r.seed_index):
+            curves.setdefault((r.model, cond), []).append(r.episode_return[r.seed_index == s])
+    seeds = sorted({r.train_seed for r in results})
+    seed_rows = None
+    if len(seeds) > 1:
+        seed_rows = [{**row, "train_seed": s} for s in seeds
+                     for row in summarise([r for r in results if r.train_seed == s])]
+    space = gauss[0].level_space if gauss else "normalised"
+    unit = " m" if space == "metres" else " (normalised)"
+    paths = [out_dir / n for n in ("fig3_moving_average.png", "fig3_cumulative.png")]
+    figures.fig3(curves, f"σ = {sigma:g}{unit}", paths[0], paths[1], settings.ma_window)
+    for name, draw in (("robustness_vs_level.png", figures.robustness_vs_level),
+                       ("uncertainty_vs_level.png", figures.uncertainty_vs_level)):
+        if draw(rows, out_dir / name, seed_rows):
+            paths.append(out_dir / name)
     return paths
 
 
@@ -1467,7 +1608,7 @@ def run(args) -> int:
     figs = write_figures(rows, results, settings, out)
     if not figs:
         say("matplotlib missing (install the 'plot' extra): figures skipped")
-    write_mcap(rows, results, sentence, out)
+    write_mcap(rows, results, sentence, out, dt_s=float(getattr(env, "control_dt", 0.1)))
     (out / "timing.json").write_text(json.dumps(timing, indent=2) + "\n")
     say(sentence)
     say(f"wrote {out}")

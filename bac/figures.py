@@ -2,7 +2,17 @@
 
 Colours follow the paper's Fig. 3: Bayes green, DET red; dashed = clean, solid = perturbed.
 All functions take host-side numbers (numpy arrays / the summary rows of bac.evaluate) and write
-one PNG each.
+one PNG each. Conventions, so that a reader can read them:
+
+- every panel has a legend and axes with units (σ in metres on the raw depth or normalised, as
+  the rows' ``level_space`` says; ε always normalised);
+- levels that span decades get a symlog x axis (linear around 0, so σ = 0 stays on it);
+- the models' points at one level are dodged sideways so their error bars do not overlap;
+- rates (collision rate) get Wilson intervals when their CI is over episodes, else the t CI
+  clipped to [0, 1];
+- with several training seeds each seed is a thin line and the mean with its CI is bold;
+- a panel with no data for any model is left out, and a model without a predictive variance
+  (DET) is not drawn in the variance panels (its zeros are not measurements).
 """
 
 from collections.abc import Sequence
@@ -13,10 +23,14 @@ import numpy as np
 from bac import stats
 
 COLOURS = {"bayes": "tab:green", "det": "tab:red"}
-# Bayes drawn wider so it stays visible where the curves coincide.
-WIDTHS = {"bayes": 2.6, "det": 1.4}
+WIDTHS = {"bayes": 2.2, "det": 2.2}
+MARKERS = {"bayes": "o", "det": "s"}
 LABELS = {"bayes": "Bayes", "det": "DET"}
-PERTURBATION_TITLES = {"gaussian": "Gaussian noise (σ)", "fgsm": "FGSM (ε)", "pgd": "PGD (ε)"}
+PERTURBATION_TITLES = {"gaussian": "Gaussian noise", "fgsm": "FGSM attack", "pgd": "PGD attack"}
+# Models whose action distribution has no variance: left out of the variance panels.
+NO_VARIANCE = ("det",)
+DODGE = 0.035  # sideways offset per model, in decades (symlog) or fractions of the x range
+Z95 = 1.959963984540054
 
 
 def _pyplot():
@@ -38,36 +52,111 @@ def available() -> bool:
     return True
 
 
+def wilson(successes: np.ndarray, n: np.ndarray, z: float = Z95) -> tuple[np.ndarray, np.ndarray]:
+    """Wilson score interval (lower, upper) of a binomial rate successes / n (arrays alike);
+    always inside [0, 1], also at 0 and n successes."""
+    k = np.asarray(successes, np.float64)
+    n = np.maximum(np.asarray(n, np.float64), 1.0)
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return np.clip(centre - half, 0.0, 1.0), np.clip(centre + half, 0.0, 1.0)
+
+
+def level_label(perturbation: str, level_space: str) -> str:
+    """x-axis label with units: σ in metres on the raw depth or normalised, ε normalised."""
+    if perturbation == "gaussian":
+        return ("noise σ (m, added to the raw depth)" if level_space == "metres"
+                else "noise σ (normalised depth, 1 = max_depth)")
+    return "attack budget ε (normalised depth, L∞)"
+
+
+def spans_decades(levels: np.ndarray) -> bool:
+    """Whether the positive levels span more than one decade (then the axis is symlog)."""
+    pos = np.asarray(levels, np.float64)
+    pos = pos[pos > 0]
+    return pos.size >= 2 and pos.max() / pos.min() > 10.0
+
+
+def dodge(x: np.ndarray, k: int, n: int, log: bool, span: float) -> np.ndarray:
+    """x positions of model k of n side by side: multiplicative in decades on a log axis
+    (additive around 0, inside symlog's linear part), additive fractions of span otherwise."""
+    x = np.asarray(x, np.float64)
+    shift = (k - (n - 1) / 2) * DODGE
+    if not log:
+        return x + shift * span
+    pos = x[x > 0]
+    linthresh = pos.min() if pos.size else 1.0
+    return np.where(x > 0, x * 10.0 ** shift, x + shift * 10 * linthresh)
+
+
+def _finite(v) -> bool:
+    return v is not None and v != "" and np.isfinite(float(v))
+
+
 def fig3(
-    curves: dict[tuple[str, str], np.ndarray],
+    curves: dict[tuple[str, str], Sequence[np.ndarray] | np.ndarray],
     noisy_label: str,
     path_ma: Path,
     path_cum: Path,
     window: int,
 ) -> None:
-    """Paper-style Fig. 3: moving-average and cumulative episode reward vs episode.
+    """Paper-style Fig. 3, one panel per model: moving-average and cumulative episode reward
+    vs episode, clean (dashed) and perturbed (solid).
 
-    curves maps (model, "clean" | "noisy") -> episode rewards [E] in episode order.
+    curves maps (model, "clean" | "noisy") -> episode rewards: one array [E] or a list of
+    arrays, one per run (training seed x evaluation seed), each in its own episode order. Runs
+    are never chained: each is a thin line from episode 1, the mean over runs is bold with a
+    95% band (normal approximation over runs). A noisy curve equal to the clean one says so.
     """
     plt = _pyplot()
+    runs = {k: [np.asarray(v, np.float64)] if np.ndim(v) == 1 else
+            [np.asarray(a, np.float64) for a in v] for k, v in curves.items()}
+    models = [m for m in COLOURS if any(k[0] == m for k in runs)]
+    if not models:
+        models = sorted({k[0] for k in runs})
     for path, transform, ylabel in (
-        (path_ma, lambda r: stats.moving_average(r, window), f"moving-average reward ({window})"),
-        (path_cum, np.cumsum, "cumulative reward"),
+        (path_ma, lambda r: stats.moving_average(r, window),
+         f"moving-average episode reward (window {window})"),
+        (path_cum, np.cumsum, "cumulative episode reward"),
     ):
-        fig, ax = plt.subplots(figsize=(6.4, 4.0))
-        for (model, cond), rewards in sorted(curves.items()):
-            ax.plot(
-                np.arange(1, len(rewards) + 1),
-                transform(np.asarray(rewards, np.float64)),
-                color=COLOURS[model],
-                linewidth=WIDTHS[model],
-                linestyle="--" if cond == "clean" else "-",
-                label=f"{LABELS[model]} {'clean' if cond == 'clean' else noisy_label}",
-            )
-        ax.set_xlabel("episode")
-        ax.set_ylabel(ylabel)
-        ax.grid(alpha=0.3)
-        ax.legend()
+        fig, axes = plt.subplots(1, len(models), figsize=(5.2 * len(models), 3.8),
+                                 squeeze=False, sharey=True)
+        for ax, model in zip(axes[0], models, strict=True):
+            clean = runs.get((model, "clean"))
+            for cond in ("clean", "noisy"):
+                series = runs.get((model, cond))
+                if not series:
+                    continue
+                n = min(len(s) for s in series)
+                ys = np.stack([transform(s[:n]) for s in series])
+                x = np.arange(1, n + 1)
+                colour = COLOURS.get(model, "tab:blue")
+                ls = "--" if cond == "clean" else "-"
+                same = cond == "noisy" and clean is not None and len(clean) == len(series) \
+                    and all(np.array_equal(a, b) for a, b in zip(clean, series, strict=True))
+                label = "clean" if cond == "clean" else noisy_label
+                if same:
+                    label += " (identical to clean)"
+                if len(ys) > 1:
+                    for y in ys:
+                        ax.plot(x, y, color=colour, lw=0.6, alpha=0.35, ls=ls)
+                    mean = ys.mean(0)
+                    half = Z95 * ys.std(0, ddof=1) / np.sqrt(len(ys))
+                    ax.fill_between(x, mean - half, mean + half, color=colour, alpha=0.15,
+                                    lw=0)
+                    label += f" (mean ± 95% CI, {len(ys)} runs)"
+                else:
+                    mean = ys[0]
+                ax.plot(x, mean, color=colour if cond == "clean" else "black" if same
+                        else colour, lw=2.4 if cond == "clean" else 1.4, ls=ls,
+                        marker=None if not same else "|", markevery=max(n // 10, 1),
+                        label=label)
+            ax.set_title(LABELS.get(model, model))
+            ax.set_xlabel("evaluation episode (per run)")
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=8)
+        axes[0, 0].set_ylabel(ylabel)
         fig.tight_layout()
         fig.savefig(path, dpi=120)
         plt.close(fig)
@@ -75,79 +164,156 @@ def fig3(
 
 def _level_axes(plt, perturbations: Sequence[str], nrows: int):
     fig, axes = plt.subplots(
-        nrows, len(perturbations), figsize=(4.2 * len(perturbations), 3.2 * nrows), squeeze=False
+        nrows, len(perturbations), figsize=(4.6 * len(perturbations), 3.3 * nrows),
+        squeeze=False,
     )
     return fig, axes
 
 
-def _set_level_scale(ax, levels: np.ndarray) -> None:
-    """Log-like x axis that still shows level 0 (symlog, linear below the smallest level)."""
+def _set_level_scale(ax, levels: np.ndarray) -> bool:
+    """symlog x axis (linear below the smallest positive level) when levels span decades;
+    returns whether it did."""
+    if not spans_decades(levels):
+        return False
     positive = levels[levels > 0]
-    if positive.size:
-        ax.set_xscale("symlog", linthresh=float(positive.min()))
+    ax.set_xscale("symlog", linthresh=float(positive.min()), linscale=0.6)
+    return True
+
+
+def _interval(sel: Sequence[dict], metric: str, ci_col: str | None, rate: bool):
+    """(lower, upper) error-bar lengths of the rows' metric, or None without a CI."""
+    y = np.array([float(r[metric]) for r in sel])
+    if ci_col is None:  # per-step rates and variances: no interval in the rows
+        return None
+    if rate:
+        n = np.array([float(r.get("episodes", 0) or 0) for r in sel])
+        seeds = np.array([float(r.get("train_seeds", 1) or 1) for r in sel])
+        if np.all(seeds <= 1) and np.all(n > 0):  # over episodes: Wilson
+            lo, hi = wilson(np.round(y * n), n)
+        else:  # t over seeds: clipped to [0, 1]
+            ci = np.array([float(r[ci_col]) if _finite(r.get(ci_col)) else 0.0 for r in sel])
+            lo, hi = np.clip(y - ci, 0, 1), np.clip(y + ci, 0, 1)
+        return np.stack([np.maximum(y - lo, 0), np.maximum(hi - y, 0)])
+    ci = np.array([float(r[ci_col]) if _finite(r.get(ci_col)) else 0.0 for r in sel])
+    return np.stack([ci, ci])
+
+
+def _panel_models(rows, pert, metric, variance) -> list[str]:
+    """Models with at least one finite value of metric under pert (variance metrics: only
+    models with a predictive variance)."""
+    out = []
+    for model in COLOURS:
+        if variance and model in NO_VARIANCE:
+            continue
+        if any(r["model"] == model and r["perturbation"] == pert and _finite(r.get(metric))
+               for r in rows):
+            out.append(model)
+    return out
 
 
 def per_level(
     rows: Sequence[dict],
-    panels: Sequence[tuple[str, str | None, str]],
+    panels: Sequence[tuple],
     path: Path,
-) -> None:
-    """One column per perturbation, one row per metric; mean (± CI column if given) vs level.
+    seed_rows: Sequence[dict] | None = None,
+) -> bool:
+    """One column per perturbation, one row per metric; mean (± CI) vs level.
 
-    Attack panels also show each model's clean (sigma = 0) value as a dashed line.
-
-    panels: (metric column, CI column or None, y label) per row.
+    panels: (metric column, CI column or None, y label[, options]) per row; options a set of
+    "rate" (a rate in [0, 1]: Wilson / clipped intervals) and "variance" (left out for models
+    without a predictive variance). Attack panels also show each model's clean (σ = 0) value
+    as a dashed line. seed_rows: the same rows per training seed (key ``train_seed``), drawn
+    thin. Rows (a metric) without data in any panel are left out; returns False (and writes
+    nothing) when no panel has data.
     """
     plt = _pyplot()
+    rows = [r for r in rows if r["model"] in COLOURS]
     perturbations = [p for p in PERTURBATION_TITLES if any(r["perturbation"] == p for r in rows)]
-    fig, axes = _level_axes(plt, perturbations, len(panels))
+    specs = []
+    for spec in panels:
+        metric, ci_col, ylabel = spec[:3]
+        opts = set(spec[3]) if len(spec) > 3 else set()
+        if any(_panel_models(rows, p, metric, "variance" in opts) for p in perturbations):
+            specs.append((metric, ci_col, ylabel, opts))
+    if not specs or not perturbations:
+        return False
+    fig, axes = _level_axes(plt, perturbations, len(specs))
     for j, pert in enumerate(perturbations):
-        for i, (metric, ci_col, ylabel) in enumerate(panels):
+        levels = np.array(sorted({float(r["level"]) for r in rows if r["perturbation"] == pert}))
+        space = next((r.get("level_space") for r in rows if r["perturbation"] == pert
+                      and r.get("level_space")), "metres" if pert == "gaussian" else "normalised")
+        span = float(levels.max() - levels.min()) if levels.size else 1.0
+        for i, (metric, ci_col, ylabel, opts) in enumerate(specs):
             ax = axes[i, j]
-            for model in COLOURS:
-                sel = [r for r in rows if r["model"] == model and r["perturbation"] == pert]
-                if not sel:
-                    continue
-                sel.sort(key=lambda r: r["level"])
-                x = np.array([r["level"] for r in sel])
-                y = np.array([r[metric] for r in sel], np.float64)
-                err = np.array([r[ci_col] for r in sel]) if ci_col else None
-                ax.errorbar(x, y, yerr=err, color=COLOURS[model], lw=WIDTHS[model], marker="o",
-                            ms=3, capsize=3, label=LABELS[model])
-                _set_level_scale(ax, x)
-                clean = [r for r in rows if (r["model"], r["perturbation"], r["level"])
-                         == (model, "gaussian", 0.0)]
+            log = _set_level_scale(ax, levels)
+            models = _panel_models(rows, pert, metric, "variance" in opts)
+            for k, model in enumerate(models):
+                sel = sorted((r for r in rows if r["model"] == model and r["perturbation"] == pert
+                              and _finite(r.get(metric))), key=lambda r: float(r["level"]))
+                x = np.array([float(r["level"]) for r in sel])
+                y = np.array([float(r[metric]) for r in sel])
+                xd = dodge(x, k, len(models), log, span or 1.0)
+                colour = COLOURS[model]
+                for s in sorted({r.get("train_seed") for r in seed_rows or ()} - {None}):
+                    ss = sorted((r for r in seed_rows if r.get("train_seed") == s
+                                 and r["model"] == model and r["perturbation"] == pert
+                                 and _finite(r.get(metric))), key=lambda r: float(r["level"]))
+                    if ss:
+                        ax.plot(dodge(np.array([float(r["level"]) for r in ss]), k,
+                                      len(models), log, span or 1.0),
+                                [float(r[metric]) for r in ss], color=colour, lw=0.7,
+                                alpha=0.4, label=f"{LABELS[model]} per training seed"
+                                if s == min(r.get("train_seed") for r in seed_rows) else None)
+                err = _interval(sel, metric, ci_col, "rate" in opts)
+                if np.all(y == 0):
+                    ax.text(0.5, 0.5, f"{LABELS[model]}: 0 at every level",
+                            transform=ax.transAxes, ha="center", fontsize=8, color=colour)
+                ci_name = ("Wilson 95%" if "rate" in opts and all(
+                    float(r.get("train_seeds", 1) or 1) <= 1 for r in sel) else "95% CI")
+                ax.errorbar(xd, y, yerr=err, color=colour, lw=WIDTHS[model],
+                            marker=MARKERS[model], ms=4, capsize=3,
+                            label=LABELS[model] + (f" (± {ci_name})" if err is not None else ""))
+                clean = [r for r in rows if (r["model"], r["perturbation"], float(r["level"]))
+                         == (model, "gaussian", 0.0) and _finite(r.get(metric))]
                 if pert != "gaussian" and clean:  # the clean baseline, dashed as in Fig. 3
-                    ax.axhline(clean[0][metric], color=COLOURS[model], ls="--", lw=1.0)
+                    ax.axhline(float(clean[0][metric]), color=colour, ls="--", lw=1.0,
+                               label=f"{LABELS[model]} clean (σ = 0)")
+            if "rate" in opts:
+                ax.set_ylim(-0.03, min(1.03, max(ax.get_ylim()[1], 0.05)))
+            if "variance" in opts and any(m in NO_VARIANCE for m in COLOURS):
+                ax.text(0.99, 0.98, "DET: no predictive variance", transform=ax.transAxes,
+                        ha="right", va="top", fontsize=7, color="0.4")
             ax.set_ylabel(ylabel)
+            ax.set_xlabel(level_label(pert, space))
             ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="best")
             if i == 0:
                 ax.set_title(PERTURBATION_TITLES[pert])
-            if i == len(panels) - 1:
-                ax.set_xlabel("level")
-    axes[0, 0].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+    return True
 
 
-def robustness_vs_level(rows: Sequence[dict], path: Path) -> None:
-    """Mean episode reward (± 95% CI) and collision rate vs perturbation level."""
-    per_level(
+def robustness_vs_level(rows: Sequence[dict], path: Path,
+                        seed_rows: Sequence[dict] | None = None) -> bool:
+    """Mean episode reward (± 95% CI) and collision rate (Wilson / clipped) vs level."""
+    return per_level(
         rows,
         [("mean_reward", "ci95", "mean episode reward"),
-         ("collision_rate", "collision_ci95", "collision rate")],
-        path,
+         ("collision_rate", "collision_ci95", "collision rate (per episode)", {"rate"})],
+        path, seed_rows,
     )
 
 
-def uncertainty_vs_level(rows: Sequence[dict], path: Path) -> None:
+def uncertainty_vs_level(rows: Sequence[dict], path: Path,
+                         seed_rows: Sequence[dict] | None = None) -> bool:
     """Mean variance of the chosen action, uncertainty-override rate and the rate at which the
-    greedy action differs from the clean image's vs level."""
-    per_level(
+    greedy action differs from the clean image's vs level (panels without data left out)."""
+    return per_level(
         rows,
-        [("action_variance", None, "chosen-action variance"),
-         ("override_rate", None, "override rate"),
-         ("action_change_rate", None, "greedy-action change rate")],
-        path,
+        [("action_variance", None, "chosen-action variance", {"variance"}),
+         ("override_rate", None, "override rate (per step)", {"variance", "rate"}),
+         ("action_change_rate", None, "greedy-action change rate (per step)", {"rate"})],
+        path, seed_rows,
     )

@@ -46,12 +46,17 @@ _LINE = _obj(type={"oneOf": _LINE_TYPES},
              colors={"type": "array", "items": _COLOR},
              indices={"type": "array", "items": {"type": "integer"}})
 _EMPTY_ARRAY = {"type": "array", "items": _obj()}
+_ARROW = _obj(pose=_POSE, shaft_length=_num(), shaft_diameter=_num(), head_length=_num(),
+              head_diameter=_num(), color=_COLOR)
+_CYLINDER = _obj(pose=_POSE, size=_VEC3, bottom_scale=_num(), top_scale=_num(), color=_COLOR)
+_NUMBERS = {"type": "array", "items": _num()}
 _ENTITY = _obj(timestamp=_TIME, frame_id={"type": "string"}, id={"type": "string"},
                lifetime=_TIME, frame_locked={"type": "boolean"},
                metadata={"type": "array", "items": _obj(key={"type": "string"},
                                                         value={"type": "string"})},
-               arrows=_EMPTY_ARRAY, cubes={"type": "array", "items": _CUBE},
-               spheres=_EMPTY_ARRAY, cylinders=_EMPTY_ARRAY,
+               arrows={"type": "array", "items": _ARROW},
+               cubes={"type": "array", "items": _CUBE},
+               spheres=_EMPTY_ARRAY, cylinders={"type": "array", "items": _CYLINDER},
                lines={"type": "array", "items": _LINE}, triangles=_EMPTY_ARRAY,
                texts=_EMPTY_ARRAY, models=_EMPTY_ARRAY)
 
@@ -81,13 +86,24 @@ SCHEMAS: dict[str, dict] = {
                               name={"type": "string"}, offset={"type": "integer"},
                               type={"type": "integer"})},
                           data={"type": "string", "contentEncoding": "base64"}),
+    "foxglove.LaserScan": _obj(timestamp=_TIME, frame_id={"type": "string"}, pose=_POSE,
+                               start_angle=_num(), end_angle=_num(), ranges=_NUMBERS,
+                               intensities=_NUMBERS),
+    "foxglove.CameraCalibration": _obj(timestamp=_TIME, frame_id={"type": "string"},
+                                       width={"type": "integer"}, height={"type": "integer"},
+                                       distortion_model={"type": "string"}, D=_NUMBERS,
+                                       K=_NUMBERS, R=_NUMBERS, P=_NUMBERS),
     "bac.PolicyAction": _obj(update={"type": "integer"}, env_steps={"type": "integer"},
                              action={"type": "integer"},
                              probs={"type": "array", "items": _num()},
                              variance={"type": "array", "items": _num()},
                              covariance={"type": "array", "items": _num()},
-                             chosen_variance=_num()),
+                             chosen_variance=_num(), prob_forward=_num(), prob_left=_num(),
+                             prob_right=_num()),
 }
+
+
+SCHEMAS["bac.MapStats"] = _obj(env_steps=_num(), map_entropy=_num(), explored_fraction=_num())
 
 
 def metrics_schema(names) -> dict:
@@ -105,6 +121,9 @@ TOPICS: dict[str, str] = {
     "/policy/action": "bac.PolicyAction",
     "/log": "foxglove.Log",
     "/map": "foxglove.Grid",  # env 0's occupancy map (bac.mcap_grid.grid_msg), once per chunk
+    "/map/stats": "bac.MapStats",  # env 0's map entropy and explored fraction per update
+    "/robot/lidar": "foxglove.LaserScan",
+    "/robot/camera_info": "foxglove.CameraCalibration",
 }
 
 # --------------------------------------------------------------------------------------------
@@ -136,15 +155,73 @@ def metrics_msg(metrics: dict) -> dict:
     return {k: finite(v) for k, v in metrics.items()}
 
 
-def depth_image_msg(ns: int, depth01: np.ndarray, frame_id: str = "camera") -> dict:
-    """mono8 image of a depth map already normalised to [0, 1] ([H, W] or [H, W, 1])."""
+# Colormap anchors (value 0 -> 1), sampled from viridis: dark violet (near) to yellow (far).
+_COLORMAP = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98],
+                      [253, 231, 37]], np.float64)
+
+
+def colormap(x01: np.ndarray) -> np.ndarray:
+    """RGB uint8 [..., 3] of values in [0, 1] (clipped; NaN as 0), linear between anchors."""
+    x = np.clip(np.nan_to_num(np.asarray(x01, np.float64), nan=0.0), 0.0, 1.0)
+    pos = x * (len(_COLORMAP) - 1)
+    i = np.minimum(pos.astype(int), len(_COLORMAP) - 2)
+    w = (pos - i)[..., None]
+    return np.round(_COLORMAP[i] * (1 - w) + _COLORMAP[i + 1] * w).astype(np.uint8)
+
+
+def depth_image_msg(ns: int, depth01: np.ndarray, frame_id: str = "camera",
+                    color: bool = False) -> dict:
+    """Image of a depth map already normalised to [0, 1] ([H, W] or [H, W, 1]).
+
+    color=False: mono8 (0 -> black); color=True: rgb8 through :func:`colormap` (0 = near = dark
+    violet, 1 = the env's max_depth = yellow), so the panel shows a fixed, known range.
+    """
     img = np.nan_to_num(np.asarray(depth01, np.float32).squeeze(-1) if np.ndim(depth01) == 3
                         else np.asarray(depth01, np.float32), nan=0.0)
-    px = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
-    h, w = px.shape
+    h, w = img.shape
+    if color:
+        px, encoding, step = colormap(img), "rgb8", 3 * w
+    else:
+        px, encoding, step = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8), "mono8", w
     return {"timestamp": stamp(ns), "frame_id": frame_id, "width": int(w), "height": int(h),
-            "encoding": "mono8", "step": int(w),
-            "data": base64.b64encode(px.tobytes()).decode("ascii")}
+            "encoding": encoding, "step": int(step),
+            "data": base64.b64encode(np.ascontiguousarray(px).tobytes()).decode("ascii")}
+
+
+# Camera optical frame (Foxglove / ROS: +z forward, +x right, +y down) in the robot frame,
+# whose +x is forward and +z up: the quaternion of rpy (-pi/2, 0, -pi/2).
+OPTICAL_QUAT = {"x": -0.5, "y": 0.5, "z": -0.5, "w": 0.5}
+
+
+def camera_transform_msg(ns: int, position, parent: str = "base_link",
+                         child: str = "camera") -> dict:
+    """base_link -> camera (optical frame) at ``position`` [3] (robot frame, metres)."""
+    x, y, z = (float(v) for v in position)
+    return {"timestamp": stamp(ns), "parent_frame_id": parent, "child_frame_id": child,
+            "translation": {"x": x, "y": y, "z": z}, "rotation": dict(OPTICAL_QUAT)}
+
+
+def camera_calibration_msg(ns: int, width: int, height: int, fovy_deg: float,
+                           frame_id: str = "camera") -> dict:
+    """Pinhole calibration of a square-pixel camera with vertical field of view ``fovy_deg``
+    (no distortion); Foxglove's 3D panel draws it as a frustum in ``frame_id``."""
+    f = (height / 2) / math.tan(math.radians(fovy_deg) / 2)
+    cx, cy = width / 2, height / 2
+    return {"timestamp": stamp(ns), "frame_id": frame_id, "width": int(width),
+            "height": int(height), "distortion_model": "plumb_bob", "D": [0.0] * 5,
+            "K": [f, 0.0, cx, 0.0, f, cy, 0.0, 0.0, 1.0],
+            "R": [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            "P": [f, 0.0, cx, 0.0, 0.0, f, cy, 0.0, 0.0, 0.0, 1.0, 0.0]}
+
+
+def laser_scan_msg(ns: int, ranges: np.ndarray, start_angle: float, end_angle: float,
+                   max_range: float, frame_id: str = "base_link", z: float = 0.2) -> dict:
+    """foxglove.LaserScan of ``ranges`` [n] (metres) evenly from start_angle to end_angle (rad,
+    robot frame, counter-clockwise); beams at max_range (no return) are sent as max_range."""
+    r = np.clip(np.nan_to_num(np.asarray(ranges, np.float64), nan=max_range), 0.0, max_range)
+    return {"timestamp": stamp(ns), "frame_id": frame_id, "pose": _pose(0.0, 0.0, z, 0.0),
+            "start_angle": float(start_angle), "end_angle": float(end_angle),
+            "ranges": [float(v) for v in r], "intensities": []}
 
 
 def frame_transform_msg(ns: int, pose: np.ndarray, parent: str = "world",
@@ -156,23 +233,39 @@ def frame_transform_msg(ns: int, pose: np.ndarray, parent: str = "world",
             "rotation": _yaw_quat(finite(yaw))}
 
 
-def _entity(ns: int, eid: str, frame: str, cubes=(), lines=()) -> dict:
+def _entity(ns: int, eid: str, frame: str, cubes=(), lines=(), cylinders=(), arrows=()) -> dict:
     return {"timestamp": stamp(ns), "frame_id": frame, "id": eid, "lifetime": stamp(0),
-            "frame_locked": True, "metadata": [], "arrows": [], "cubes": list(cubes),
-            "spheres": [], "cylinders": [], "lines": list(lines), "triangles": [], "texts": [],
-            "models": []}
+            "frame_locked": True, "metadata": [], "arrows": list(arrows), "cubes": list(cubes),
+            "spheres": [], "cylinders": list(cylinders), "lines": list(lines), "triangles": [],
+            "texts": [], "models": []}
+
+
+ROBOT_RADIUS = 0.18  # m, the Kobuki chassis of envs.robot
+ROBOT_HEIGHT = 0.12  # m, drawn height of the body
+
+
+def robot_entity(ns: int, frame: str = "base_link", radius: float = ROBOT_RADIUS) -> dict:
+    """The robot in its own frame: an orange cylinder with a heading arrow along +x."""
+    body = {"pose": _pose(0.0, 0.0, ROBOT_HEIGHT / 2, 0.0),
+            "size": {"x": 2 * radius, "y": 2 * radius, "z": ROBOT_HEIGHT},
+            "bottom_scale": 1.0, "top_scale": 1.0,
+            "color": {"r": 0.95, "g": 0.45, "b": 0.1, "a": 1.0}}
+    arrow = {"pose": _pose(0.0, 0.0, ROBOT_HEIGHT + 0.02, 0.0), "shaft_length": 1.2 * radius,
+             "shaft_diameter": 0.06, "head_length": 0.6 * radius, "head_diameter": 0.16,
+             "color": {"r": 0.1, "g": 0.3, "b": 0.95, "a": 1.0}}
+    return _entity(ns, "robot", frame, cylinders=[body], arrows=[arrow])
 
 
 def walls_msg(ns: int, walls: np.ndarray, height: float = 1.0) -> dict:
-    """SceneUpdate of wall cubes from rows (x, y, yaw, length, thickness), plus a robot marker."""
+    """SceneUpdate of wall cubes from rows (x, y, yaw, length, thickness), plus the robot
+    (:func:`robot_entity`, drawn in base_link)."""
     grey = {"r": 0.62, "g": 0.64, "b": 0.70, "a": 1.0}
     cubes = [{"pose": _pose(x, y, height / 2, yaw),
               "size": {"x": finite(length), "y": finite(thick), "z": height}, "color": grey}
-             for x, y, yaw, length, thick in np.asarray(walls, np.float64)]
-    robot = {"pose": _pose(0.0, 0.0, 0.1, 0.0), "size": {"x": 0.34, "y": 0.34, "z": 0.2},
-             "color": {"r": 0.95, "g": 0.35, "b": 0.15, "a": 1.0}}
+             for x, y, yaw, length, thick in np.asarray(walls, np.float64)
+             if length > 0]  # unused wall slots have zero length
     return {"deletions": [], "entities": [_entity(ns, "walls", "world", cubes=cubes),
-                                          _entity(ns, "robot", "base_link", cubes=[robot])]}
+                                          robot_entity(ns)]}
 
 
 def trajectory_msg(ns: int, xy: np.ndarray) -> dict:
@@ -190,9 +283,11 @@ def policy_action_msg(update: int, env_steps: int, action: int, probs, cov) -> d
     probs = [finite(p) for p in np.asarray(probs).ravel()]
     cov = np.asarray(cov, np.float64)
     var = [finite(v) for v in np.diag(cov)]
+    names = ("prob_forward", "prob_left", "prob_right")  # envs' action order: 0 fwd, 1 L, 2 R
     return {"update": int(update), "env_steps": int(env_steps), "action": int(action),
             "probs": probs, "variance": var, "covariance": [finite(c) for c in cov.ravel()],
-            "chosen_variance": var[int(action)]}
+            "chosen_variance": var[int(action)],
+            **{n: p for n, p in zip(names, probs, strict=False)}}
 
 
 LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4}

@@ -15,6 +15,12 @@ from pathlib import Path
 import numpy as np
 
 from bac import mcap_grid, mcap_log
+from envs import robot, sensors
+
+# The env's depth camera (envs.env: 32 x 32 px, 60 degree vertical field of view).
+CAMERA_PIXELS = 32
+CAMERA_FOVY_DEG = 60.0
+LIDAR_MAX_RANGE = 8.0  # m, drawn range of beams without a return (envs' default)
 
 FIRST_COLUMNS = ["env_steps", "update", "episode_reward_mean", "moving_average_reward",
                  "cumulative_reward", "actor_loss", "critic_loss", "nll", "kl",
@@ -95,6 +101,14 @@ class RunLog:
                          self._walls[0])
         if self._last_tf is not None:
             writer.write("/tf", self._last_tf[1], self._last_tf[0])
+        if self._walls is not None:
+            self._write_camera(writer, self._walls[0])
+
+    def _write_camera(self, writer, ns: int) -> None:
+        """The camera's mount (base_link -> camera) and its calibration (drawn as a frustum)."""
+        writer.write("/tf", mcap_log.camera_transform_msg(ns, robot.CAMERA_POS), ns)
+        writer.write("/robot/camera_info", mcap_log.camera_calibration_msg(
+            ns, CAMERA_PIXELS, CAMERA_PIXELS, CAMERA_FOVY_DEG), ns)
 
     def log(self, update: int, message: str, level: str = "info") -> None:
         if self.mcap is not None:
@@ -124,6 +138,7 @@ class RunLog:
         self._walls = (start_ns, np.asarray(walls))
         if self._walls_changed(walls):
             self.mcap.write("/world/walls", mcap_log.walls_msg(start_ns, walls), start_ns)
+        self._write_camera(self.mcap, start_ns)
         for i in range(n):
             self._record_update(i, metrics, trace, steps_per_second)
         if "map_grid" in trace and self.map_geometry is not None:
@@ -144,6 +159,7 @@ class RunLog:
 
     def _record_update(self, i: int, metrics: dict, trace: dict, sps: float) -> None:
         update = int(metrics["update"][i])
+        env_steps = update * self.steps_per_update
         start = update - 1
         poses, dones = trace["pose"][i], trace["done"][i]
         for t in range(self.rollout_steps):
@@ -158,10 +174,21 @@ class RunLog:
         self._last_tf = (ns, tf)
         self.mcap.write("/tf", tf, ns)
         self.mcap.write("/policy/action", mcap_log.policy_action_msg(
-            update, update * self.steps_per_update, int(trace["action"][i]), trace["probs"][i],
+            update, env_steps, int(trace["action"][i]), trace["probs"][i],
             trace["cov"][i]), ns)
+        if "lidar" in trace:
+            ranges = np.asarray(trace["lidar"][i])
+            angles = sensors.lidar_angles(ranges.shape[0])
+            self.mcap.write("/robot/lidar", mcap_log.laser_scan_msg(
+                ns, ranges, float(angles[0]), float(angles[-1]), LIDAR_MAX_RANGE), ns)
+        if "map_entropy" in trace and "explored_fraction" in trace:
+            self.mcap.write("/map/stats", {
+                "env_steps": float(env_steps),
+                "map_entropy": mcap_log.finite(trace["map_entropy"][i]),
+                "explored_fraction": mcap_log.finite(trace["explored_fraction"][i])}, ns)
         if update % self.image_every == 0:
-            self.mcap.write("/robot/depth", mcap_log.depth_image_msg(ns, trace["depth"][i]), ns)
+            self.mcap.write("/robot/depth",
+                            mcap_log.depth_image_msg(ns, trace["depth"][i], color=True), ns)
             if self.traj:
                 self.mcap.write("/robot/trajectory",
                                 mcap_log.trajectory_msg(ns, np.asarray(self.traj)), ns)

@@ -3,6 +3,16 @@
 ``envs.make(name, **overrides)`` builds "circuit2", "empty" or "maze"; see ``envs.env``.
 """
 
+import os as _os
+import sys as _sys
+
+# Env.render() draws headless: MuJoCo picks its OpenGL backend from MUJOCO_GL when it is first
+# imported, so choose EGL here (before envs.env imports mujoco) unless the user chose one or a
+# display exists.
+if _sys.platform.startswith("linux") and not _os.environ.get("DISPLAY") \
+        and "mujoco" not in _sys.modules:
+    _os.environ.setdefault("MUJOCO_GL", "egl")
+
 from envs.env import ACTION_PRESETS, Env, EnvConfig, EnvState, make, resolve_config
 
 __all__ = ["ACTION_PRESETS", "Env", "EnvConfig", "EnvState", "make", "resolve_config"]

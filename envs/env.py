@@ -20,8 +20,10 @@ in another. With ``mapping=False`` ``state.map_state`` is ``()`` and ``state.map
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import math
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -418,6 +420,67 @@ class Env:
         d.mocap_quat[:] = np.asarray(mocap_quat)
         mujoco.mj_forward(self.mj_model, d)
         return d
+
+
+    def render(self, state: EnvState, width: int = 320, height: int = 240,
+               camera: str = "topdown", distance: float | None = None) -> np.ndarray:
+        """RGB frame [height, width, 3] uint8 of one (unbatched) state from MuJoCo's renderer.
+
+        camera: "topdown" (looking straight down on the robot), "chase" (behind and above it,
+        facing its heading) or "depth" (the robot's own depth camera, in colour). distance:
+        metres from the robot (default: 12 top-down, 2.5 chase). Headless: MuJoCo's OpenGL
+        backend comes from MUJOCO_GL ("egl" is used when unset and there is no display; it
+        needs libEGL, "osmesa" needs libOSMesa). Runs on the host, outside jit.
+        """
+        if camera not in RENDER_CAMERAS:
+            raise ValueError(f"camera must be one of {RENDER_CAMERAS}, got {camera!r}")
+        if width < 1 or height < 1:
+            raise ValueError(f"width and height must be >= 1, got {width} x {height}")
+        d = self.to_mujoco(state)
+        renderer = self._renderer(width, height)
+        if camera == "depth":
+            renderer.update_scene(d, camera="depth")
+        else:
+            cam = mujoco.MjvCamera()
+            cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+            x, y, yaw = (float(v) for v in d.qpos[:3])
+            cam.lookat[:] = (x, y, 0.2)
+            if camera == "topdown":
+                cam.distance, cam.elevation, cam.azimuth = distance or 12.0, -90.0, 90.0
+            else:
+                cam.distance, cam.elevation = distance or 3.0, -50.0
+                cam.azimuth = float(np.degrees(yaw))
+            renderer.update_scene(d, camera=cam)
+        return renderer.render().copy()
+
+    def _renderer(self, width: int, height: int) -> mujoco.Renderer:
+        """A cached mujoco.Renderer of this size (one GL context per size)."""
+        cache = self.__dict__.setdefault("_renderers", {})
+        if (width, height) not in cache:
+            self.mj_model.vis.global_.offwidth = max(self.mj_model.vis.global_.offwidth, width)
+            self.mj_model.vis.global_.offheight = max(self.mj_model.vis.global_.offheight,
+                                                      height)
+            try:
+                cache[(width, height)] = mujoco.Renderer(self.mj_model, height, width)
+            except Exception as err:  # noqa: BLE001 - any GL failure: one clear line
+                raise RuntimeError(render_backend_error(err)) from None
+            atexit.register(cache[(width, height)].close)  # before the GL library unloads
+        return cache[(width, height)]
+
+
+RENDER_CAMERAS = ("topdown", "chase", "depth")
+_GL_LIBRARIES = {"egl": "libEGL (Debian: apt-get install libegl1 libgl1)",
+                 "osmesa": "libOSMesa (Debian: apt-get install libosmesa6)",
+                 "glfw": "a display and GLFW"}
+
+
+def render_backend_error(err: Exception) -> str:
+    """One-line message for a renderer that cannot start: the backend and the library needed."""
+    backend = os.environ.get("MUJOCO_GL", "glfw").lower()
+    need = _GL_LIBRARIES.get(backend, f"the OpenGL backend {backend!r}")
+    return (f"env.render(): MuJoCo's {backend!r} renderer failed ({type(err).__name__}: "
+            f"{str(err).splitlines()[0] if str(err) else ''}); it needs {need}, or set "
+            f"MUJOCO_GL to another backend (egl, osmesa)")
 
 
 def make(name: str, mapper=None, **overrides) -> Env:
