@@ -216,15 +216,15 @@ def per_level(
     panels: Sequence[tuple],
     path: Path,
     seed_rows: Sequence[dict] | None = None,
-) -> bool:
+) -> list[str]:
     """One column per perturbation, one row per metric; mean (± CI) vs level.
 
     panels: (metric column, CI column or None, y label[, options]) per row; options a set of
     "rate" (a rate in [0, 1]: Wilson / clipped intervals) and "variance" (left out for models
     without a predictive variance). Attack panels also show each model's clean (σ = 0) value
     as a dashed line. seed_rows: the same rows per training seed (key ``train_seed``), drawn
-    thin. Rows (a metric) without data in any panel are left out; returns False (and writes
-    nothing) when no panel has data.
+    thin. Rows (a metric) without data in any panel are left out; returns the metrics drawn
+    (empty, and nothing written, when no panel has data).
     """
     plt = _pyplot()
     rows = [r for r in rows if r["model"] in COLOURS]
@@ -236,7 +236,7 @@ def per_level(
         if any(_panel_models(rows, p, metric, "variance" in opts) for p in perturbations):
             specs.append((metric, ci_col, ylabel, opts))
     if not specs or not perturbations:
-        return False
+        return []
     fig, axes = _level_axes(plt, perturbations, len(specs))
     for j, pert in enumerate(perturbations):
         levels = np.array(sorted({float(r["level"]) for r in rows if r["perturbation"] == pert}))
@@ -292,11 +292,11 @@ def per_level(
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
-    return True
+    return [spec[0] for spec in specs]
 
 
 def robustness_vs_level(rows: Sequence[dict], path: Path,
-                        seed_rows: Sequence[dict] | None = None) -> bool:
+                        seed_rows: Sequence[dict] | None = None) -> list[str]:
     """Mean episode reward (± 95% CI) and collision rate (Wilson / clipped) vs level."""
     return per_level(
         rows,
@@ -307,7 +307,7 @@ def robustness_vs_level(rows: Sequence[dict], path: Path,
 
 
 def uncertainty_vs_level(rows: Sequence[dict], path: Path,
-                         seed_rows: Sequence[dict] | None = None) -> bool:
+                         seed_rows: Sequence[dict] | None = None) -> list[str]:
     """Mean variance of the chosen action, uncertainty-override rate and the rate at which the
     greedy action differs from the clean image's vs level (panels without data left out)."""
     return per_level(

@@ -7,13 +7,13 @@ subprocess on the real MJX env.
 """
 
 import csv
+import dataclasses
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 from typing import NamedTuple
 
+import _eval_run
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -535,25 +535,8 @@ def test_eval_starts_differ_from_training_starts():
 
 # ----------------------------------------------------------------------- end to end (CLI)
 
-TINY_CHANNELS = "[4,4,4,4,8,8,8,8,8,8]"
-
-
-def _make_run(root: Path, kind: str, channels: str = TINY_CHANNELS, ckpt_channels=None) -> Path:
-    """A run directory with config.toml and a random-init actor checkpoint (no training)."""
-    from bac import checkpoint, config, runner
-
-    sets = [f"agent.kind={kind}", f"agent.actor_channels={channels}", "env.name=empty",
-            "env.lidar_beams=16"]
-    cfg = config.load(None, sets)
-    d = root / f"{kind}-{channels.count('4')}"
-    d.mkdir(parents=True)
-    (d / "config.toml").write_text(config.to_toml(cfg))
-    build = cfg if ckpt_channels is None else config.load(
-        None, [*sets[:1], f"agent.actor_channels={ckpt_channels}"])
-    actor, _ = runner.build_networks(build)
-    params = actor.init(jax.random.PRNGKey(0))
-    checkpoint.save(d / "checkpoints", 0, {"actor_params": params}, {"kind": kind})
-    return d
+TINY_CHANNELS = _eval_run.TINY_CHANNELS
+_make_run = _eval_run.make_run
 
 
 @pytest.fixture(scope="module")
@@ -562,25 +545,13 @@ def runs(tmp_path_factory):
     return {k: _make_run(root, k) for k in ("bayes", "det")}
 
 
-def _cli(*args, timeout=900):
-    return subprocess.run(
-        [sys.executable, "-m", "bac", "eval-noise", *args], cwd=ROOT, capture_output=True,
-        text=True, timeout=timeout, env={"JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"},
-    )
-
-
-TINY_SWEEP = [
-    "--set", "eval.episodes=4", "--set", "eval.seeds=2", "--set", "eval.max_steps=12",
-    "--set", "eval.gaussian_sigmas=[0.0,0.5]", "--set", "eval.fgsm_epsilons=[0.2]",
-    "--set", "eval.pgd_epsilons=[0.2]", "--set", "eval.pgd_steps=2",
-]
+_cli = _eval_run.cli
+TINY_SWEEP = _eval_run.TINY_SWEEP
 
 
 @pytest.mark.slow
-def test_cli_writes_every_output(runs, tmp_path):
-    out = tmp_path / "eval"
-    proc = _cli("--bayes", str(runs["bayes"]), "--det", str(runs["det"]), "--out", str(out),
-                "--quiet", *TINY_SWEEP)
+def test_cli_writes_every_output():
+    out, _, proc = _eval_run.tiny_eval()  # shared with test_foxglove's eval-layout check
     assert proc.returncode == 0, proc.stderr[-3000:]
     for name in ("results.csv", "episodes.csv", "results.md", "fig3_moving_average.png",
                  "fig3_cumulative.png",
@@ -621,21 +592,52 @@ def test_cli_writes_every_output(runs, tmp_path):
 
 
 def _check_mcap(path: Path):
+    """The eval MCAP replays one recorded episode per (model, perturbation, level) of training
+    seed 0, one after another at control_dt per step from about now, each labelled; its
+    messages validate against Foxglove's schemas; each episode's return matches episodes.csv."""
+    import time
+
     import jsonschema
     from mcap.reader import make_reader
 
-    raw_image = json.loads((ROOT / "tests/schemas/RawImage.json").read_text())
-    counts = {}
+    published = {n: json.loads((ROOT / f"tests/schemas/{n}.json").read_text())
+                 for n in ("RawImage", "FrameTransform", "SceneUpdate", "Log")}
+    counts, labels, steps, tf_times = {}, [], [], []
     with open(path, "rb") as f:
-        for schema, channel, message in make_reader(f).iter_messages():
+        for schema, channel, message in make_reader(f).iter_messages(log_time_order=True):
             msg = json.loads(message.data)
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
-            if schema.name == "foxglove.RawImage":
-                jsonschema.validate(msg, raw_image)
+            name = schema.name.removeprefix("foxglove.")
+            if name in published:
+                jsonschema.validate(msg, published[name])
+            if channel.topic == "/eval/label":
+                labels.append((message.log_time, msg))
+            elif channel.topic == "/eval/step":
+                steps.append((message.log_time, msg))
+            elif channel.topic == "/tf":
+                tf_times.append(message.log_time)
     assert counts["/eval/metrics"] == 9  # 8 levels + the constant baseline
     msgs = _metrics_messages(path.parent)
     assert all(0.0 <= m[c] <= 1.0 for m in msgs for c in ev.MAP_COLUMNS)
-    assert sum(v for k, v in counts.items() if k.startswith("/eval/frames/")) == 8
+    keys = [(m["model"], m["perturbation"], m["level"]) for _, m in labels]
+    assert len(keys) == 8 and len(set(keys)) == 8 and all(m["text"] for _, m in labels)
+    # real-looking time: starts within the last hour, 0.1 s (control_dt) per step
+    assert abs(labels[0][0] / 1e9 - time.time()) < 3600
+    assert np.allclose(np.diff(tf_times)[np.diff(tf_times) < 5e8], 1e8)
+    lengths = [m["length"] for _, m in labels]
+    assert counts["/eval/depth"] == counts["/tf"] == len(steps) == sum(lengths) > 0
+    with open(path.parent / "episodes.csv") as f:
+        first = {(r["model"], r["perturbation"], float(r["level"])): r for r in csv.DictReader(f)
+                 if r["train_seed"] == "0" and r["seed_index"] == "0" and r["episode"] == "0"}
+    bounds = [t for t, _ in labels] + [float("inf")]
+    for i, (_, m) in enumerate(labels):
+        ep = [s for t, s in steps if bounds[i] <= t < bounds[i + 1]]
+        ref = first[(m["model"], m["perturbation"], m["level"])]
+        assert len(ep) == m["length"] == int(ref["length"])
+        assert math.isclose(sum(s["reward"] for s in ep), float(ref["episode_return"]),
+                            rel_tol=1e-4, abs_tol=1e-4)
+        assert math.isclose(ep[-1]["episode_return"], float(ref["episode_return"]),
+                            rel_tol=1e-4, abs_tol=1e-4)
 
 
 # ---------------------------------------------------------------------------- bad inputs
@@ -671,3 +673,63 @@ def test_cli_negative_sigma(runs):
     _assert_one_line_error(
         _cli("--bayes", str(runs["bayes"]), "--set", "eval.gaussian_sigmas=[0.1,-0.5]",
              "--quiet"), "eval.gaussian_sigmas")
+
+
+# -------------------------------------------------------------------------------- figures
+
+
+def _assert_readable_png(path: Path):
+    """A PNG that exists, is not tiny and is not a single colour."""
+    import matplotlib.image
+
+    assert path.is_file() and path.stat().st_size > 10_000, path
+    img = matplotlib.image.imread(path)[..., :3]
+    assert img.ndim == 3 and len(np.unique(img.reshape(-1, 3), axis=0)) > 20, path
+
+
+def test_wilson_interval_against_closed_form():
+    from bac import figures
+
+    z = figures.Z95
+    lo, hi = figures.wilson(np.array([0, 10, 3]), np.array([10, 10, 10]))
+    assert lo[0] == 0.0 and np.isclose(hi[0], z * z / (10 + z * z))  # k = 0: [0, z²/(n+z²)]
+    assert np.isclose(hi[1], 1.0) and np.isclose(lo[1], 10 / (10 + z * z))  # k = n, mirrored
+    p, n = 0.3, 10  # the textbook formula written out
+    c = (p + z * z / (2 * n)) / (1 + z * z / n)
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    assert np.allclose([lo[2], hi[2]], [c - h, c + h])
+
+
+def test_dodge_and_level_axis():
+    from bac import figures
+
+    x = np.array([0.0, 1e-4, 0.1, 0.5])
+    assert figures.spans_decades(x) and not figures.spans_decades(np.array([0.1, 0.5]))
+    a, b = figures.dodge(x, 0, 2, True, 0.5), figures.dodge(x, 1, 2, True, 0.5)
+    assert np.all(a < b) and np.all(a[1:] > 0)  # side by side, still on the log axis
+    assert np.allclose(np.log10(b[1:] / a[1:]), figures.DODGE)  # a fixed width in decades
+    assert "m" in figures.level_label("gaussian", "metres")
+    assert "normalised" in figures.level_label("fgsm", "normalised")
+
+
+def test_figures_render_and_leave_out_empty_panels(toy_results, tmp_path):
+    from bac import figures
+
+    if not figures.available():
+        pytest.skip("matplotlib (the 'plot' extra) is not installed")
+    rows = ev.summarise(toy_results)
+    two_seeds = [*toy_results, *(dataclasses.replace(r, train_seed=1) for r in toy_results)]
+    paths = ev.write_figures(ev.summarise(two_seeds), two_seeds, SETTINGS, tmp_path)
+    assert [p.name for p in paths] == ["fig3_moving_average.png", "fig3_cumulative.png",
+                                       "robustness_vs_level.png", "uncertainty_vs_level.png"]
+    for p in paths:
+        _assert_readable_png(p)
+    no_override = [{**r, "override_rate": None, "action_variance": None} for r in rows]
+    drawn = figures.uncertainty_vs_level(no_override, tmp_path / "u.png")
+    assert drawn == ["action_change_rate"]
+    none = [{**r, "override_rate": None, "action_variance": None, "action_change_rate": None}
+            for r in rows]
+    assert figures.uncertainty_vs_level(none, tmp_path / "v.png") == []
+    assert not (tmp_path / "v.png").exists()
+    # DET has no predictive variance: only Bayes is drawn in the variance panels
+    assert figures._panel_models(rows, "gaussian", "action_variance", True) == ["bayes"]

@@ -1,5 +1,6 @@
-"""The real client: a short run's MCAP opened in Foxglove Studio (headless Chromium) with the
-shipped layout; every panel must show data. Skips only when the checker cannot be set up."""
+"""The real client: a short run's MCAP and a tiny evaluation's MCAP opened in Foxglove Studio
+(headless Chromium) with the shipped layouts; every panel must show data. Skips only when the
+checker cannot be set up."""
 
 from __future__ import annotations
 
@@ -8,38 +9,62 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from _eval_run import tiny_eval
 from _trainer_run import short_run
 
 REPO = Path(__file__).resolve().parents[1]
 CHECK = (REPO / ".." / "shared" / "foxglove-check" / "run.sh").resolve()
 LAYOUT = REPO / "experiments" / "foxglove_layout.json"
+EVAL_LAYOUT = REPO / "experiments" / "foxglove_eval_layout.json"
 
 
-def test_layout_names_only_logged_topics():
-    from bac.mcap_log import TOPICS
-
-    layout = json.loads(LAYOUT.read_text())
+def _named_topics(layout: dict) -> set[str]:
     named = set()
     for cfg in layout["configById"].values():
         named |= set(cfg.get("topics", {}))
         if "cameraTopic" in cfg:
             named.add(cfg["cameraTopic"])
-        named |= {p["value"].split(".")[0] for p in cfg.get("paths", [])}
-    assert named and named <= set(TOPICS), named - set(TOPICS)
+        paths = [*cfg.get("paths", []), *([cfg["xAxisPath"]] if "xAxisPath" in cfg else [])]
+        named |= {p["value"].split(".")[0] for p in paths}
+    return named
+
+
+@pytest.mark.parametrize("layout_path", [LAYOUT, EVAL_LAYOUT], ids=["train", "eval"])
+def test_layout_names_only_logged_topics(layout_path):
+    from bac.evaluate import EVAL_TOPICS
+    from bac.mcap_log import TOPICS
+
+    topics = TOPICS if layout_path == LAYOUT else EVAL_TOPICS
+    layout = json.loads(layout_path.read_text())
+    named = _named_topics(layout)
+    assert named and named <= set(topics), named - set(topics)
     kinds = {k.split("!")[0] for k in layout["configById"]}
     assert {"3D", "ImageViewPanel", "Plot"} <= kinds
+    # every plot has a legend, and a title that says what its x axis is
+    for k, cfg in layout["configById"].items():
+        if k.startswith("Plot!"):
+            assert cfg["showLegend"] and cfg["foxglovePanelTitle"], k
 
 
-@pytest.mark.slow
-def test_foxglove_studio_shows_every_panel(tmp_path):
+def _check(mcap: Path, layout: Path, out: Path) -> None:
     if not CHECK.is_file():
         pytest.skip(f"foxglove-check not found at {CHECK}")
-    mcap = sorted(short_run().glob("train-*.mcap"))[0]
-    r = subprocess.run([str(CHECK), "--mcap", str(mcap), "--layout", str(LAYOUT),
-                        "--out", str(tmp_path / "fox")], capture_output=True, text=True,
-                       timeout=900)
+    r = subprocess.run([str(CHECK), "--mcap", str(mcap), "--layout", str(layout),
+                        "--out", str(out)], capture_output=True, text=True, timeout=900)
     if r.returncode == 2:
         pytest.skip("foxglove-check setup failed (Chromium/npm unavailable): "
                     + (r.stderr.strip().splitlines() or ["?"])[-1])
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-2000:]
     assert "PASS" in r.stdout
+
+
+@pytest.mark.slow
+def test_foxglove_studio_shows_every_panel(tmp_path):
+    _check(sorted(short_run().glob("train-*.mcap"))[0], LAYOUT, tmp_path / "fox")
+
+
+@pytest.mark.slow
+def test_foxglove_studio_shows_every_eval_panel(tmp_path):
+    out, _, proc = tiny_eval()  # the sweep test_evaluate checks; one MCAP for this layout
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    _check(out / "eval-000.mcap", EVAL_LAYOUT, tmp_path / "fox")

@@ -16,9 +16,11 @@ from bac import mcap_log
 
 SCHEMA_DIR = Path(__file__).parent / "schemas"
 PUBLISHED = {f"foxglove.{n}": json.loads((SCHEMA_DIR / f"{n}.json").read_text())
-             for n in ("RawImage", "FrameTransform", "SceneUpdate", "Grid", "Log")}
+             for n in ("RawImage", "FrameTransform", "SceneUpdate", "Grid", "Log", "LaserScan",
+                       "CameraCalibration")}
 REQUIRED_TOPICS = {"/train/metrics", "/robot/depth", "/tf", "/world/walls",
-                   "/robot/trajectory", "/policy/action", "/log"}
+                   "/robot/trajectory", "/policy/action", "/log", "/robot/lidar",
+                   "/robot/camera_info", "/map/stats"}
 
 
 def _no_nan(obj, where=""):
@@ -88,7 +90,7 @@ def test_channels_have_json_schemas_and_messages_validate(segments):
                 assert not errors, (topic, errors[0].message)
                 seen.add(sname)
     assert {"foxglove.RawImage", "foxglove.FrameTransform", "foxglove.SceneUpdate",
-            "foxglove.Log"} <= seen
+            "foxglove.Log", "foxglove.LaserScan", "foxglove.CameraCalibration"} <= seen
 
 
 def test_schemas_in_file_are_json_schemas(segments):
@@ -109,15 +111,83 @@ def test_log_times_monotonic_per_channel(segments):
             last[topic] = t
 
 
-def test_depth_image_is_normalised_mono8(segments):
+def test_depth_image_is_colour_mapped_rgb8(segments):
     import base64
 
     _, _, msgs = segments[0]
     img = next(m[4] for m in msgs if m[0] == "/robot/depth")
-    assert img["encoding"] == "mono8" and img["step"] == img["width"] == 32
+    assert img["encoding"] == "rgb8" and img["width"] == 32 and img["step"] == 3 * 32
     px = np.frombuffer(base64.b64decode(img["data"]), np.uint8)
     assert px.size == img["height"] * img["step"]
-    assert px.max() > px.min()  # not a blank frame
+    assert len(np.unique(px.reshape(-1, 3), axis=0)) > 1  # not a blank frame
+
+
+def test_colormap_has_a_fixed_range():
+    """0 (near) and 1 (max_depth) map to viridis' end colours whatever the image holds, values
+    beyond are clipped, and the mono8 option is value x 255."""
+    ramp = np.linspace(-0.5, 1.5, 9, dtype=np.float32).reshape(3, 3)
+    rgb = mcap_log.colormap(ramp)
+    assert rgb.shape == (3, 3, 3) and rgb.dtype == np.uint8
+    assert rgb.reshape(-1, 3)[:3].tolist() == [[68, 1, 84]] * 3  # -0.5, -0.25, 0.0
+    assert rgb.reshape(-1, 3)[-3:].tolist() == [[253, 231, 37]] * 3  # 1.0, 1.25, 1.5
+    mono = mcap_log.depth_image_msg(0, np.array([[0.0, 0.5, 1.0]]))
+    import base64
+    assert list(base64.b64decode(mono["data"])) == [0, 128, 255]
+
+
+def test_lidar_scan_and_camera(segments):
+    """LaserScan: the env's beams over 270 degrees within range; the camera: its mount maps the
+    optical axis (+z) onto the robot's heading (+x), image down (+y) onto -z, and its
+    intrinsics give the 60 degree vertical field of view of 32 px."""
+    from envs import robot, sensors
+
+    _, _, msgs = segments[0]
+    scan = next(m[4] for m in msgs if m[0] == "/robot/lidar")
+    n = len(scan["ranges"])
+    assert n == 100 and all(0.0 <= r <= 8.0 for r in scan["ranges"])
+    assert np.isclose(scan["end_angle"] - scan["start_angle"], np.radians(270.0), atol=1e-5)
+    assert np.allclose(sensors.lidar_angles(n)[[0, -1]], [scan["start_angle"],
+                                                          scan["end_angle"]])
+    mount = next(m[4] for m in msgs if m[0] == "/tf" and m[4]["child_frame_id"] == "camera")
+    assert mount["parent_frame_id"] == "base_link"
+    assert np.allclose([mount["translation"][k] for k in "xyz"], robot.CAMERA_POS)
+    q = mount["rotation"]
+    w, v = q["w"], np.array([q["x"], q["y"], q["z"]])
+
+    def rotate(p):  # quaternion rotation, written out
+        return p + 2 * w * np.cross(v, p) + 2 * np.cross(v, np.cross(v, p))
+
+    assert np.allclose(rotate(np.array([0, 0, 1.0])), [1, 0, 0])
+    assert np.allclose(rotate(np.array([0, 1.0, 0])), [0, 0, -1])
+    cal = next(m[4] for m in msgs if m[0] == "/robot/camera_info")
+    fy, cy = cal["K"][4], cal["K"][5]
+    assert cal["height"] == 32 and np.isclose(np.degrees(2 * np.arctan(cy / fy)), 60.0)
+
+
+def test_robot_is_a_cylinder_with_heading_arrow(segments):
+    _, _, msgs = segments[0]
+    walls = next(m[4] for m in msgs if m[0] == "/world/walls")
+    (robot_entity,) = [e for e in walls["entities"] if e["id"] == "robot"]
+    assert robot_entity["frame_id"] == "base_link"
+    (body,) = robot_entity["cylinders"]
+    (arrow,) = robot_entity["arrows"]
+    assert np.isclose(body["size"]["x"], 2 * 0.18) and body["size"]["x"] == body["size"]["y"]
+    # the arrow points along +x of base_link (identity orientation): the robot's heading
+    assert arrow["pose"]["orientation"] == {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+
+
+def test_plot_topics_carry_env_steps(segments):
+    _, _, msgs = segments[0]
+    for topic in ("/train/metrics", "/policy/action", "/map/stats"):
+        ms = [m[4] for m in msgs if m[0] == topic]
+        steps = [m["env_steps"] for m in ms]
+        assert steps == sorted(steps) and steps[0] > 0, topic
+    probs = [m[4] for m in msgs if m[0] == "/policy/action"]
+    assert all(np.isclose(p["prob_forward"] + p["prob_left"] + p["prob_right"], 1.0, atol=1e-4)
+               for p in probs)
+    stats = [m[4] for m in msgs if m[0] == "/map/stats"]
+    assert all(0.0 <= s["explored_fraction"] <= 1.0 and 0.0 <= s["map_entropy"] <= 1.0
+               for s in stats)
 
 
 def test_builders_sanitise_nan_and_inf():
