@@ -22,8 +22,9 @@ def _named_topics(layout: dict) -> set[str]:
     named = set()
     for cfg in layout["configById"].values():
         named |= set(cfg.get("topics", {}))
-        if "cameraTopic" in cfg:
-            named.add(cfg["cameraTopic"])
+        for key in ("cameraTopic", "topicPath"):
+            if key in cfg:
+                named.add(cfg[key].split(".")[0])
         paths = [*cfg.get("paths", []), *([cfg["xAxisPath"]] if "xAxisPath" in cfg else [])]
         named |= {p["value"].split(".")[0] for p in paths}
     return named
