@@ -163,9 +163,11 @@ def fig3(
 
 
 def _level_axes(plt, perturbations: Sequence[str], nrows: int):
+    # the Gaussian column is wider: its levels cluster at the top decade (0.1 .. 0.5 m)
+    ratios = [1.6 if p == "gaussian" else 1.0 for p in perturbations]
     fig, axes = plt.subplots(
-        nrows, len(perturbations), figsize=(4.6 * len(perturbations), 3.3 * nrows),
-        squeeze=False,
+        nrows, len(perturbations), figsize=(4.6 * sum(ratios), 3.3 * nrows), squeeze=False,
+        gridspec_kw={"width_ratios": ratios},
     )
     return fig, axes
 
@@ -243,6 +245,7 @@ def per_level(
         space = next((r.get("level_space") for r in rows if r["perturbation"] == pert
                       and r.get("level_space")), "metres" if pert == "gaussian" else "normalised")
         span = float(levels.max() - levels.min()) if levels.size else 1.0
+        span = span or float(np.max(np.abs(levels), initial=0.0)) or 1.0  # one level
         for i, (metric, ci_col, ylabel, opts) in enumerate(specs):
             ax = axes[i, j]
             log = _set_level_scale(ax, levels)
@@ -252,7 +255,7 @@ def per_level(
                               and _finite(r.get(metric))), key=lambda r: float(r["level"]))
                 x = np.array([float(r["level"]) for r in sel])
                 y = np.array([float(r[metric]) for r in sel])
-                xd = dodge(x, k, len(models), log, span or 1.0)
+                xd = dodge(x, k, len(models), log, span)
                 colour = COLOURS[model]
                 for s in sorted({r.get("train_seed") for r in seed_rows or ()} - {None}):
                     ss = sorted((r for r in seed_rows if r.get("train_seed") == s
@@ -260,29 +263,29 @@ def per_level(
                                  and _finite(r.get(metric))), key=lambda r: float(r["level"]))
                     if ss:
                         ax.plot(dodge(np.array([float(r["level"]) for r in ss]), k,
-                                      len(models), log, span or 1.0),
+                                      len(models), log, span),
                                 [float(r[metric]) for r in ss], color=colour, lw=0.7,
                                 alpha=0.4, label=f"{LABELS[model]} per training seed"
                                 if s == min(r.get("train_seed") for r in seed_rows) else None)
                 err = _interval(sel, metric, ci_col, "rate" in opts)
-                if np.all(y == 0):
-                    ax.text(0.5, 0.5, f"{LABELS[model]}: 0 at every level",
-                            transform=ax.transAxes, ha="center", fontsize=8, color=colour)
+                zero = ", 0 at every level" if np.all(y == 0) else ""
                 ci_name = ("Wilson 95%" if "rate" in opts and all(
                     float(r.get("train_seeds", 1) or 1) <= 1 for r in sel) else "95% CI")
                 ax.errorbar(xd, y, yerr=err, color=colour, lw=WIDTHS[model],
                             marker=MARKERS[model], ms=4, capsize=3,
-                            label=LABELS[model] + (f" (± {ci_name})" if err is not None else ""))
+                            label=LABELS[model] + (f" (± {ci_name})" if err is not None else "")
+                            + zero)
                 clean = [r for r in rows if (r["model"], r["perturbation"], float(r["level"]))
                          == (model, "gaussian", 0.0) and _finite(r.get(metric))]
                 if pert != "gaussian" and clean:  # the clean baseline, dashed as in Fig. 3
                     ax.axhline(float(clean[0][metric]), color=colour, ls="--", lw=1.0,
                                label=f"{LABELS[model]} clean (σ = 0)")
+            if levels.size == 1:  # one level: centred, with room for the dodged points
+                ax.set_xlim(levels[0] - 0.5 * span, levels[0] + 0.5 * span)
             if "rate" in opts:
                 ax.set_ylim(-0.03, min(1.03, max(ax.get_ylim()[1], 0.05)))
             if "variance" in opts and any(m in NO_VARIANCE for m in COLOURS):
-                ax.text(0.99, 0.98, "DET: no predictive variance", transform=ax.transAxes,
-                        ha="right", va="top", fontsize=7, color="0.4")
+                ax.plot([], [], " ", label="DET: no predictive variance (not drawn)")
             ax.set_ylabel(ylabel)
             ax.set_xlabel(level_label(pert, space))
             ax.grid(alpha=0.3)
