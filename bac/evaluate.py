@@ -1389,6 +1389,8 @@ examples:
 (and --train-config) configure the two training runs. Outputs in --out: results.csv,
 episodes.csv, results.md, fig3_moving_average.png, fig3_cumulative.png,
 robustness_vs_level.png, uncertainty_vs_level.png, eval-000.mcap, config.toml, timing.json.
+eval-000.mcap replays one recorded episode per model x perturbation x level in real time; open
+it in Foxglove with experiments/foxglove_eval_layout.json.
 """
 
 
