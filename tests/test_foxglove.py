@@ -5,6 +5,7 @@ checker cannot be set up."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 from pathlib import Path
 
@@ -13,7 +14,9 @@ from _eval_run import tiny_eval
 from _trainer_run import short_run
 
 REPO = Path(__file__).resolve().parents[1]
-CHECK = (REPO / ".." / "shared" / "foxglove-check" / "run.sh").resolve()
+# the checker lives beside the repository; BAC_FOXGLOVE_CHECK points elsewhere (a worktree)
+CHECK = Path(os.environ.get("BAC_FOXGLOVE_CHECK",
+                            REPO / ".." / "shared" / "foxglove-check" / "run.sh")).resolve()
 LAYOUT = REPO / "experiments" / "foxglove_layout.json"
 EVAL_LAYOUT = REPO / "experiments" / "foxglove_eval_layout.json"
 
