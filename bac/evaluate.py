@@ -416,7 +416,7 @@ class EpisodeStats(NamedTuple):
     clean_var_steps: jax.Array  # [G, M, max_steps] the same on the clean image
     explored_fraction: jax.Array | None = None
     map_accuracy: jax.Array | None = None
-    recording: "Recording | None" = None  # env 0 of each group (not per env: [G, ...])
+    recording: Any = None  # a Recording of env 0 of each group ([G, ...]), None: no poses
 
 
 class Recording(NamedTuple):
@@ -1233,16 +1233,22 @@ def _unit(level_space: str) -> str:
     return "m" if level_space == "metres" else "normalised"
 
 
-def _label_text(r: LevelResult) -> str:
+_MODEL_NAMES = {"bayes": "Bayes", "det": "DET"}
+
+
+def _label(r: LevelResult) -> dict:
+    """The /eval/label message of r's recorded episode (its text names everything in it)."""
+    rewards = np.zeros(0) if r.recording is None else np.asarray(r.recording["reward"])
+    ret = float(np.sum(rewards, dtype=np.float64))
     sym = "σ" if r.perturbation == "gaussian" else "ε"
-    n = 0 if r.recording is None else len(r.recording["reward"])
-    ret = 0.0 if r.recording is None else float(np.sum(r.recording["reward"]))
-    return (f"{LABELS_FOR_LOG.get(r.model, r.model)} · {r.perturbation} {sym} = "
+    text = (f"{_MODEL_NAMES.get(r.model, r.model)} · {r.perturbation} {sym} = "
             f"{_fmt_level(r.level)} {_unit(r.level_space)} · training seed {r.train_seed}, "
-            f"eval seed 0, episode 0: {n} steps, return {ret:.2f}")
+            f"eval seed 0, episode 0: {rewards.size} steps, return {ret:.2f}")
+    from bac.mcap_log import finite
 
-
-LABELS_FOR_LOG = {"bayes": "Bayes", "det": "DET", "constant": "constant"}
+    return {"model": r.model, "perturbation": r.perturbation, "level": finite(r.level),
+            "level_space": r.level_space, "train_seed": int(r.train_seed),
+            "episode_return": finite(ret), "length": int(rewards.size), "text": text}
 
 
 def write_mcap(
@@ -1281,16 +1287,10 @@ def write_mcap(
     try:
         for r in episodes:
             key = (r.model, r.perturbation, r.level)
-            text = _label_text(r)
             rec = r.recording
-            label = {"model": r.model, "perturbation": r.perturbation,
-                     "level": mcap_log.finite(r.level), "level_space": r.level_space,
-                     "train_seed": int(r.train_seed),
-                     "episode_return": mcap_log.finite(0.0 if rec is None
-                                                       else float(np.sum(rec["reward"]))),
-                     "length": 0 if rec is None else len(rec["reward"]), "text": text}
+            label = _label(r)
             writer.write("/eval/label", label, t)
-            writer.write("/log", mcap_log.log_msg(t, text, name="bac.evaluate"), t)
+            writer.write("/log", mcap_log.log_msg(t, label["text"], name="bac.evaluate"), t)
             if key in row_of:
                 writer.write("/eval/metrics", metrics_msg(row_of[key]), t)
                 written.add(key)
