@@ -27,12 +27,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 from pathlib import Path
 
 import _repo_path  # noqa: F401  (repo root on sys.path)
 import jax
 import jax.numpy as jnp
+from _timing import best_time
 
 import envs  # first: it imports mujoco.mjx without the missing-Warp notices
 from envs._quiet_mjx import import_mjx
@@ -52,16 +52,6 @@ def _parse_batches(text: str) -> list[int]:
     return batches
 
 
-def _timed(fn, *args, repeats: int = 1) -> float:
-    """Best seconds over ``repeats`` calls of the jitted ``fn`` after a compile-and-run warm-up
-    (the best, not the mean: on a shared machine the other loads only ever add time)."""
-    jax.block_until_ready(fn(*args))
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def _benchmarks(env: envs.Env, steps: int, physics: bool):
@@ -157,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         keys = jax.random.split(jax.random.key(0), batch)
         states, _ = jax.jit(jax.vmap(env.reset))(keys)  # same states for both paths
         key = jax.random.key(1)
-        rate = {path: {name: batch * args.steps / _timed(fn, states, key, repeats=args.repeats)
+        rate = {path: {name: batch * args.steps / best_time(fn, states, key, repeats=args.repeats)
                        for name, fn in path_fns.items()} for path, path_fns in fns.items()}
         a, b = rate["planar"], rate["mjx"]
         row = {"batch": batch, "physics_env_steps_per_s": a["physics"]}

@@ -16,25 +16,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 
 import _repo_path  # noqa: F401  (repo root on sys.path)
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _timing import best_time
 
 import envs
-
-
-def _time(fn, *args, repeats: int) -> float:
-    """Best wall time (s) of fn(*args) over ``repeats`` calls, after one compile/warm-up call."""
-    jax.block_until_ready(fn(*args))
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def bench_env(world: str, num_envs: int, steps: int, repeats: int, **overrides) -> float:
@@ -54,7 +43,7 @@ def bench_env(world: str, num_envs: int, steps: int, repeats: int, **overrides) 
         state, rewards = jax.lax.scan(body, state, jax.random.split(key, steps))
         return state, rewards.sum()
 
-    return _time(rollout, state, jax.random.PRNGKey(1), repeats=repeats) / steps
+    return best_time(rollout, state, jax.random.PRNGKey(1), repeats=repeats) / steps
 
 
 def bench_update(world: str, num_envs: int, steps: int, repeats: int, cell_size: float) -> float:
@@ -79,7 +68,7 @@ def bench_update(world: str, num_envs: int, steps: int, repeats: int, cell_size:
 
         return jax.lax.scan(body, state, jax.random.split(key, steps))
 
-    return _time(run, state, jax.random.PRNGKey(1), repeats=repeats) / steps
+    return best_time(run, state, jax.random.PRNGKey(1), repeats=repeats) / steps
 
 
 def main(argv=None) -> int:
