@@ -20,6 +20,7 @@ are kept, ``nonfinite_updates`` counts it (cumulative) and the host warns.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -158,19 +159,24 @@ def _flat(x):
     return x.reshape((-1,) + x.shape[2:])
 
 
-def critic_loss(cfg: Config, critic, params, obs, targets, kl_coef):
-    """Critic loss on the flattened batch; returns (loss, values [B]).
+def make_critic_loss(cfg: Config, critic):
+    """critic_loss(params, obs [B, ...], targets [B], kl_coef) -> (loss, values [B]).
 
     det: 0.5 * mean (target - V)^2. bayes: Gaussian NLL of the target under the predictive
     (mean, var) plus kl_coef * KL of the critic posterior (kl_coef from ``make_kl_coef``).
     """
-    mean, var = critic.apply(params, obs)
     if cfg.agent.critic_kind == "det":
-        loss, _ = losses.det_critic_loss(mean, targets)
-    else:
-        kl = variational.kl(params, form=cfg.agent.kl_form)
-        loss, _ = losses.bayes_critic_loss(mean, var, targets, kl, kl_weight=kl_coef)
-    return loss, mean
+        def critic_loss(params, obs, targets, kl_coef):
+            mean, _ = critic.apply(params, obs)
+            return losses.det_critic_loss(mean, targets)[0], mean
+        return critic_loss
+    kl_of = functools.partial(variational.kl, form=cfg.agent.kl_form)
+
+    def bayes_critic_loss(params, obs, targets, kl_coef):
+        mean, var = critic.apply(params, obs)
+        loss, _ = losses.bayes_critic_loss(mean, var, targets, kl_of(params), kl_weight=kl_coef)
+        return loss, mean
+    return bayes_critic_loss
 
 
 AUTHORS_KL_WEIGHT = 1e-3
@@ -205,37 +211,49 @@ def actor_moments(actor, params, obs):
     return jax.vmap(lambda o: actor.apply(params, o))(obs)
 
 
-def actor_objective(cfg: Config, actor, params, obs, action, adv, kl_coef):
-    """Actor loss of the configured agent (terms from bac.losses); returns (loss, aux).
-
-    obs [T, N, 32, 32, 1], action [T, N] int32, adv [T, N] (held constant); kl_coef scalar.
-    aux: nll, kl, kl_term, entropy.
+def make_actor_loss(cfg: Config):
+    """actor_loss(params, probs [B, A], cov [B, A, A], action [B], adv [B], kl_coef) ->
+    (loss, aux) of the configured agent (terms from bac.losses; aux: nll, kl, kl_term, entropy).
     """
     a = cfg.agent
-    probs, cov = actor_moments(actor, params, obs)
-    probs, cov, action, adv = _flat(probs), _flat(cov), _flat(action), _flat(adv)
+    zero = jnp.float32(0.0)
     if a.kind == "det":
-        loss, aux = losses.det_actor_loss(probs, action, adv, entropy_coef=a.entropy_coef)
-        nll = -jnp.mean(losses.log_prob(probs, action))
-        zero = jnp.float32(0.0)
-        return loss, {"nll": nll, "kl": zero, "kl_term": zero, "entropy": aux["entropy"]}
-    kl = variational.kl(params, form=a.kl_form)
-    if a.loss == "paper":
-        loss, aux = losses.bayes_actor_loss(probs, cov, action, adv, kl, kl_weight=kl_coef,
-                                            kl_mode=a.kl_mode)
-    else:
-        loss, aux = losses.authors_actor_loss(probs, cov, action, adv, kl, kl_weight=kl_coef)
-    loss = loss - a.entropy_coef * aux["entropy"]
-    return loss, {"nll": aux["nll"], "kl": kl, "kl_term": aux["kl_term"],
-                  "entropy": aux["entropy"]}
+        def det_loss(params, probs, cov, action, adv, kl_coef):
+            loss, aux = losses.det_actor_loss(probs, action, adv, entropy_coef=a.entropy_coef)
+            nll = -jnp.mean(losses.log_prob(probs, action))
+            return loss, {"nll": nll, "kl": zero, "kl_term": zero, "entropy": aux["entropy"]}
+        return det_loss
+    terms = (functools.partial(losses.bayes_actor_loss, kl_mode=a.kl_mode) if a.loss == "paper"
+             else losses.authors_actor_loss)
+    kl_of = functools.partial(variational.kl, form=a.kl_form)
+
+    def bayes_loss(params, probs, cov, action, adv, kl_coef):
+        kl = kl_of(params)
+        loss, aux = terms(probs, cov, action, adv, kl, kl_weight=kl_coef)
+        return loss - a.entropy_coef * aux["entropy"], {
+            "nll": aux["nll"], "kl": kl, "kl_term": aux["kl_term"], "entropy": aux["entropy"]}
+    return bayes_loss
+
+
+def make_actor_objective(cfg: Config, actor):
+    """objective(params, obs [T, N, 32, 32, 1], action [T, N] int32, adv [T, N], kl_coef) ->
+    (loss, aux): the actor applied per rollout step (``actor_moments``), scored by
+    ``make_actor_loss`` on the flattened batch (advantages held constant)."""
+    actor_loss = make_actor_loss(cfg)
+
+    def objective(params, obs, action, adv, kl_coef):
+        probs, cov = actor_moments(actor, params, obs)
+        return actor_loss(params, _flat(probs), _flat(cov), _flat(action), _flat(adv), kl_coef)
+    return objective
 
 
 # --------------------------------------------------------------------------------------------
 # update
 
 
-def actor_grads(cfg: Config, actor, params, obs, action, adv, kl_coef):
-    """((loss, aux), grads) of ``actor_objective`` over a rollout [T, N, ...].
+def make_actor_grads(cfg: Config, actor):
+    """grads(params, obs, action, adv, kl_coef) -> ((loss, aux), grads) of the actor objective
+    over a rollout [T, N, ...].
 
     With ``agent.actor_microbatches = M > 1`` the T steps are split into M parts of T/M whole
     steps whose gradients are averaged (lax.scan: 1/M of the activation memory). Each part holds
@@ -243,24 +261,24 @@ def actor_grads(cfg: Config, actor, params, obs, action, adv, kl_coef):
     the unsplit gradient.
     """
     m = cfg.agent.actor_microbatches
-
-    def grad_of(obs, action, adv):
-        return jax.value_and_grad(
-            lambda p: actor_objective(cfg, actor, p, obs, action, adv, kl_coef),
-            has_aux=True)(params)
-
+    grad_of = jax.value_and_grad(make_actor_objective(cfg, actor), has_aux=True)
     if m == 1:
-        return grad_of(obs, action, adv)
-    split = lambda x: x.reshape((m, x.shape[0] // m) + x.shape[1:])  # noqa: E731
-    parts = (split(obs), split(action), split(adv))
-    shapes = jax.eval_shape(grad_of, *(x[0] for x in parts))
-    zero = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        return grad_of
 
-    def body(acc, part):
-        out = grad_of(*part)
-        return jax.tree.map(lambda a, b: a + b / m, acc, out), None
+    def split(x):
+        return x.reshape((m, x.shape[0] // m) + x.shape[1:])
 
-    return jax.lax.scan(body, zero, parts)[0]
+    def accumulated(params, obs, action, adv, kl_coef):
+        def one(part):
+            return grad_of(params, *part, kl_coef)
+        parts = (split(obs), split(action), split(adv))
+        shapes = jax.eval_shape(one, tuple(x[0] for x in parts))
+        zero = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+
+        def body(acc, part):
+            return jax.tree.map(lambda a, b: a + b / m, acc, one(part)), None
+        return jax.lax.scan(body, zero, parts)[0]
+    return accumulated
 
 
 def _all_finite(*trees) -> jax.Array:
@@ -301,86 +319,107 @@ def _episode_stats(stats: dict, traj: Transition, ema: float, num_envs: int):
             "has_episode": stats["has_episode"] | has}
 
 
-def _targets(cfg: Config, traj: Transition):
-    """Critic targets [T, N] from rewards and V(final_obs) (independent of V(s_t))."""
-    a = cfg.agent
-    if a.advantage == "nstep":
-        return returns.nstep_returns(traj.reward, traj.next_value, traj.terminated,
-                                     traj.truncated, a.gamma)
-    return returns.td_targets(traj.reward, traj.next_value, traj.terminated, a.gamma)
+def _trace(env, traj: Transition, env_state) -> dict:
+    """What the host logs of env 0: poses and dones of every step, last frame and policy, and
+    its map after the rollout when the env has a mapper."""
+    trace = {"pose": traj.pose[:, 0], "done": traj.done[:, 0], "depth": traj.obs[-1, 0],
+             "action": traj.action[-1, 0], "probs": traj.probs[-1, 0], "cov": traj.cov[-1, 0]}
+    if env.mapper is not None:
+        trace["map_grid"] = env.mapper.grid(env_state.map_state)[0]
+    return trace
 
 
-def _trace(traj: Transition) -> dict:
-    """What the host logs of env 0: poses and dones of every step, last frame and policy."""
-    return {"pose": traj.pose[:, 0], "done": traj.done[:, 0], "depth": traj.obs[-1, 0],
-            "action": traj.action[-1, 0], "probs": traj.probs[-1, 0], "cov": traj.cov[-1, 0]}
+class Losses(NamedTuple):
+    """One update's losses and what the metrics read of them (all from the same batch)."""
+
+    actor: jax.Array
+    critic: jax.Array
+    actor_aux: dict
+    kl_coef: jax.Array
+    values: jax.Array  # [T*N] V(s_t)
+    advantages: jax.Array  # [T, N]
+    actor_grads: Any
+    critic_grads: Any
+
+
+def update_metrics(steps_per_update: int, new: TrainState, traj: Transition,
+                   out: Losses) -> dict:
+    """{name: float32 scalar} logged per update (metrics.csv columns)."""
+    stats, aux = new.stats, out.actor_aux
+    metrics = {
+        "update": new.update.astype(jnp.float32),
+        "env_steps": new.update.astype(jnp.float32) * steps_per_update,
+        "episode_reward_mean": stats["last_episode_reward"],
+        "moving_average_reward": stats["moving_average_reward"],
+        "cumulative_reward": stats["cumulative_reward"],
+        "episodes": stats["episodes"].astype(jnp.float32),
+        "reward_per_step": jnp.mean(traj.reward),
+        "actor_loss": out.actor, "critic_loss": out.critic, "nll": aux["nll"], "kl": aux["kl"],
+        "kl_term": aux["kl_term"], "kl_coef": out.kl_coef,
+        "nonfinite_updates": stats["nonfinite_updates"].astype(jnp.float32),
+        "entropy": aux["entropy"], "action_variance": jnp.mean(traj.chosen_var),
+        **chosen_variance_stats(traj.chosen_var),
+        "override_rate": jnp.mean(traj.overridden.astype(jnp.float32)),
+        "collision_rate": jnp.mean(traj.collision.astype(jnp.float32)),
+        "value_mean": jnp.mean(out.values), "advantage_mean": jnp.mean(out.advantages),
+        "actor_grad_norm": optax.tree.norm(out.actor_grads),
+        "critic_grad_norm": optax.tree.norm(out.critic_grads),
+    }
+    for name, term in traj.reward_terms.items():
+        metrics[f"reward_{name}"] = jnp.mean(term)
+    return metrics
+
+
+def _apply(finite, ts: TrainState, a_upd, actor_opt, c_upd, critic_opt):
+    """(actor_params, critic_params, actor_opt, critic_opt) after the optimiser step, or those
+    of ``ts`` unchanged where ``finite`` is False."""
+    return (_keep_if(finite, optax.apply_updates(ts.actor_params, a_upd), ts.actor_params),
+            _keep_if(finite, optax.apply_updates(ts.critic_params, c_upd), ts.critic_params),
+            _keep_if(finite, actor_opt, ts.actor_opt), _keep_if(finite, critic_opt, ts.critic_opt))
 
 
 def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx):
-    """update(ts) -> (ts, metrics {name: scalar}, trace {env-0 arrays}); pure and jit-able."""
+    """update(ts) -> (ts, metrics {name: scalar}, trace {env-0 arrays}); pure and jit-able.
+
+    Every configured choice (estimator, losses, KL weight, advantage normalisation) is bound
+    here, once; the traced function reads no config strings.
+    """
     a = cfg.agent
     rollout = make_rollout(cfg, env, actor, critic)
     kl_coef_of = make_kl_coef(cfg)
+    targets_of = returns.make_targets(a.advantage, a.gamma)
+    critic_grads = jax.value_and_grad(make_critic_loss(cfg, critic), has_aux=True)
+    actor_grads = make_actor_grads(cfg, actor)
+    normalise = returns.standardise if a.normalize_advantages else (lambda adv: adv)
+    ema, num_envs = cfg.log.moving_average, cfg.train.num_envs
 
     def update(ts: TrainState):
         key, k_roll, _ = jax.random.split(ts.key, 3)  # (third: the old loss key, unused)
         env_state, obs, traj = rollout(ts.actor_params, ts.critic_params, ts.env_state,
                                        ts.obs, k_roll)
-        flat_obs = _flat(traj.obs)
-        targets = _targets(cfg, traj)
+        targets = targets_of(traj.reward, traj.next_value, traj.terminated, traj.truncated)
         kl_coef = kl_coef_of(ts.update)
-
         # Critic first: its forward pass also gives V(s_t) for the advantages.
-        (c_loss, values), c_grads = jax.value_and_grad(
-            lambda p: critic_loss(cfg, critic, p, flat_obs, _flat(targets), kl_coef),
-            has_aux=True)(ts.critic_params)
-        adv = targets - jax.lax.stop_gradient(values).reshape(targets.shape)
-        if a.normalize_advantages:
-            adv = returns.standardise(adv)
-        (a_loss, aux), a_grads = actor_grads(cfg, actor, ts.actor_params, traj.obs,
-                                             traj.action, adv, kl_coef)
-
+        (c_loss, values), c_grads = critic_grads(ts.critic_params, _flat(traj.obs),
+                                                 _flat(targets), kl_coef)
+        adv = normalise(targets - jax.lax.stop_gradient(values).reshape(targets.shape))
+        (a_loss, aux), a_grads = actor_grads(ts.actor_params, traj.obs, traj.action, adv,
+                                             kl_coef)
         a_upd, actor_opt = actor_tx.update(a_grads, ts.actor_opt, ts.actor_params)
         c_upd, critic_opt = critic_tx.update(c_grads, ts.critic_opt, ts.critic_params)
         # A non-finite loss or gradient would poison the parameters and Adam's moments for
         # good: skip the step (the rollout still happened) and count it.
         finite = _all_finite(a_loss, c_loss, a_grads, c_grads, a_upd, c_upd)
-        stats = _episode_stats(ts.stats, traj, cfg.log.moving_average, cfg.train.num_envs)
+        actor_params, critic_params, actor_opt, critic_opt = _apply(
+            finite, ts, a_upd, actor_opt, c_upd, critic_opt)
+        stats = _episode_stats(ts.stats, traj, ema, num_envs)
         stats["nonfinite_updates"] = ts.stats["nonfinite_updates"] + (~finite).astype(jnp.int32)
-        new = TrainState(
-            actor_params=_keep_if(finite, optax.apply_updates(ts.actor_params, a_upd),
-                                  ts.actor_params),
-            critic_params=_keep_if(finite, optax.apply_updates(ts.critic_params, c_upd),
-                                   ts.critic_params),
-            actor_opt=_keep_if(finite, actor_opt, ts.actor_opt),
-            critic_opt=_keep_if(finite, critic_opt, ts.critic_opt), env_state=env_state,
-            obs=obs, key=key, update=ts.update + 1, stats=stats)
-        metrics = {
-            "update": new.update.astype(jnp.float32),
-            "env_steps": new.update.astype(jnp.float32) * cfg.steps_per_update,
-            "episode_reward_mean": stats["last_episode_reward"],
-            "moving_average_reward": stats["moving_average_reward"],
-            "cumulative_reward": stats["cumulative_reward"],
-            "episodes": stats["episodes"].astype(jnp.float32),
-            "reward_per_step": jnp.mean(traj.reward),
-            "actor_loss": a_loss, "critic_loss": c_loss, "nll": aux["nll"], "kl": aux["kl"],
-            "kl_term": aux["kl_term"], "kl_coef": kl_coef,
-            "nonfinite_updates": stats["nonfinite_updates"].astype(jnp.float32),
-            "entropy": aux["entropy"], "action_variance": jnp.mean(traj.chosen_var),
-            **chosen_variance_stats(traj.chosen_var),
-            "override_rate": jnp.mean(traj.overridden.astype(jnp.float32)),
-            "collision_rate": jnp.mean(traj.collision.astype(jnp.float32)),
-            "value_mean": jnp.mean(values), "advantage_mean": jnp.mean(adv),
-            "actor_grad_norm": optax.tree.norm(a_grads),
-            "critic_grad_norm": optax.tree.norm(c_grads),
-        }
-        for name, term in traj.reward_terms.items():
-            metrics[f"reward_{name}"] = jnp.mean(term)
-        trace = _trace(traj)
-        mapper = getattr(env, "mapper", None)
-        if mapper is not None and hasattr(mapper, "grid"):  # env 0's map after the rollout
-            trace["map_grid"] = mapper.grid(env_state.map_state)[0]
-        return new, metrics, trace
+        new = TrainState(actor_params=actor_params, critic_params=critic_params,
+                         actor_opt=actor_opt, critic_opt=critic_opt, env_state=env_state,
+                         obs=obs, key=key, update=ts.update + 1, stats=stats)
+        out = Losses(a_loss, c_loss, aux, kl_coef, values, adv, a_grads, c_grads)
+        return new, update_metrics(cfg.steps_per_update, new, traj, out), \
+            _trace(env, traj, env_state)
 
     return update
 

@@ -15,8 +15,6 @@ from bac import config as config_mod
 from bac.config import Config
 from bac.errors import UserError
 
-_PREFIX = "['actor_params']"
-
 
 @dataclasses.dataclass(frozen=True)
 class Agent:
@@ -97,14 +95,6 @@ def load(run_dir: str | Path, step: int | None = None) -> Agent:
         raise UserError(f"{d}: holds {cfg.train.seeds} seeds; load one of its run directories "
                         f"({subs})")
     actor, _ = build_networks(cfg)
-    ckpt = d / "checkpoints"
-    steps = checkpoint.list_steps(ckpt)
-    if not steps:
-        raise UserError(f"{d}: no checkpoint in {ckpt}")
-    step = steps[-1] if step is None else step
-    if step not in steps:
-        raise UserError(f"{d}: no checkpoint at step {step} (have {steps})")
     template = actor.init(jax.random.PRNGKey(0))
-    checkpoint.read_meta(ckpt, step)  # a corrupt checkpoint is one line, not a traceback
-    params = checkpoint.unflatten(template, checkpoint.read_arrays(ckpt, step, _PREFIX))
+    params, step = checkpoint.load_field(d / "checkpoints", template, "actor_params", step)
     return Agent(config=cfg, actor=actor, actor_params=params, step=step, run_dir=d)

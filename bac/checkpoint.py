@@ -159,6 +159,18 @@ def read_arrays(ckpt_dir: str | Path, step: int, prefix: str = "") -> dict[str, 
             from None
 
 
+def _pick_step(d: Path, step: int | None, where: str) -> int:
+    """``step`` (default: the latest) among the complete checkpoints of ``d``; UserError
+    naming ``where`` when there is none or not that one."""
+    steps = list_steps(d)
+    if not steps:
+        raise UserError(f"{where}: no checkpoint {'found' if where == str(d) else f'in {d}'}")
+    step = steps[-1] if step is None else step
+    if step not in steps:
+        raise UserError(f"{where}: no checkpoint at step {step} (have {steps})")
+    return step
+
+
 def load(ckpt_dir: str | Path, template, step: int | None = None):
     """Load the checkpoint at ``step`` (default: latest) into ``template``'s structure.
 
@@ -166,11 +178,18 @@ def load(ckpt_dir: str | Path, template, step: int | None = None):
     CorruptCheckpoint when its files cannot be read.
     """
     d = Path(ckpt_dir)
-    steps = list_steps(d)
-    if not steps:
-        raise UserError(f"{d}: no checkpoint found")
-    step = steps[-1] if step is None else step
-    if step not in steps:
-        raise UserError(f"{d}: no checkpoint at step {step}")
+    step = _pick_step(d, step, str(d))
     meta = read_meta(d, step)
     return unflatten(template, read_arrays(d, step)), meta
+
+
+def load_field(ckpt_dir: str | Path, template, field: str, step: int | None = None):
+    """One field of a saved NamedTuple / dict (e.g. a TrainState's ``actor_params``) into
+    ``template``'s structure, without reading the rest; returns (tree, step).
+
+    Errors name the run directory (the parent of ``ckpt_dir``), as ``bac.load`` reports them.
+    """
+    d = Path(ckpt_dir)
+    step = _pick_step(d, step, str(d.parent))
+    read_meta(d, step)  # a corrupt checkpoint is one line, not a traceback
+    return unflatten(template, read_arrays(d, step, f"[{field!r}]")), step

@@ -33,7 +33,7 @@ def _spec(default, *, lo=None, hi=None, lo_open=False, choices=None, ints=False,
 
 
 @dataclass(frozen=True)
-class EnvConfig:
+class EnvSection:
     """Which world to train in; ``overrides`` go to ``envs.make`` verbatim."""
 
     name: str = _spec("empty", choices=("circuit2", "empty", "maze"), doc="world name")
@@ -116,7 +116,7 @@ class LogConfig:
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Noise-robustness evaluation (authors' defaults, DESIGN section 5.2)."""
+    """Noise-robustness evaluation (the authors' published noise-evaluation defaults)."""
 
     episodes: int = _spec(200, lo=1, doc="episodes per noise level")
     max_steps: int = _spec(1000, lo=1, doc="step cap per episode")
@@ -147,7 +147,7 @@ class EvalConfig:
 
 @dataclass(frozen=True)
 class Config:
-    env: EnvConfig = EnvConfig()
+    env: EnvSection = EnvSection()
     agent: AgentConfig = AgentConfig()
     train: TrainConfig = TrainConfig()
     log: LogConfig = LogConfig()
@@ -163,7 +163,7 @@ class Config:
         return max(1, math.ceil(self.train.total_env_steps / self.steps_per_update))
 
 
-_SECTION_TYPES = {"env": EnvConfig, "agent": AgentConfig, "train": TrainConfig,
+_SECTION_TYPES = {"env": EnvSection, "agent": AgentConfig, "train": TrainConfig,
                   "log": LogConfig, "eval": EvalConfig}
 
 

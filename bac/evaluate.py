@@ -1,7 +1,7 @@
 """`python -m bac eval-noise`: Bayes vs DET under Gaussian and adversarial observation noise.
 
-Protocol (issue 5, DESIGN 5.2). For each model x perturbation x level, `episodes` episodes are run
-as one vmapped batch of environments, split evenly over the evaluation `seeds`; a
+The authors' noise-robustness protocol. For each model x perturbation x level, `episodes`
+episodes are run as one vmapped batch of environments, split evenly over the evaluation `seeds`; a
 `lax.while_loop` steps all of them for at most `max_steps` steps and stops early once every env
 has finished. Only each env's FIRST episode counts: an env is masked out after its first `done`,
 so the episodes the env auto-resets into are never scored. The perturbation is applied to the
@@ -46,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bac import perturb, stats
+from bac.policy import chosen_variance
 
 PERTURBATIONS = ("gaussian", "fgsm", "pgd")
 MODELS = ("bayes", "det")
@@ -290,15 +291,6 @@ class StepOut(NamedTuple):
     prob_shift: jax.Array  # [B] total-variation distance of the two action distributions
 
 
-def _chosen_variance(probs_cov: jax.Array, action: jax.Array) -> jax.Array:
-    """Variance of the chosen action's probability: probs_cov [B, A, A], action [B] -> [B].
-
-    (Local to the evaluator; a shared helper may replace it.)
-    """
-    var = jnp.diagonal(probs_cov, axis1=-2, axis2=-1)
-    return jnp.take_along_axis(var, action[:, None].astype(jnp.int32), 1)[:, 0]
-
-
 def make_policy_step(
     model: Model, settings: EvalSettings, max_depth: float | None = None
 ) -> Callable:
@@ -366,8 +358,8 @@ def make_policy_step(
             (clean_action, clean_overridden, clean_pm, clean_pc))
         changed = jnp.argmax(pm, -1) != jnp.argmax(clean_pm, -1)
         shift = 0.5 * jnp.sum(jnp.abs(pm - clean_pm), -1)
-        return StepOut(action.astype(jnp.int32), _chosen_variance(pc, action), overridden,
-                       observed, noise, _chosen_variance(clean_pc, clean_action), changed, shift)
+        return StepOut(action.astype(jnp.int32), chosen_variance(pc, action), overridden,
+                       observed, noise, chosen_variance(clean_pc, clean_action), changed, shift)
 
     return policy_step
 
@@ -448,16 +440,11 @@ def eval_spawn_poses(env: Any) -> jax.Array | None:
     starts where a training episode could have. Other worlds (the maze: walls and spawns from
     the reset key) already differ through the salted evaluation keys.
     """
-    cfg = getattr(env, "config", None)
-    walls = getattr(env, "walls", None)
-    if cfg is None or walls is None or getattr(cfg, "spawn", None) != "random":
-        return None
-    n = int(getattr(cfg, "spawn_table", 0))
+    n = int(env.spawn_table)
     if n < 1:
         return None
     keys = jax.random.split(jax.random.fold_in(jax.random.key(0), _EVAL_SPAWN_SALT), n)
-    walls = jnp.asarray(walls)
-    return jax.jit(jax.vmap(lambda k: env.world.spawn(k, walls)))(keys)
+    return jax.jit(jax.vmap(env.spawn))(keys)
 
 
 def make_eval_reset(env: Any) -> Callable:
@@ -485,7 +472,7 @@ def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
     episode an env keeps running (auto-reset) so batch-norm batches keep their size, but it is
     no longer scored.
     """
-    policy_step = make_policy_step(model, settings, getattr(env, "max_depth", None))
+    policy_step = make_policy_step(model, settings, env.max_depth)
     policy = _group_policy(policy_step, settings.batch_stats)
     env_step = _vmap2(env.step)
     env_reset = _vmap2(make_eval_reset(env))

@@ -37,17 +37,20 @@ def _per_output_vector(w_var: jax.Array) -> jax.Array:
 # ----------------------------------------------------------------------------- dense
 
 
-def dense(x_mean, x_var, w_mean, w_var):
+def dense(x_mean, x_var, w_mean, w_var=None):
     """Fully connected layer, diagonal in -> diagonal out.
 
     Args:
       x_mean, x_var: [..., n_in] (x_var may be None).
-      w_mean: [n_in, n_out]; w_var broadcastable to it ([n_out] or [1, n_out]: per unit).
+      w_mean: [n_in, n_out]; w_var broadcastable to it ([n_out] or [1, n_out]: per unit), or
+        None for deterministic weights.
     Returns:
-      (mean, var), each [..., n_out]:
+      (mean, var), each [..., n_out] (var None when both variances are None):
       mean = x̄ W̄,  var = v_x W̄² + v_x v_W + x̄² v_W  (summed over n_in).
     """
     mean = x_mean @ w_mean
+    if w_var is None:
+        return mean, (None if x_var is None else x_var @ (w_mean * w_mean))
     sq = x_mean * x_mean if x_var is None else x_mean * x_mean + x_var
     if _is_per_output(w_var, 2):
         # sum_i (x̄_i² + v_i) σ_j²: one reduction instead of a matmul with a rank-1 matrix.
@@ -115,7 +118,7 @@ def box_sum(s, kernel_hw, strides, padding: Padding):
     )
 
 
-def conv2d(x_mean, x_var, w_mean, w_var, stride=1, padding: Padding = "SAME", fuse=False):
+def conv2d(x_mean, x_var, w_mean, w_var=None, stride=1, padding: Padding = "SAME", fuse=False):
     """2-D convolution (cross-correlation), diagonal in -> diagonal out.
 
     Per output position i and kernel k with input patch g:
@@ -126,7 +129,8 @@ def conv2d(x_mean, x_var, w_mean, w_var, stride=1, padding: Padding = "SAME", fu
 
     Args:
       x_mean, x_var: [B, H, W, C] (x_var may be None: zero variance).
-      w_mean: [kh, kw, C, O]; w_var broadcastable to it (per weight, or [O] / [1,1,1,O]).
+      w_mean: [kh, kw, C, O]; w_var broadcastable to it (per weight, or [O] / [1,1,1,O]), or
+        None for deterministic weights (var is then None too when x_var is None).
       stride: int or (sh, sw). padding: "SAME", "VALID" or [(lo, hi), (lo, hi)].
       fuse: compute the mean and the W̄² variance term in one grouped conv (2 groups) instead
         of two convs. Off by default: XLA:CPU's grouped-conv gradient is ~3× slower than two
@@ -137,6 +141,9 @@ def conv2d(x_mean, x_var, w_mean, w_var, stride=1, padding: Padding = "SAME", fu
     kh, kw = w_mean.shape[:2]
     strides = _as_tuple2(stride)
     pads = _pads(x_mean.shape[1:3], (kh, kw), strides, padding)
+    if w_var is None:
+        mean = _conv(x_mean, w_mean, strides, pads)
+        return mean, (None if x_var is None else _conv(x_var, w_mean * w_mean, strides, pads))
     sq = x_mean * x_mean if x_var is None else x_mean * x_mean + x_var
     if not _is_per_output(w_var, 4):
         w_var = jnp.broadcast_to(w_var, w_mean.shape)

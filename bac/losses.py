@@ -193,16 +193,3 @@ def bayes_critic_loss(value_mean, value_var, returns, kl, *, kl_weight=1e-3, jit
            "value_mse": jnp.mean((r - value_mean) ** 2), "value_var": jnp.mean(value_var),
            "value": jnp.mean(value_mean)}
     return loss, aux
-
-
-def a2c_loss(probs, values, actions, returns, *, value_coef=0.5, entropy_coef=0.01):
-    """Combined DET A2C loss for a shared optimiser: actor + value_coef · 2·critic_loss − ent.
-
-    Advantages A_t = R_t − V_t (stop-gradient for the actor term).
-    """
-    adv = lax.stop_gradient(returns - values)
-    actor, a_aux = det_actor_loss(probs, actions, adv, entropy_coef=entropy_coef)
-    critic, c_aux = det_critic_loss(values, returns)
-    loss = actor + value_coef * 2.0 * critic
-    return loss, {"loss": loss, "pg": a_aux["pg"], "entropy": a_aux["entropy"],
-                  "value_mse": c_aux["value_mse"], "advantage": a_aux["advantage"]}

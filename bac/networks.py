@@ -1,7 +1,7 @@
 """The paper's actor and critic, Bayesian (moment-propagating) and deterministic.
 
 Layouts (``make_actor(layout=...)``), input [B, 32, 32, 1]:
-- "authors" (their TF code, DESIGN §5.2): 10 convs, channels [32,32,32,32,64,64,64,128,128,128],
+- "authors" (their TF code): 10 convs, channels [32,32,32,32,64,64,64,128,128,128],
   kernels [5,3,3,3,3,3,3,3,3,1], no biases; conv1 VALID (32→28), the rest SAME; each conv is
   followed by ELU then batch norm; 2×2/2 SAME max-pools after convs 1,3,5,7,9 (28→14→7→4→2→1);
   dropout 0.2 after pools 2–5; conv10 gives 1×1×128; Bayesian FC 128→3; softmax (first-order
@@ -34,12 +34,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 from bac import gaussian, variational
 
 OBS_SHAPE = (32, 32, 1)
-_DIMS = ("NHWC", "HWIO", "NHWC")
 
 
 @dataclass(frozen=True)
@@ -135,7 +133,7 @@ def _spatial_out(cfg) -> tuple[int, int]:
             h, w = (h - s.kernel) // s.stride + 1, (w - s.kernel) // s.stride + 1
         else:
             h, w = -(-h // s.stride), -(-w // s.stride)
-        if getattr(s, "pool", False):
+        if s.pool:
             h, w = -(-h // 2), -(-w // 2)
     if isinstance(cfg, CriticConfig) and cfg.pool:
         h, w = h // cfg.pool, w // cfg.pool
@@ -176,55 +174,53 @@ def _init_actor(cfg: ActorConfig, bayes: bool, key):
     return params
 
 
-def _det_pool(x):
-    return lax.reduce_window(x, np.array(-np.inf, x.dtype), lax.max, (1, 2, 2, 1),
-                             (1, 2, 2, 1), "SAME")
+def _weights(layer):
+    """(w_mean, w_var) of a layer's parameters: Bayesian ``{"mean", "rho"}`` give the posterior
+    variance, deterministic ``{"w"}`` give None (exactly zero)."""
+    if "w" in layer:
+        return layer["w"], None
+    return layer["mean"], variational.variance(layer)
 
 
-def actor_forward(cfg: ActorConfig, params, obs, *, bayes: bool, key=None, train=False,
-                  bn_stats=None, return_bn_stats=False):
-    """Actor forward pass (the function behind ``Network.apply``).
+def actor_forward(cfg: ActorConfig, params, obs, *, key=None, train=False, bn_stats=None,
+                  return_bn_stats=False):
+    """Actor forward pass (the function behind ``Network.apply``); one path for both kinds,
+    the parameters say which (deterministic weights carry no variance).
 
     Args:
-      cfg: ActorConfig. params: Bayesian (``bayes=True``) or deterministic parameters.
+      cfg: ActorConfig. params: Bayesian or deterministic parameters (module docstring).
       obs: [B, 32, 32, 1]. key: dropout key (needed when train=True).
       bn_stats: optional list of per-conv (μ_b, σ_b²) to use instead of batch statistics
         (e.g. to freeze them when comparing against Monte Carlo over sampled weights).
       return_bn_stats: also return the list of batch statistics used.
     Returns:
-      (probs_mean [B, A], probs_cov [B, A, A]) [, bn_stats].
+      (probs_mean [B, A], probs_cov [B, A, A]) [, bn_stats]; the covariance is zero for
+      deterministic parameters.
     """
     _check_obs(obs, cfg)
     keys = _layer_keys(key, train, len(cfg.convs))
-    m, v = obs.astype(params["conv1"]["mean" if bayes else "w"].dtype), None
+    m, v = obs.astype(_weights(params["conv1"])[0].dtype), None
     used = []
     for i, s in enumerate(cfg.convs):
-        lay = params[f"conv{i + 1}"]
-        if bayes:
-            m, v = gaussian.conv2d(m, v, lay["mean"], variational.variance(lay), s.stride,
-                                   s.padding, fuse=cfg.fuse)
-            m, v = gaussian.activation(cfg.activation, m, v)
-        else:
-            m = lax.conv_general_dilated(m, lay["w"], (s.stride,) * 2, s.padding,
-                                         dimension_numbers=_DIMS)
-            m, _ = gaussian.activation(cfg.activation, m, None)
+        w_mean, w_var = _weights(params[f"conv{i + 1}"])
+        m, v = gaussian.conv2d(m, v, w_mean, w_var, s.stride, s.padding, fuse=cfg.fuse)
+        m, v = gaussian.activation(cfg.activation, m, v)
         if cfg.batch_norm:
             stats = gaussian.batch_stats(m) if bn_stats is None else bn_stats[i]
             used.append(stats)
             m, v = gaussian.batch_norm(m, v, cfg.bn_eps, stats=stats)
         if s.pool:
-            m, v = gaussian.max_pool(m, v, 2, 2, "SAME") if bayes else (_det_pool(m), None)
+            m, v = gaussian.max_pool(m, v, 2, 2, "SAME")
         if train and s.dropout > 0:
             m, v = gaussian.dropout(keys[i], m, v, s.dropout)
     m = m.reshape(m.shape[0], -1)
-    fc = params["fc"]
-    if bayes:
-        v = v.reshape(v.shape[0], -1)
-        logit_m, logit_cov = gaussian.dense_cov(m, v, fc["mean"], variational.variance(fc))
-        out = gaussian.SOFTMAX_MOMENTS[cfg.softmax](logit_m, logit_cov)
-    else:
-        p = jax.nn.softmax(m @ fc["w"], axis=-1)
+    w_mean, w_var = _weights(params["fc"])
+    if w_var is None:  # deterministic: a plain softmax, zero covariance
+        p = jax.nn.softmax(m @ w_mean, axis=-1)
         out = (p, jnp.zeros(p.shape + p.shape[-1:], p.dtype))
+    else:
+        logit_m, logit_cov = gaussian.dense_cov(m, v.reshape(v.shape[0], -1), w_mean, w_var)
+        out = gaussian.SOFTMAX_MOMENTS[cfg.softmax](logit_m, logit_cov)
     return (*out, used) if return_bn_stats else out
 
 
@@ -255,7 +251,7 @@ def make_actor(kind="bayes", layout="authors", **opts) -> Network:
         return _init_actor(cfg, bayes, key)
 
     def apply(params, obs, *, key=None, train=False):
-        return actor_forward(cfg, params, obs, bayes=bayes, key=key, train=train)
+        return actor_forward(cfg, params, obs, key=key, train=train)
 
     return Network(kind, cfg, init, apply)
 
@@ -295,19 +291,13 @@ def _init_critic(cfg: CriticConfig, bayes: bool, key):
     return params
 
 
-def critic_forward(cfg: CriticConfig, params, obs, *, bayes: bool):
-    """Critic forward pass: (value_mean [B], value_var [B]) (deterministic: var zeros)."""
+def critic_forward(cfg: CriticConfig, params, obs):
+    """Critic forward pass: (value_mean [B], value_var [B]) (deterministic params: var zeros)."""
     _check_obs(obs, cfg)
-    first = params["conv1"]
-    m, v = obs.astype(first["mean" if bayes else "w"].dtype), None
+    m, v = obs.astype(_weights(params["conv1"])[0].dtype), None
     for i, s in enumerate(cfg.convs):
         lay = params[f"conv{i + 1}"]
-        if bayes:
-            m, v = gaussian.conv2d(m, v, lay["mean"], variational.variance(lay), s.stride,
-                                   s.padding, fuse=cfg.fuse)
-        else:
-            m = lax.conv_general_dilated(m, lay["w"], (s.stride,) * 2, s.padding,
-                                         dimension_numbers=_DIMS)
+        m, v = gaussian.conv2d(m, v, *_weights(lay), s.stride, s.padding, fuse=cfg.fuse)
         m, v = gaussian.activation(cfg.activation, m + lay["b"], v)
     if cfg.pool:
         m, v = gaussian.max_pool(m, v, cfg.pool, cfg.pool, "VALID")
@@ -316,10 +306,7 @@ def critic_forward(cfg: CriticConfig, params, obs, *, bayes: bool):
     n_dense = len(cfg.hidden) + 1
     for i in range(n_dense):
         lay = params[f"dense{i + 1}"]
-        if bayes:
-            m, v = gaussian.dense(m, v, lay["mean"], variational.variance(lay))
-        else:
-            m = m @ lay["w"]
+        m, v = gaussian.dense(m, v, *_weights(lay))
         m = m + lay["b"]
         if i < n_dense - 1:
             m, v = gaussian.activation(cfg.activation, m, v)
@@ -344,6 +331,6 @@ def make_critic(kind="det", **opts) -> Network:
 
     def apply(params, obs, *, key=None, train=False):
         del key, train  # the critic has no dropout
-        return critic_forward(cfg, params, obs, bayes=bayes)
+        return critic_forward(cfg, params, obs)
 
     return Network(kind, cfg, init, apply)

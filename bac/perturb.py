@@ -23,7 +23,7 @@ import jax.numpy as jnp
 from bac import losses
 
 ATTACK_LOSSES = ("ce", "nll")
-# Added to the predictive covariance in the Gaussian NLL, as in the authors' NLL (DESIGN 5.2).
+# Added to the predictive covariance in the Gaussian NLL, as in the authors' NLL.
 _NLL_REG = 1e-3
 
 
@@ -74,11 +74,6 @@ def gaussian_metres(
     noisy_depth = depth + sigma_m * jax.random.normal(key, obs.shape, obs.dtype)
     perturbed = depth_to_obs(noisy_depth, jnp.asarray(max_depth, obs.dtype))
     return perturbed, perturbed - obs
-
-
-def snr_db(signal: jax.Array, noise: jax.Array) -> jax.Array:
-    """SNR = 10 log10(sum x^2 / sum n^2) in dB over all elements (+inf when the noise is zero)."""
-    return 10.0 * jnp.log10(jnp.sum(jnp.square(signal)) / jnp.sum(jnp.square(noise)))
 
 
 def action_loss(

@@ -8,6 +8,8 @@ ends by truncation (time limit) bootstraps from V(final_obs), as does the last s
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -37,6 +39,23 @@ def td_targets(rewards, next_values, terminated, gamma: float):
     return rewards + gamma * (1.0 - terminated.astype(rewards.dtype)) * next_values
 
 
+ADVANTAGE_MODES = ("nstep", "td")
+
+
+def make_targets(mode: str, gamma: float):
+    """targets(rewards, next_values, terminated, truncated) -> critic targets [T, N], the
+    estimator chosen once (``agent.advantage``).
+
+    mode "nstep": the n-step return G_t (n up to T). mode "td": r_t + gamma V'_t.
+    """
+    if mode == "nstep":
+        return functools.partial(nstep_returns, gamma=gamma)
+    if mode == "td":
+        return lambda rewards, next_values, terminated, truncated: td_targets(
+            rewards, next_values, terminated, gamma)
+    raise ValueError(f"agent.advantage: unknown mode {mode!r}")
+
+
 def advantages(rewards, values, next_values, terminated, truncated, gamma: float,
                mode: str = "nstep"):
     """Critic targets and advantages, both [T, N].
@@ -44,12 +63,7 @@ def advantages(rewards, values, next_values, terminated, truncated, gamma: float
     mode "nstep": target G_t (n-step return, n up to T), advantage G_t - V(s_t).
     mode "td":    target r_t + gamma V'_t, advantage = the one-step TD error (the paper's A).
     """
-    if mode == "nstep":
-        target = nstep_returns(rewards, next_values, terminated, truncated, gamma)
-    elif mode == "td":
-        target = td_targets(rewards, next_values, terminated, gamma)
-    else:
-        raise ValueError(f"agent.advantage: unknown mode {mode!r}")
+    target = make_targets(mode, gamma)(rewards, next_values, terminated, truncated)
     return target, target - values
 
 

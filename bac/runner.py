@@ -293,10 +293,9 @@ class _StopFlag:
 
 def _walls(comp: Components, env_state, n_seeds: int) -> list[np.ndarray]:
     """Current walls [K, 5] of env 0 of each seed."""
-    walls = getattr(env_state, "walls", None)
-    if walls is None:
+    if comp.env.walls is not None:  # a fixed world: every state holds these walls
         return [np.asarray(comp.env.walls)] * n_seeds
-    w = np.asarray(parallel.to_host(walls[:, 0]))  # env 0 only: no gather of every env
+    w = np.asarray(parallel.to_host(env_state.walls[:, 0]))  # env 0 only: no gather of every env
     return [w[i] for i in range(n_seeds)]
 
 
@@ -464,8 +463,8 @@ def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after, out,
                 rate = n * cfg.steps_per_update * n_seeds / (time.perf_counter() - t)
                 if main and logs[0] is None:
                     logs = _open_logs(cfg, dirs, metrics, meta, resume, done,
-                                      getattr(comp.env, "control_dt", 0.1),
-                                      getattr(getattr(comp.env, "mapper", None), "geometry", None))
+                                      comp.env.control_dt,
+                                      None if comp.env.mapper is None else comp.env.mapper.geometry)
                 if "nonfinite_updates" in metrics:
                     nonfinite = _warn_nonfinite(metrics, nonfinite, logs if main else [],
                                                 progress)

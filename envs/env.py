@@ -32,6 +32,7 @@ import numpy as np
 from mujoco import mjx
 
 from envs import mapping, rewards, robot, sensors, worlds
+from envs.contract import EnvContract
 
 # (v m/s, omega rad/s) per action: 0 forward, 1 left, 2 right.
 ACTION_PRESETS = {
@@ -317,7 +318,7 @@ def _make_world(cfg: EnvConfig) -> worlds.World:
     return worlds.maze_world(cfg.maze_cells, cfg.maze_cell, cfg.clearance)
 
 
-class Env:
+class Env(EnvContract):
     """A differential-drive robot world (static part); see the module docstring.
 
     Attributes: config, num_actions (3), observation_shape (32, 32, 1), action_space
@@ -325,7 +326,8 @@ class Env:
     [0, 1]: depth / max_depth), mj_model, mjx_model,
     max_depth (m), lidar_angles ([n_beams] rad, robot frame), lidar_max_range (m),
     world_extent (xmin, xmax, ymin, ymax) m, walls ([K, 5] for fixed worlds, None for maze),
-    num_walls (K), control_dt (s), camera (sensors.Camera), planar_scene (sensors.PlanarScene
+    num_walls (K), control_dt (s), spawn_table (tabled spawn poses, 0 for none),
+    camera (sensors.Camera), planar_scene (sensors.PlanarScene
     for sensors="planar", else None), reward_preset, mapper.
     """
 
@@ -362,6 +364,8 @@ class Env:
             self.mapper = self._make_mapper()
         self._commands = np.asarray(ACTION_PRESETS[config.actions], np.float32)
         self._spawns = self._spawn_table()
+        self.spawn_table = config.spawn_table if (config.spawn == "random"
+                                                  and self.walls is not None) else 0
 
     def _make_mapper(self) -> mapping.Mapper:
         """The occupancy mapper for this world (ground truth rasterised once if walls are
@@ -436,6 +440,10 @@ class Env:
 
     # --- API -----------------------------------------------------------------------------
 
+    def spawn(self, key) -> jax.Array:
+        """A random free pose [3] (x, y, yaw) among the fixed walls (fixed worlds only)."""
+        return self.world.spawn(key, jnp.asarray(self.walls))
+
     def reset(self, key, pose=None):
         """Start an episode. key: PRNG key; pose: optional [3] (x, y, yaw) instead of a spawn.
 
@@ -473,8 +481,8 @@ class Env:
         """One 0.1 s control step with auto-reset. action: int scalar in {0, 1, 2}
         (0 forward, 1 left, 2 right; see ``action_space``).
 
-        Returns (state, obs [32, 32, 1], reward float32, done bool, info) — see CONVENTIONS for
-        the info keys; ``reward_terms`` holds every named reward term.
+        Returns (state, obs [32, 32, 1], reward float32, done bool, info) — ``envs.contract``
+        lists the info keys; ``reward_terms`` holds every named reward term.
 
         A concrete action (a Python int or a NumPy / JAX array called eagerly) that is not an
         integer in range raises ValueError. Under ``jit`` or ``vmap`` the value is not known

@@ -12,7 +12,7 @@ term tanh(0.01/H) contributes exactly 0.
 ``explore`` (needs mapping): the classic active-SLAM objective, information gain per step (the
 map's entropy decrease in bits x m^2, ``info["map_info_gain"]``) plus the collision penalty -100.
 
-``gym-gazebo-camera`` (DESIGN §5.3): forward 1/(d+1), turn 0.5/(d+1), -0.5 instead of the turn
+``gym-gazebo-camera`` (gym-gazebo's env): forward 1/(d+1), turn 0.5/(d+1), -0.5 instead of the turn
 reward when more than 45 of the last 50 actions were turns, collision -1, with
 d = |sum(ranges[10:20]) - sum(ranges[80:90])| / 5 (indices for 100 beams, scaled otherwise).
 """

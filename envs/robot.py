@@ -5,7 +5,7 @@ targets come from the wheel speeds, so a command (v, omega) goes command -> whee
 body twist -> world-frame joint velocities -> ``mjx.step``. Walls are mocap bodies (their pose
 lives in ``mjx.Data``), so one model serves every layout of a world with ``num_walls`` boxes.
 
-Why these choices (MJX constraints, DESIGN §6):
+Why these choices (MJX constraints):
 - the chassis collision geom is a sphere: MJX has no cylinder-box collision;
 - only robot-wall pairs collide (contype/conaffinity), frictionless (condim 1), no gravity:
   the floor never enters the contact solver;

@@ -3,7 +3,7 @@
 Walls are float32 rows (x, y, yaw, length, thickness) in the world frame (metres, radians),
 1 m high. A world has a fixed number of wall slots K, so one MJX model serves all its layouts.
 
-- ``circuit2``: gym-gazebo's Circuit 2 (DESIGN §5.3), spawns drawn from a precomputed table of
+- ``circuit2``: gym-gazebo's Circuit 2 (the paper's track), spawns drawn from a precomputed table of
   free points in the corridors (flood-filled from the start, at least ``clearance`` from walls).
 - ``empty``: a closed square room of interior side ``size`` centred at the origin.
 - ``maze``: an ``n x n`` grid of cells whose interior walls are the edges *not* in a random
@@ -24,7 +24,7 @@ import numpy as np
 
 THICKNESS = 0.15
 
-# Circuit 2 in its model frame: (x, y, yaw deg, length); thickness 0.15 m (DESIGN §5.3).
+# Circuit 2 in its model frame: (x, y, yaw deg, length); thickness 0.15 m (its world file).
 _CIRCUIT2_MODEL = (
     (-4.6, 1.725, -90.0, 5.75),
     (-2.675, -1.075, 0.0, 4.0),

@@ -9,7 +9,7 @@ seconds per model and perturbation). Pass trained runs with --bayes/--det to tim
   python experiments/bench_eval.py --quick               # CPU smoke test: tiny actor and sweep
   python experiments/bench_eval.py --set eval.episodes=100 --out /tmp/bench-eval
 
-Target (issue 5) on one H100: the whole sweep (2 models, every level) <= 5 minutes.
+Goal on one H100: the whole sweep (2 models, every level) <= 5 minutes.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ returns, actor + critic Adam steps), after compilation, on whatever device JAX p
   python experiments/bench_train.py --devices 1,2,4,8          # data-parallel scaling (GPUs)
   python experiments/bench_train.py --quick --simulate-cpu-devices 4 --devices 1,2,4  # CPU
 
-Target (issue 4) on one H100: >= 300,000 env-steps/s for Bayes and Bayes/DET <= 2.0.
+Goal on one H100: >= 300,000 env-steps/s for Bayes and Bayes/DET <= 2.0.
 """
 
 from __future__ import annotations

@@ -71,7 +71,7 @@ def monte_carlo(cfg, params, obs, key, samples, chunk, bn_stats):
     def chunk_moments(keys):
         def one(k):
             w = variational.sample(k, params)
-            return networks.actor_forward(cfg, w, obs, bayes=False, bn_stats=bn_stats)[0]
+            return networks.actor_forward(cfg, w, obs, bn_stats=bn_stats)[0]
 
         probs = jax.lax.map(one, keys)  # sequential: vmap over weights makes grouped convs
         return probs.sum(0), (probs * probs).sum(0)
@@ -109,7 +109,7 @@ def main(argv=None) -> int:
         var_w = float(jax.nn.softplus(rho))
         props = {}
         for v, net in nets.items():
-            p, cov, stats = networks.actor_forward(net.config, params, obs, bayes=True,
+            p, cov, stats = networks.actor_forward(net.config, params, obs,
                                                    return_bn_stats=True)
             props[v] = (np.asarray(p, np.float64),
                         np.asarray(jnp.diagonal(cov, axis1=1, axis2=2), np.float64))

@@ -70,18 +70,20 @@ def parts(cfg: config.Config, repeats: int) -> dict:
     out = {"rollout": {"first_call_s": first, "median_s": med}}
     _, _, traj = roll(*roll_args)
     flat_obs = traj.obs.reshape((-1,) + traj.obs.shape[2:])
-    flat_act = traj.action.reshape(-1)
     targets = jnp.zeros(flat_obs.shape[0], jnp.float32)
-    adv = jnp.ones(flat_obs.shape[0], jnp.float32)
+    adv = jnp.ones(traj.action.shape, jnp.float32)
+    critic_loss = a2c.make_critic_loss(cfg, comp.critic)
+    actor_grads = a2c.make_actor_grads(cfg, comp.actor)
 
     @jax.jit
     def critic_grad(params):
-        return jax.value_and_grad(lambda p: a2c.critic_loss(cfg, comp.critic, p, flat_obs,
-                                                            targets), has_aux=True)(params)
+        return jax.value_and_grad(lambda p: critic_loss(p, flat_obs, targets, jnp.float32(0.0)),
+                                  has_aux=True)(params)
 
     @jax.jit
     def actor_grad(params, key):
-        return a2c.actor_grads(cfg, comp.actor, params, flat_obs, flat_act, adv, key)
+        del key
+        return actor_grads(params, traj.obs, traj.action, adv, jnp.float32(0.0))
 
     update = jax.jit(trainer.update)
     for name, fn, args in (

@@ -21,6 +21,7 @@ import pytest
 
 from bac import evaluate as ev
 from bac import stats
+from envs.contract import EnvContract
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,7 +35,7 @@ class ToyState(NamedTuple):
     key: jax.Array
 
 
-class ToyEnv:
+class ToyEnv(EnvContract):
     """Episodes last `limit` ~ U{2..8} steps (drawn at each reset); reward 1 per step in the
     first episode and 1000 in later ones (so scoring an auto-reset episode is visible); the
     episode ends in a collision iff its limit is odd. Observations depend on t only."""

@@ -94,13 +94,13 @@ def test_det_losses():
         np.float32)
     loss, _ = losses.det_critic_loss(values, returns)
     np.testing.assert_allclose(loss, 0.5 * np.mean((returns - values) ** 2), rtol=1e-5)
-    loss, aux = losses.a2c_loss(p, values, actions, returns, value_coef=0.5, entropy_coef=0.01)
-    a = returns - values
-    np.testing.assert_allclose(
-        loss, np.mean(-a * logp) - 0.01 * ent + 0.5 * np.mean(a**2), rtol=1e-5)
-    # The actor term treats the advantage as constant: the value gradient comes from the MSE only.
-    gv = jax.grad(lambda v: losses.a2c_loss(p, v, actions, returns)[0])(values)
-    np.testing.assert_allclose(gv, -0.5 * 2 * (returns - values) / 6 * 1.0, rtol=1e-5)
+    # The actor term treats the advantage as constant; the critic term its returns.
+    ga = jax.grad(lambda a: losses.det_actor_loss(p, actions, a)[0])(adv)
+    np.testing.assert_array_equal(ga, np.zeros_like(adv))
+    gv = jax.grad(lambda v: losses.det_critic_loss(v, returns)[0])(values)
+    np.testing.assert_allclose(gv, -(returns - values) / 6, rtol=1e-5)
+    gr = jax.grad(lambda r: losses.det_critic_loss(values, r)[0])(returns)
+    np.testing.assert_array_equal(gr, np.zeros_like(returns))
 
 
 def test_bayes_critic_loss():

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from bac import a2c, config, losses, networks, runner, variational
+from envs.contract import EnvContract
 
 EIGHTH = [4, 4, 4, 4, 8, 8, 8, 16, 16, 16]  # the authors' layout at an eighth of the width
 
@@ -48,8 +49,8 @@ def test_near_identical_images_give_finite_loss_and_gradients():
     assert np.isfinite(float(nll))
     assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
     adv = jnp.linspace(-1.0, 1.0, 8)
-    loss, aux = a2c.actor_objective(cfg, actor, params, obs[None], action[None], adv[None],
-                                    jnp.float32(1e-5))
+    loss, aux = a2c.make_actor_objective(cfg, actor)(params, obs[None], action[None],
+                                                     adv[None], jnp.float32(1e-5))
     assert np.isfinite(float(loss)) and np.isfinite(float(aux["nll"]))
 
 
@@ -118,7 +119,7 @@ def test_kl_term_is_on_the_scale_of_the_nll_at_init():
 
 
 @dataclasses.dataclass(frozen=True)
-class NoiseEnv:
+class NoiseEnv(EnvContract):
     """Every step shows a fresh random image; reward 1 for action 0; episodes of 3 steps."""
 
     num_actions: int = 3
@@ -177,8 +178,8 @@ def test_microbatches_along_steps_equal_the_full_gradient_with_batch_norm(rollou
     params = actor.init(jax.random.PRNGKey(4))
     adv = jax.random.normal(jax.random.PRNGKey(5), traj.action.shape)
     coef = jnp.float32(1e-4)
-    (l1, _), g1 = a2c.actor_grads(cfg, actor, params, traj.obs, traj.action, adv, coef)
-    (l2, _), g2 = a2c.actor_grads(cfg2, actor, params, traj.obs, traj.action, adv, coef)
+    (l1, _), g1 = a2c.make_actor_grads(cfg, actor)(params, traj.obs, traj.action, adv, coef)
+    (l2, _), g2 = a2c.make_actor_grads(cfg2, actor)(params, traj.obs, traj.action, adv, coef)
     assert float(l1) == pytest.approx(float(l2), rel=1e-4)
     for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-3,

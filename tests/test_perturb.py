@@ -87,7 +87,6 @@ def test_snr_matches_numpy():
     x = rng.uniform(0, 1, (8, 32, 32, 1)).astype(np.float32)
     n = rng.normal(0, 0.1, x.shape).astype(np.float32)
     want = 10 * np.log10(np.sum(x.astype(np.float64) ** 2) / np.sum(n.astype(np.float64) ** 2))
-    assert float(perturb.snr_db(jnp.asarray(x), jnp.asarray(n))) == pytest.approx(want, abs=1e-4)
     sx, sn = np.sum(x.astype(np.float64) ** 2), np.sum(n.astype(np.float64) ** 2)
     got = stats.snr_db(float(sx), float(sn))
     assert got == pytest.approx(want, abs=1e-9)

@@ -12,12 +12,13 @@ from _trainer_run import short_run
 
 import bac
 from bac import a2c, config
+from envs.contract import EnvContract
 
 # ------------------------------------------------------------------------------ a tiny fake env
 
 
 @dataclasses.dataclass(frozen=True)
-class CoinEnv:
+class CoinEnv(EnvContract):
     """1-D toy with the envs API: action 0 pays +1, others -0.1; episodes end after 5 steps
     (truncation) or when a coin flip with p=0.05 says so (termination)."""
 
@@ -200,8 +201,8 @@ def test_actor_microbatches_average_to_the_full_batch_gradient():
     action = jax.random.randint(jax.random.PRNGKey(2), (4, 5), 0, 3)
     adv = jax.random.normal(jax.random.PRNGKey(3), (4, 5))
     coef = jnp.float32(0.0)
-    (l1, _), g1 = a2c.actor_grads(cfg1, net, params, obs, action, adv, coef)
-    (l2, _), g2 = a2c.actor_grads(cfg2, net, params, obs, action, adv, coef)
+    (l1, _), g1 = a2c.make_actor_grads(cfg1, net)(params, obs, action, adv, coef)
+    (l2, _), g2 = a2c.make_actor_grads(cfg2, net)(params, obs, action, adv, coef)
     assert float(l1) == pytest.approx(float(l2), rel=1e-5)
     for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
