@@ -21,7 +21,7 @@ def train(config=None, out_dir=None, *, resume=False, quiet=True, overrides=()):
     or SIGTERM ended the run early (its checkpoint is saved).
     """
     from bac import config as _config
-    from bac.runner import resume_config
+    from bac.io.rundir import resume_config
     from bac.runner import train as _train
 
     if resume and config is None and out_dir is not None:

@@ -10,10 +10,12 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from bac import checkpoint, policy
 from bac import config as config_mod
+from bac.build import build_env, build_networks
 from bac.config import Config
 from bac.errors import UserError
+from bac.io import checkpoint
+from bac.rl import policy
 
 
 @dataclasses.dataclass(frozen=True)
@@ -75,15 +77,11 @@ class Agent:
 
     def make_env(self):
         """The environment this agent was trained on."""
-        from bac.runner import build_env
-
         return build_env(self.config)
 
 
 def load(run_dir: str | Path, step: int | None = None) -> Agent:
     """Load the actor of a run directory (latest checkpoint unless ``step`` is given)."""
-    from bac.runner import build_networks
-
     d = Path(run_dir)
     if not d.is_dir():
         raise UserError(f"{d}: no such run directory")

@@ -75,22 +75,9 @@ def _add_train(sub) -> None:
 
 
 def _add_eval(sub) -> None:
-    try:
-        from bac import evaluate
-    except ImportError as e:
-        reason = str(e)
-        p = sub.add_parser("eval-noise", help="(unavailable) noise-robustness evaluation",
-                           add_help=False)
-        p.add_argument("rest", nargs=argparse.REMAINDER)
-        p.set_defaults(func=lambda args: _unavailable(reason))
-        return
-    evaluate.add_parser(sub)
+    from bac.evaluate import add_parser  # lazy: the eval CLI imports this module's helpers
 
-
-def _unavailable(err: str) -> int:
-    print(f"{PROG}: error: eval-noise is not available in this installation ({err})",
-          file=sys.stderr)
-    return 2
+    add_parser(sub)
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -112,7 +99,7 @@ def _version() -> str:
 
 def _train_config(args):
     from bac import config as config_mod
-    from bac import runner
+    from bac.io import rundir
 
     if args.resume is None:
         if args.config is None:
@@ -124,10 +111,10 @@ def _train_config(args):
     if args.config is not None:
         given = config_mod.load(args.config)
         if config_mod.config_hash(given) != config_mod.config_hash(
-                runner.resume_config(Path(args.resume))):
+                rundir.resume_config(Path(args.resume))):
             raise UserError(f"--config {args.config}: differs from {args.resume}/config.toml; "
                             "omit --config to resume")
-    cfg = runner.resume_config(Path(args.resume), args.overrides)
+    cfg = rundir.resume_config(Path(args.resume), args.overrides)
     return cfg, args.resume, True
 
 

@@ -10,26 +10,18 @@ Any unknown key, wrong type or out-of-range value raises ``bac.errors.UserError`
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import hashlib
 import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from bac.errors import UserError
+from bac.fields import allowed, check_field, suggest
+from bac.fields import spec as _spec  # the name every section's fields use
 
 SECTIONS = ("env", "agent", "train", "log", "eval")
-
-
-def _spec(default, *, lo=None, hi=None, lo_open=False, choices=None, ints=False, doc=""):
-    """A dataclass field carrying its validation rule (range / choices) as metadata."""
-    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices, "ints": ints,
-            "doc": doc}
-    if isinstance(default, list | tuple):
-        return field(default=tuple(default), metadata=meta)
-    return field(default=default, metadata=meta)
 
 
 @dataclass(frozen=True)
@@ -172,71 +164,9 @@ def env_overrides(cfg: Config) -> dict:
     return {k: (list(v) if isinstance(v, tuple) else v) for k, v in cfg.env.overrides}
 
 
-# --------------------------------------------------------------------------------------------
-# validation
-
-
-def _type_name(t) -> str:
-    return {str: "a string", int: "an integer", float: "a number", bool: "true/false",
-            tuple: "a list of numbers"}[t]
-
-
-def _coerce(key: str, ftype, value, ints: bool = False):
-    """Check ``value`` against the field type; ints are accepted for floats."""
-    if ftype is tuple and ints:
-        ok = isinstance(value, list | tuple) and all(
-            isinstance(v, int) and not isinstance(v, bool) for v in value)
-        if not ok:
-            raise UserError(f"{key}: expected a list of integers, got {value!r}")
-        return tuple(value)
-    if ftype is bool:
-        ok = isinstance(value, bool)
-    elif ftype is int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif ftype is float:
-        ok = isinstance(value, int | float) and not isinstance(value, bool)
-        value = float(value) if ok else value
-    elif ftype is str:
-        ok = isinstance(value, str)
-    elif ftype is tuple:
-        ok = isinstance(value, list | tuple) and all(
-            isinstance(v, int | float) and not isinstance(v, bool) for v in value)
-        value = tuple(float(v) for v in value) if ok else value
-    else:  # pragma: no cover - programming error
-        raise TypeError(ftype)
-    if not ok:
-        raise UserError(f"{key}: expected {_type_name(ftype)}, got {value!r}")
-    return value
-
-
-def _check_range(key: str, meta: dict, value) -> None:
-    items = value if isinstance(value, tuple) else (value,)
-    for v in items:
-        if isinstance(v, float) and not math.isfinite(v):
-            raise UserError(f"{key}: must be finite, got {v!r}")
-        lo, hi = meta.get("lo"), meta.get("hi")
-        if lo is not None and (v <= lo if meta.get("lo_open") else v < lo):
-            rel = ">" if meta.get("lo_open") else ">="
-            raise UserError(f"{key}: must be {rel} {lo}, got {v!r}")
-        if hi is not None and v > hi:
-            raise UserError(f"{key}: must be <= {hi}, got {v!r}")
-    choices = meta.get("choices")
-    if choices is not None and value not in choices:
-        raise UserError(f"{key}: must be one of {', '.join(choices)}; got {value!r}")
-
-
-_FIELD_TYPES = {"str": str, "int": int, "float": float, "bool": bool, "tuple": tuple}
-
-
-def suggest(word: str, candidates, prefix: str = "") -> str:
-    """" (did you mean <prefix><nearest>?)" for a misspelt ``word``, or "" when none is close."""
-    close = difflib.get_close_matches(word, list(candidates), n=1, cutoff=0.6)
-    return f"; did you mean {prefix}{close[0]}?" if close else ""
-
-
 def _env_keys() -> list[str]:
     """The override keys ``envs.make`` accepts (from the env's own config)."""
-    from envs.env import EnvConfig as EnvSettings
+    from envs.config import EnvConfig as EnvSettings
 
     return [f.name for f in dataclasses.fields(EnvSettings) if f.name != "world"]
 
@@ -263,12 +193,16 @@ def _section(name: str, cls, table: Any):
             close = ", ".join(sorted(known))
             raise UserError(f"{name}.{key}: unknown key{suggest(key, known, name + '.')} "
                             f"(known: {close})")
-        f = known[key]
-        ftype = _FIELD_TYPES[f.type] if isinstance(f.type, str) else f.type
-        value = _coerce(f"{name}.{key}", ftype, value, f.metadata.get("ints", False))
-        _check_range(f"{name}.{key}", dict(f.metadata), value)
-        kwargs[key] = value
+        kwargs[key] = check_field(f"{name}.{key}", known[key], value)
     return cls(**kwargs)
+
+
+def check_value(section: str, key: str, value):
+    """``section.key = value`` checked as a config file's would be (the field's ``_spec``):
+    the normalised value, or a one-line UserError naming the key. For settings built outside
+    a config file (e.g. ``bac.eval.settings.EvalSettings``), so both give the same errors."""
+    fields = {f.name: f for f in dataclasses.fields(_SECTION_TYPES[section])}
+    return check_field(f"{section}.{key}", fields[key], value)
 
 
 def from_dict(data: dict) -> Config:
@@ -391,31 +325,6 @@ def with_seed(cfg: Config, seed: int) -> Config:
     return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed, seeds=1))
 
 
-def _allowed(f) -> str:
-    """The values a field accepts, from its ``_spec`` metadata: "{a|b}", "[0, 1]", "> 0"."""
-    m = f.metadata
-    ftype = _FIELD_TYPES[f.type] if isinstance(f.type, str) else f.type
-    if m.get("choices"):
-        return "{" + "|".join(m["choices"]) + "}"
-    if ftype is bool:
-        return "true|false"
-    if ftype is str:
-        return "string"
-    lo, hi = m.get("lo"), m.get("hi")
-    kind = "int" if ftype is int or m.get("ints") else "number"
-    if lo is not None and hi is not None:
-        rng = f"in {'(' if m.get('lo_open') else '['}{lo!r}, {hi!r}]"
-    elif lo is not None:
-        rng = f"{'>' if m.get('lo_open') else '>='} {lo!r}"
-    elif hi is not None:
-        rng = f"<= {hi!r}"
-    else:
-        rng = ""
-    if ftype is tuple:
-        return f"list of {kind}s {rng}".rstrip()
-    return f"{kind} {rng}".rstrip()
-
-
 def describe_fields(sections=SECTIONS, defaults: Config | None = None) -> str:
     """Help text listing every key of ``sections`` with default, allowed values and meaning.
 
@@ -429,11 +338,11 @@ def describe_fields(sections=SECTIONS, defaults: Config | None = None) -> str:
                 continue
             doc = f.metadata.get("doc", "")
             value = f.default if defaults is None else getattr(getattr(defaults, name), f.name)
-            lines.append(f"  {name}.{f.name} = {_toml_value(value)}  [{_allowed(f)}]  "
+            lines.append(f"  {name}.{f.name} = {_toml_value(value)}  [{allowed(f)}]  "
                          f"{doc}".rstrip())
         if name == "env":
-            from envs.env import describe_overrides
+            from envs.config import describe_overrides
 
-            for key, default, allowed, doc in describe_overrides():
-                lines.append(f"  env.{key} = {_toml_value(default)}  [{allowed}]  {doc}".rstrip())
+            for key, default, rule, doc in describe_overrides():
+                lines.append(f"  env.{key} = {_toml_value(default)}  [{rule}]  {doc}".rstrip())
     return "\n".join(lines)

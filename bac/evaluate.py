@@ -45,8 +45,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bac import perturb, stats
-from bac.policy import chosen_variance
+from bac import stats
+from bac.config import EvalConfig, check_value
+from bac.errors import UserError
+from bac.rl import perturb
+from bac.rl.policy import chosen_variance
 
 PERTURBATIONS = ("gaussian", "fgsm", "pgd")
 MODELS = ("bayes", "det")
@@ -101,22 +104,15 @@ TEXT_COLUMNS = ("model", "perturbation", "level_space", "ci_method")
 MAP_COLUMNS = ("explored_fraction", "map_accuracy")
 
 
-def _user_error(msg: str) -> Exception:
-    """bac.errors.UserError when the trainer's module exists, else ValueError (its base class)."""
-    try:
-        from bac.errors import UserError
-    except ImportError:
-        return ValueError(msg)
-    return UserError(msg)
-
-
 # --------------------------------------------------------------------------------------------
 # Settings
 
 
 @dataclasses.dataclass(frozen=True)
-class EvalSettings:
-    """Static settings of the sweep (Python scalars / tuples only).
+class EvalSettings(EvalConfig):
+    """Static settings of the sweep (Python scalars / tuples only): the ``[eval]`` config
+    section's fields, defaults and rules (``bac.config.EvalConfig``), with ``seeds`` resolved
+    from a count to the evaluation seeds themselves.
 
     pgd_step_size is a fraction of epsilon (alpha = pgd_step_size * eps).
     seeds: evaluation seeds; episodes are split evenly over them (episodes = total per level).
@@ -126,71 +122,32 @@ class EvalSettings:
     FGSM / PGD epsilons are always in normalised units (L-inf on the [0, 1] observation).
     """
 
-    episodes: int = 200
-    max_steps: int = 1000
-    gaussian_sigmas: tuple[float, ...] = (0.0, 1e-4, 1e-3, 0.1, 0.2, 0.3, 0.4, 0.5)
-    fgsm_epsilons: tuple[float, ...] = (1e-4, 1e-3, 0.01, 0.05, 0.1, 0.2)
-    pgd_epsilons: tuple[float, ...] = (1e-4, 1e-3, 0.01, 0.05, 0.1, 0.2)
-    pgd_steps: int = 10
-    pgd_step_size: float = 0.25
-    pgd_random_start: bool = True
-    seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
-    noise_space: str = "metres"
-    clip: bool = True
-    attack_loss: str = "ce"
-    batch_stats: str = "across_envs"
-    levels_per_batch: int = 0
-    ma_window: int = 20
-    fig3_sigma: float = 0.5
+    seeds: tuple[int, ...] = tuple(range(EvalConfig.seeds))
 
     def __post_init__(self):
         self.validate()
 
     def validate(self) -> None:
-        """Raise a one-line UserError naming the first bad key."""
-        if self.episodes < 1:
-            raise _user_error(f"eval.episodes must be >= 1, got {self.episodes}")
-        if self.max_steps < 1:
-            raise _user_error(f"eval.max_steps must be >= 1, got {self.max_steps}")
-        for name in ("gaussian_sigmas", "fgsm_epsilons", "pgd_epsilons"):
-            levels = getattr(self, name)
-            bad = [v for v in levels if not (math.isfinite(v) and v >= 0.0)]
-            if bad:
-                raise _user_error(f"eval.{name} must be finite and >= 0, got {bad[0]}")
+        """Raise a one-line UserError naming the first bad key: each field by its config rule
+        (as a config file's value would be), then the rules across fields."""
+        for f in dataclasses.fields(EvalConfig):
+            if f.name != "seeds":
+                object.__setattr__(self, f.name,
+                                   check_value("eval", f.name, getattr(self, f.name)))
         if not (self.gaussian_sigmas or self.fgsm_epsilons or self.pgd_epsilons):
-            raise _user_error("eval: no levels to evaluate (all level lists are empty)")
-        if self.pgd_steps < 1:
-            raise _user_error(f"eval.pgd_steps must be >= 1, got {self.pgd_steps}")
-        if not self.pgd_step_size > 0.0:
-            raise _user_error(f"eval.pgd_step_size must be > 0, got {self.pgd_step_size}")
+            raise UserError("eval: no levels to evaluate (all level lists are empty)")
         if len(self.seeds) < 1:
-            raise _user_error("eval.seeds must name at least one seed")
+            raise UserError("eval.seeds must name at least one seed")
         if len(self.seeds) > self.episodes:
-            raise _user_error(
+            raise UserError(
                 f"eval.episodes ({self.episodes}) must be >= the number of seeds "
                 f"({len(self.seeds)})"
             )
         if self.episodes % len(self.seeds):
-            raise _user_error(
+            raise UserError(
                 f"eval.episodes ({self.episodes}) must be a multiple of the number of seeds "
                 f"({len(self.seeds)})"
             )
-        if self.noise_space not in NOISE_SPACES:
-            raise _user_error(
-                f"eval.noise_space must be one of {NOISE_SPACES}, got {self.noise_space!r}"
-            )
-        if self.attack_loss not in perturb.ATTACK_LOSSES:
-            raise _user_error(
-                f"eval.attack_loss must be one of {perturb.ATTACK_LOSSES}, got {self.attack_loss!r}"
-            )
-        if self.batch_stats not in BATCH_STATS:
-            raise _user_error(
-                f"eval.batch_stats must be one of {BATCH_STATS}, got {self.batch_stats!r}"
-            )
-        if self.levels_per_batch < 0:
-            raise _user_error(f"eval.levels_per_batch must be >= 0, got {self.levels_per_batch}")
-        if self.ma_window < 1:
-            raise _user_error(f"eval.ma_window must be >= 1, got {self.ma_window}")
 
     @property
     def clean_sigmas(self) -> tuple[float, ...]:
@@ -231,33 +188,25 @@ class EvalSettings:
 def _as_seeds(value: Any) -> tuple[int, ...]:
     """eval.seeds as given: an int n (seeds 0..n-1) or a sequence of ints."""
     if isinstance(value, bool):
-        raise _user_error(f"eval.seeds must be an int or a list of ints, got {value!r}")
+        raise UserError(f"eval.seeds must be an int or a list of ints, got {value!r}")
     if isinstance(value, int):
         if value < 1:
-            raise _user_error(f"eval.seeds must be >= 1, got {value}")
+            raise UserError(f"eval.seeds must be >= 1, got {value}")
         return tuple(range(value))
     try:
         return tuple(int(s) for s in value)
     except (TypeError, ValueError):
-        raise _user_error(f"eval.seeds must be an int or a list of ints, got {value!r}") from None
+        raise UserError(f"eval.seeds must be an int or a list of ints, got {value!r}") from None
 
 
 def settings_from(section: Any) -> EvalSettings:
-    """EvalSettings from the trainer's `eval` config section (a dataclass or a mapping).
-
-    Keys the section lacks keep EvalSettings' defaults.
-    """
+    """EvalSettings from the ``[eval]`` config section (an ``EvalConfig`` or a mapping of its
+    keys); keys a mapping lacks keep the defaults."""
     get = section.get if isinstance(section, dict) else lambda k, d: getattr(section, k, d)
-    kwargs = {}
-    for f in dataclasses.fields(EvalSettings):
-        value = get(f.name, None)
-        if value is None:
-            continue
-        if f.name == "seeds":
-            value = _as_seeds(value)
-        elif f.name.endswith(("_sigmas", "_epsilons")):
-            value = tuple(float(v) for v in value)
-        kwargs[f.name] = value
+    kwargs = {f.name: get(f.name, None) for f in dataclasses.fields(EvalSettings)}
+    kwargs = {k: v for k, v in kwargs.items() if v is not None}
+    if "seeds" in kwargs:
+        kwargs["seeds"] = _as_seeds(kwargs["seeds"])
     return EvalSettings(**kwargs)
 
 
@@ -305,7 +254,7 @@ def make_policy_step(
     settings.noise_space is "metres".
     """
     if settings.noise_space == "metres" and max_depth is None:
-        raise _user_error("eval.noise_space = 'metres' needs an env with max_depth (metres); "
+        raise UserError("eval.noise_space = 'metres' needs an env with max_depth (metres); "
                           "use eval.noise_space = 'normalised'")
 
     def select(params, key, obs):
@@ -619,7 +568,7 @@ def evaluate_model(
         if jax.tree.structure(params) != ref_tree or any(
             a.shape != b.shape for a, b in zip(jax.tree.leaves(params),
                                                jax.tree.leaves(model.params), strict=True)):
-            raise _user_error(f"{model.name}: training seed {i} has a different architecture "
+            raise UserError(f"{model.name}: training seed {i} has a different architecture "
                               "from the first seed")
     evaluate = make_evaluator(env, model, settings).lower(
         model.params, jnp.int32(0), levels_array(first), all_env_keys, all_group_keys
@@ -1307,15 +1256,15 @@ def _train_both(args, out: Path, say) -> dict[str, Path]:
     """Train bayes and det with the default training config (train.seeds seeds each, as
     configured); returns their run dirs (the parent of the seed-<s>/ dirs when seeds > 1)."""
     import bac
+    from bac import build
     from bac import config as config_mod
-    from bac import runner
 
     path = DEFAULT_TRAIN_CONFIG if args.train_config is None else args.train_config
     sets = [s for s in args.overrides if not s.strip().startswith("eval.")]
     # train.seeds from the config / --set: every seed directory is then evaluated
     cfgs = {kind: config_mod.load(path, [*sets, f"agent.kind={kind}"]) for kind in MODELS}
     for cfg in cfgs.values():
-        runner.check_env(cfg)  # a bad [env] is one line before anything is trained
+        build.check_env(cfg)  # a bad [env] is one line before anything is trained
     runs = {}
     for kind, cfg in cfgs.items():
         say(f"no run directories given: training {kind} ({cfg.train.total_env_steps} env steps)")
@@ -1326,11 +1275,11 @@ def _train_both(args, out: Path, say) -> dict[str, Path]:
 def _check_run_dir(flag: str, path: str) -> Path:
     d = Path(path)
     if not d.exists():
-        raise _user_error(f"--{flag} {path}: no such run directory")
+        raise UserError(f"--{flag} {path}: no such run directory")
     if not d.is_dir():
-        raise _user_error(f"--{flag} {path}: not a directory")
+        raise UserError(f"--{flag} {path}: not a directory")
     if not any(d.iterdir()):
-        raise _user_error(f"--{flag} {path}: run directory is empty")
+        raise UserError(f"--{flag} {path}: run directory is empty")
     return d
 
 
@@ -1344,7 +1293,7 @@ def _seed_number(d: Path) -> int:
 def expand_run_dirs(flag: str, paths: Sequence[str] | str) -> list[Path]:
     """The training-seed run directories behind --bayes / --det: each path is a run (it has
     checkpoints/) or a train.seeds > 1 run (its seed-<s>/ directories, in seed order; see
-    bac.runner.seed_dirs). Every path is checked; duplicates are an error."""
+    bac.io.rundir.seed_dirs). Every path is checked; duplicates are an error."""
     paths = [paths] if isinstance(paths, str | Path) else list(paths)
     out: list[Path] = []
     for path in paths:
@@ -1353,26 +1302,22 @@ def expand_run_dirs(flag: str, paths: Sequence[str] | str) -> list[Path]:
         out += seeds if seeds and not (d / "checkpoints").is_dir() else [d]
     resolved = [p.resolve() for p in out]
     if len(set(resolved)) != len(resolved):
-        raise _user_error(f"--{flag}: the same run directory is given twice")
+        raise UserError(f"--{flag}: the same run directory is given twice")
     return out
 
 
-def load_model(flag: str, run_dir: Path, eval_section: Any = None) -> tuple[Model, Any]:
-    """(Model, agent) from a run directory; the actor must be of kind `flag` (bayes / det).
-
-    eval_section: the sweep's [eval] config (test-time action selection); default the run's.
-    """
+def load_model(flag: str, run_dir: Path) -> tuple[Model, Any]:
+    """(Model, agent) from a run directory; the actor must be of kind `flag` (bayes / det)."""
     import bac
-    from bac.errors import UserError
 
     try:
         agent = bac.load(run_dir)
     except UserError as e:
-        raise _user_error(f"--{flag} {run_dir}: {e}") from None
+        raise UserError(f"--{flag} {run_dir}: {e}") from None
     kind = agent.config.agent.kind
     if kind != flag:
-        raise _user_error(f"--{flag} {run_dir}: holds a {kind!r} actor, expected {flag!r}")
-    select = _eval_select(agent, agent.config.eval if eval_section is None else eval_section)
+        raise UserError(f"--{flag} {run_dir}: holds a {kind!r} actor, expected {flag!r}")
+    select = _eval_select(agent)
     return Model(flag, _eval_apply(agent.actor), agent.actor_params, select), agent
 
 
@@ -1383,20 +1328,22 @@ def _eval_apply(actor) -> Callable:
     return apply
 
 
-def _eval_select(agent, ev) -> Callable:
-    """Test-time action selection: eval.action_mode / eval.uncertainty_override when the
-    config has them, else the authors' rule (argmax + least-uncertain override); the threshold
-    is the agent's agent.override_threshold."""
-    from bac import policy
+# Test-time action selection: the authors' rule, argmax + least-uncertain override (the
+# threshold is each agent's own agent.override_threshold).
+EVAL_ACTION_MODE = "greedy"
+EVAL_UNCERTAINTY_OVERRIDE = True
 
-    a = agent.config.agent
-    mode = getattr(ev, "action_mode", "greedy")
-    override = getattr(ev, "uncertainty_override", True)
+
+def _eval_select(agent) -> Callable:
+    """select(key, probs_mean, probs_cov) -> (action, overridden) by the evaluation rule."""
+    from bac.rl import policy
+
+    threshold = agent.config.agent.override_threshold
 
     def select(key, probs_mean, probs_cov):
-        return policy.select_action(key, probs_mean, probs_cov, mode=mode,
-                                    uncertainty_override=override,
-                                    threshold=a.override_threshold)
+        return policy.select_action(key, probs_mean, probs_cov, mode=EVAL_ACTION_MODE,
+                                    uncertainty_override=EVAL_UNCERTAINTY_OVERRIDE,
+                                    threshold=threshold)
 
     return select
 
@@ -1410,8 +1357,7 @@ def run(args) -> int:
     import json
     import sys
 
-    from bac import runner
-    from bac.errors import UserError
+    from bac.io import rundir
 
     say = _log()
     try:
@@ -1421,13 +1367,13 @@ def run(args) -> int:
         dirs = {k: expand_run_dirs(k, v) for k, v in given.items()}
         stamp = time.strftime("eval-noise-%Y%m%d-%H%M%S")
         out = Path(args.out) if args.out else Path("runs") / stamp
-        runner.check_fresh_out(out, "pick another --out; nothing is overwritten")
+        rundir.check_fresh_out(out, "pick another --out; nothing is overwritten")
         with removed_if_left_empty(out):
             if not dirs:
                 out.mkdir(parents=True, exist_ok=True)
                 dirs = {k: expand_run_dirs(k, [str(d)])
                         for k, d in _train_both(args, out, say).items()}
-            loaded = {k: [load_model(k, d, cfg.eval) for d in ds] for k, ds in dirs.items()}
+            loaded = {k: [load_model(k, d) for d in ds] for k, ds in dirs.items()}
     except UserError as e:
         print(f"bac: error: {e}", file=sys.stderr)
         return 2

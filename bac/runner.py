@@ -14,76 +14,20 @@ import sys
 import time
 import warnings
 from pathlib import Path
-from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bac import a2c, checkpoint, parallel
 from bac import config as config_mod
+from bac import parallel
+from bac.build import Components, build
 from bac.config import Config
 from bac.errors import UserError
-from bac.progress import Progress
+from bac.io import rundir
+from bac.io.progress import Progress
+from bac.rl import a2c
 from bac.runlog import RunLog, truncate_csv
-
-
-class Components(NamedTuple):
-    env: Any
-    actor: Any
-    critic: Any
-
-
-def _env_error(e: Exception) -> UserError:
-    msg = str(e).splitlines()[0] if str(e) else type(e).__name__
-    return UserError(msg if msg.startswith("env") else f"env: {msg}")
-
-
-def check_env(cfg: Config) -> None:
-    """Validate the ``[env]`` section without building the env (cheap; UserError if bad)."""
-    import envs
-
-    try:
-        envs.resolve_config(cfg.env.name, **config_mod.env_overrides(cfg))
-    except (TypeError, ValueError) as e:
-        raise _env_error(e) from None
-
-
-def build_env(cfg: Config):
-    """The environment a config names (``envs.make(name, **overrides)``)."""
-    import envs
-
-    try:
-        return envs.make(cfg.env.name, **config_mod.env_overrides(cfg))
-    except (TypeError, ValueError) as e:
-        raise _env_error(e) from None
-
-
-def build_networks(cfg: Config):
-    """(actor, critic) networks for ``cfg.agent``."""
-    from bac import networks
-
-    a = cfg.agent
-    opts = {"batch_norm": a.actor_batch_norm, "mean_std": a.actor_init_std,
-            "rho_init": a.actor_rho_init, "softmax": a.softmax_moments}
-    if a.actor_channels:
-        opts["channels"] = a.actor_channels
-    try:
-        actor = networks.make_actor(kind=a.kind, layout=a.actor_layout, **opts)
-        critic = networks.make_critic(kind=a.critic_kind)
-    except (TypeError, ValueError) as e:
-        raise UserError(f"agent: {str(e).splitlines()[0]}") from None
-    return actor, critic
-
-
-def build(cfg: Config) -> Components:
-    return Components(build_env(cfg), *build_networks(cfg))
-
-
-def seed_dirs(cfg: Config, out: Path) -> list[Path]:
-    if cfg.train.seeds == 1:
-        return [out]
-    return [out / f"seed-{cfg.train.seed + i}" for i in range(cfg.train.seeds)]
 
 
 def seed_keys(cfg: Config) -> jax.Array:
@@ -91,158 +35,8 @@ def seed_keys(cfg: Config) -> jax.Array:
     return jnp.stack([jax.random.PRNGKey(cfg.train.seed + i) for i in range(cfg.train.seeds)])
 
 
-def default_out_dir(cfg: Config, root: str | Path = "runs") -> Path:
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path(root) / f"{cfg.agent.kind}-{cfg.env.name}-{stamp}"
-
-
 # --------------------------------------------------------------------------------------------
 # run directory checks (before anything is written)
-
-
-def check_fresh_out(out: Path,
-                    hint: str = "use --resume to continue it, or pick another --out") -> None:
-    """``out`` is absent or an empty directory (nothing in it would be overwritten)."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out}: exists and is not a directory")
-    if out.is_dir() and any(out.iterdir()):
-        raise UserError(f"--out {out}: directory exists and is not empty ({hint})")
-
-
-RESUME_KEYS = "train.total_env_steps and log.* keys"
-
-
-def _resume_settable(section: str, key: str) -> bool:
-    """Keys a resumed run may change: its length and how it logs, not what it computes."""
-    return section == "log" or (section, key) == ("train", "total_env_steps")
-
-
-def resume_config(run_dir: Path, overrides=()) -> Config:
-    """The resolved config a run directory was started with, with ``overrides`` applied.
-
-    ``overrides`` (``--set`` texts) may only touch ``train.total_env_steps`` (extend the run)
-    and ``log.*``; anything else, or a length below the updates already done, is a UserError.
-    Nothing is written here.
-    """
-    if not run_dir.is_dir():
-        raise UserError(f"--resume {run_dir}: no such run directory")
-    path = run_dir / "config.toml"
-    if not path.is_file():
-        raise UserError(f"--resume {run_dir}: not a run directory (no config.toml)")
-    cfg = config_mod.load(path)
-    dirs = seed_dirs(cfg, run_dir)
-    for d in dirs:
-        if not checkpoint.list_steps(d / "checkpoints"):
-            raise UserError(f"--resume {run_dir}: no checkpoint in {d / 'checkpoints'}")
-    if not overrides:
-        return cfg
-    for text in overrides:
-        (section, key), _ = config_mod.parse_override(text)
-        if not _resume_settable(section, key):
-            raise UserError(f"--set {section}.{key}: not allowed with --resume (a resumed run "
-                            f"keeps its config; only {RESUME_KEYS} may change)")
-    new = config_mod.load(path, list(overrides))
-    if new.train.total_env_steps != cfg.train.total_env_steps:
-        if cfg.agent.lr_schedule != "constant":
-            raise UserError(f"train.total_env_steps: cannot change the length of a run with "
-                            f"agent.lr_schedule = {cfg.agent.lr_schedule!r} (its decay is fixed "
-                            f"by the length it started with)")
-        done = min(max(checkpoint.list_steps(d / "checkpoints")) for d in dirs)
-        if new.num_updates < done:
-            raise UserError(f"train.total_env_steps: {new.train.total_env_steps} is less than "
-                            f"the {done * cfg.steps_per_update} env steps ({done} updates) "
-                            f"{run_dir} has done")
-    return new
-
-
-def resume_hash(cfg: Config) -> str:
-    """Config hash without the keys a resume may change (run length, logging, placement)."""
-    length = config_mod.TrainConfig.total_env_steps
-    neutral = dataclasses.replace(cfg, log=config_mod.LogConfig(),
-                                  train=dataclasses.replace(cfg.train, total_env_steps=length))
-    return config_mod.config_hash(neutral)
-
-
-# --------------------------------------------------------------------------------------------
-# state <-> per-seed checkpoints
-
-
-def _seed_slice(tree, i: int):
-    return jax.tree.map(lambda x: x[i], tree)
-
-
-def _seed_cfg(cfg: Config, i: int) -> Config:
-    """The config of seed ``i``'s run directory (its own config.toml)."""
-    return cfg if cfg.train.seeds == 1 else config_mod.with_seed(cfg, cfg.train.seed + i)
-
-
-def _seed_hash(cfg: Config, i: int) -> str:
-    """Config hash of seed ``i``'s run directory (its own config.toml)."""
-    return config_mod.config_hash(_seed_cfg(cfg, i))
-
-
-def save_all(cfg: Config, dirs: list[Path], ts, meta: dict) -> None:
-    host = parallel.to_host(ts)  # every process joins the gather; only process 0 writes
-    if not parallel.is_main_process():
-        return
-    step = int(np.asarray(host.update)[0])
-    for i, d in enumerate(dirs):
-        m = {**meta, "seed": cfg.train.seed + i, "config_hash": _seed_hash(cfg, i),
-             "resume_hash": resume_hash(_seed_cfg(cfg, i))}
-        checkpoint.save(d / "checkpoints", step, _seed_slice(host, i)._asdict(), m,
-                        keep=cfg.train.keep_checkpoints)
-
-
-def _check_meta(cfg: Config, i: int, d: Path, meta: dict) -> None:
-    """The checkpoint was written by this run (up to the keys a resume may change)."""
-    if "resume_hash" in meta:
-        ok, have, want = (meta["resume_hash"] == resume_hash(_seed_cfg(cfg, i)),
-                          meta["resume_hash"], resume_hash(_seed_cfg(cfg, i)))
-    else:  # written before resume hashes existed: the full hash must match
-        ok, have, want = (meta.get("config_hash") == _seed_hash(cfg, i),
-                          meta.get("config_hash"), _seed_hash(cfg, i))
-    if not ok:
-        raise UserError(f"--resume: {d / 'checkpoints'} was written with another config "
-                        f"(hash {have}, config.toml {want})")
-
-
-def newest_intact(cfg: Config, dirs: list[Path]):
-    """The newest checkpoint step every seed has intact, with its arrays and metadata.
-
-    Returns (step, [arrays per seed], [meta per seed], skipped) where ``skipped`` lists the
-    one-line reasons newer checkpoints were passed over (truncated or corrupt files).
-    """
-    steps = [set(checkpoint.list_steps(d / "checkpoints")) for d in dirs]
-    common = sorted(set.intersection(*steps), reverse=True)
-    if not common:
-        raise UserError("--resume: the seed directories share no checkpoint step")
-    skipped = []
-    for step in common:
-        try:
-            metas = [checkpoint.read_meta(d / "checkpoints", step) for d in dirs]
-            arrays = [checkpoint.read_arrays(d / "checkpoints", step) for d in dirs]
-        except checkpoint.CorruptCheckpoint as e:
-            skipped.append(str(e))
-            continue
-        return step, arrays, metas, skipped
-    raise UserError(f"--resume: no intact checkpoint ({len(skipped)} unreadable; newest: "
-                    f"{skipped[0]})")
-
-
-def load_all(cfg: Config, dirs: list[Path], template, found=None):
-    """Newest intact common checkpoint of every seed, stacked like ``template``.
-
-    ``found``: a ``newest_intact`` result already read. Returns (ts, meta).
-    """
-    step, arrays, metas, _ = found if found is not None else newest_intact(cfg, dirs)
-    trees = []
-    for i, d in enumerate(dirs):
-        _check_meta(cfg, i, d, metas[i])
-        tree = checkpoint.unflatten(_seed_slice(template, i)._asdict(), arrays[i])
-        trees.append(a2c.TrainState(**tree))
-    ts = jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
-    return ts, metas[0]
 
 
 # --------------------------------------------------------------------------------------------
@@ -316,18 +110,18 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
     t_start = time.perf_counter()
     if out_dir is None and cfg is None:
         raise UserError("train: a config or a run directory to resume is required")
-    out = Path(out_dir) if out_dir is not None else default_out_dir(cfg)
+    out = Path(out_dir) if out_dir is not None else rundir.default_out_dir(cfg)
     found = None
     if resume:
-        on_disk = resume_config(out)
+        on_disk = rundir.resume_config(out)
         if cfg is None:
             cfg = on_disk
-        elif resume_hash(cfg) != resume_hash(on_disk):
+        elif rundir.resume_hash(cfg) != rundir.resume_hash(on_disk):
             raise UserError(f"--resume {out}: the config differs from {out / 'config.toml'} in "
-                            f"more than {RESUME_KEYS}")
-        found = newest_intact(cfg, seed_dirs(cfg, out))
+                            f"more than {rundir.RESUME_KEYS}")
+        found = rundir.newest_intact(cfg, rundir.seed_dirs(cfg, out))
     else:
-        check_fresh_out(out)
+        rundir.check_fresh_out(out)
     t = cfg.train
     # before anything asks JAX which process this is (that would start the backend)
     parallel.initialize_distributed(t.coordinator_address, t.num_processes, t.process_id)
@@ -343,13 +137,13 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
             _say(f"resuming from the newest intact checkpoint, update {found[0]}")
     mesh = parallel.make_mesh(t.devices, t.num_envs)
     comp = components or build(cfg)  # validates env overrides before anything is written
-    dirs = seed_dirs(cfg, out)
+    dirs = rundir.seed_dirs(cfg, out)
     trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
     ts, shardings = init_state(cfg, trainer, mesh)
     meta = {"t0_ns": time.time_ns(), "config_toml": config_mod.to_toml(cfg),
             "devices": mesh.size}
     if resume:
-        ts, old = load_all(cfg, dirs, ts, found)
+        ts, old = rundir.load_all(cfg, dirs, ts, found)
         ts = jax.device_put(ts, shardings)
         meta["t0_ns"] = old.get("t0_ns", meta["t0_ns"])
         if parallel.is_main_process():
@@ -384,7 +178,7 @@ def _write_configs(cfg: Config, out: Path, dirs: list[Path]) -> None:
     if cfg.train.seeds > 1:
         for i, d in enumerate(dirs):
             d.mkdir(parents=True, exist_ok=True)
-            _write_text(d / "config.toml", config_mod.to_toml(_seed_cfg(cfg, i)))
+            _write_text(d / "config.toml", config_mod.to_toml(rundir.seed_cfg(cfg, i)))
 
 
 def init_state(cfg: Config, trainer, mesh):
@@ -470,18 +264,18 @@ def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after, out,
                                                 progress)
                 walls = _walls(comp, ts.env_state, n_seeds)
                 for i, lg in enumerate(logs if main else []):
-                    lg.record(_seed_slice(metrics, i), _seed_slice(trace, i), walls[i],
-                              rate / n_seeds)
+                    lg.record(rundir.seed_slice(metrics, i), rundir.seed_slice(trace, i),
+                              walls[i], rate / n_seeds)
                 prev, done = done, done + n
                 reward = float(np.mean(metrics["moving_average_reward"][:, -1]))
                 progress.advance(n, rate, reward)
                 if done == total or prev // cfg.train.checkpoint_every_updates != \
                         done // cfg.train.checkpoint_every_updates:
-                    save_all(cfg, dirs, ts, meta)
+                    rundir.save_all(cfg, dirs, ts, meta)
                     for lg in logs:
                         lg.log(done, f"checkpoint at update {done}")
             if stop.signum is not None and done < total:
-                save_all(cfg, dirs, ts, meta)
+                rundir.save_all(cfg, dirs, ts, meta)
                 for lg in logs:
                     if lg is not None:
                         lg.log(done, f"stopped by signal {stop.signum} at update {done}; "

@@ -5,17 +5,9 @@
 
 # Must run before any module imports mujoco.mjx (it prints notices on first import).
 import envs._quiet_mjx  # noqa: F401, I001
-from envs.env import (
-    ACTION_NAMES,
-    ACTION_PRESETS,
-    Box,
-    Discrete,
-    Env,
-    EnvConfig,
-    EnvState,
-    make,
-    resolve_config,
-)
+from envs.config import ACTION_PRESETS, EnvConfig, resolve_config
+from envs.contract import EnvContract
+from envs.env import ACTION_NAMES, Box, Discrete, Env, EnvState, make
 
-__all__ = ["ACTION_NAMES", "ACTION_PRESETS", "Box", "Discrete", "Env", "EnvConfig", "EnvState",
-           "make", "resolve_config"]
+__all__ = ["ACTION_NAMES", "ACTION_PRESETS", "Box", "Discrete", "Env", "EnvConfig", "EnvContract",
+           "EnvState", "make", "resolve_config"]

@@ -20,8 +20,6 @@ in another. With ``mapping=False`` ``state.map_state`` is ``()`` and ``state.map
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,17 +30,12 @@ import numpy as np
 from mujoco import mjx
 
 from envs import mapping, rewards, robot, sensors, worlds
+from envs.config import ACTION_PRESETS, EnvConfig, resolve_config
 from envs.contract import EnvContract
 
-# (v m/s, omega rad/s) per action: 0 forward, 1 left, 2 right.
-ACTION_PRESETS = {
-    "paper": ((0.10, 0.0), (0.05, 0.3), (0.05, -0.3)),
-    "gym-gazebo-camera": ((0.20, 0.0), (0.05, 0.2), (0.05, -0.2)),
-}
 RESOLUTION = 32
 FOVY_DEG = 60.0
 NEAR, FAR = 0.05, 8.0
-WORLDS = ("circuit2", "empty", "maze")
 ACTION_NAMES = ("forward", "left", "right")
 
 
@@ -103,180 +96,6 @@ def check_action(action, num_actions: int) -> None:
     if not 0 <= int(a) < num_actions:
         raise ValueError(f"action must be in {{0, ..., {num_actions - 1}}} "
                          f"({', '.join(ACTION_NAMES)}), got {int(a)}")
-
-
-@dataclass(frozen=True)
-class EnvConfig:
-    """Resolved environment settings (every field can be overridden in ``envs.make``).
-
-    world: "circuit2" | "empty" | "maze". actions / rewards: preset names.
-    max_steps: episode length cap (truncation). substeps: physics steps per 0.1 s control step.
-    spawn: "random" (sampled free pose) | "start" (the world's start pose).
-    clearance: minimum distance (m) from a spawned robot centre to any wall.
-    collision_distance: lidar range (m) below which the step is a collision.
-    lidar_beams / lidar_max_range: beam count over 270 degrees, max range (m).
-    spawn_table: fixed worlds only: number of random spawn poses drawn once (seed 0) with their
-    observations rendered once, so a reset costs no rendering (0: sample and render each reset).
-    size: interior side (m) of the ``empty`` room. maze_cells / maze_cell: grid cells per side
-    and cell side (m) of the ``maze``. World-specific keys only apply to their world.
-    mapping: keep an occupancy map per env (``envs.mapping``; its entropy is the paper reward's
-    H and ``info`` gains map_entropy, explored_fraction, map_accuracy, pose_error,
-    map_info_gain); False drops the map state, those keys, and the cost.
-    map_cell_size: map cell side (m); the grid covers the world's extent, one byte per cell per
-    env. Default 0.1 m (circuit2: 94 x 96 cells), not envs.mapping's 0.05 m: the dense update
-    costs O(cells) per step, and at 0.05 m (188 x 191) it is several times the physics + sensor
-    step on CPU (experiments/bench_mapping.py measures both). 0.1 m still resolves the 0.15 m
-    walls and the ~1.6 m corridors. odometry_noise: relative std of the odometry increments the
-    map is built at (0 = the true pose).
-    sensors: how depth and lidar are cast (``envs.sensors``): "planar" (default) the exact 2-D
-    column/beam test for level sensors among vertical wall boxes on a flat floor (the env
-    refuses a model that is not such a world), "mjx" ``vmap(mjx.ray)`` per pixel and beam (any
-    model; the reference, several times slower). Both return the same values.
-    """
-
-    world: str
-    actions: str = "paper"
-    rewards: str = "paper"
-    max_steps: int = 1000
-    substeps: int = 2
-    spawn: str = "random"
-    clearance: float = 0.4
-    collision_distance: float = 0.21
-    lidar_beams: int = 100
-    lidar_max_range: float = 8.0
-    spawn_table: int = 1024
-    size: float = 6.0
-    maze_cells: int = 4
-    maze_cell: float = 1.5
-    mapping: bool = True
-    map_cell_size: float = 0.1
-    odometry_noise: float = 0.05
-    sensors: str = "planar"
-
-
-_WORLD_KEYS = {"size": ("empty",), "spawn_table": ("circuit2", "empty"), "maze_cells": ("maze",),
-               "maze_cell": ("maze",)}
-_CHOICES = {"actions": tuple(ACTION_PRESETS), "rewards": tuple(rewards.PRESETS),
-            "spawn": ("random", "start"), "sensors": sensors.SENSORS}
-_INT_RANGES = {"max_steps": (1, 10**7), "substeps": (1, 20), "lidar_beams": (8, 2000),
-               "spawn_table": (0, 65536), "maze_cells": (2, 10)}
-_BOOLS = ("mapping",)
-_NONNEGATIVE = {"odometry_noise": 10.0}  # closed range [0, hi]
-_FLOAT_RANGES = {"map_cell_size": (0.0, 1.0), "clearance": (0.0, 5.0),
-                 "collision_distance": (0.0, 1.0), "lidar_max_range": (0.5, 100.0),
-                 "size": (1.0, 100.0), "maze_cell": (0.8, 10.0)}
-
-
-_OVERRIDE_DOCS = {
-    "actions": "action preset (forward / left / right twists)",
-    "rewards": "reward preset",
-    "max_steps": "episode length cap (truncation)",
-    "substeps": "physics steps per 0.1 s control step",
-    "spawn": "random free pose, or the world's start pose",
-    "clearance": "min distance (m) of a spawn from any wall",
-    "collision_distance": "lidar range (m) below which a step is a collision",
-    "lidar_beams": "lidar beams over 270 degrees",
-    "lidar_max_range": "lidar max range (m)",
-    "spawn_table": "spawn poses rendered once (0: sample each reset)",
-    "size": "interior side (m) of the room",
-    "maze_cells": "maze cells per side",
-    "maze_cell": "maze cell side (m)",
-    "mapping": "keep an occupancy map (the paper reward's H)",
-    "map_cell_size": "map cell side (m)",
-    "odometry_noise": "relative std of the odometry the map is built at",
-    "sensors": "how depth and lidar are cast: exact 2-D test, or mjx.ray (reference)",
-}
-
-
-def describe_overrides() -> list[tuple[str, Any, str, str]]:
-    """(key, default, allowed values, meaning) of every ``make`` override, for help texts."""
-    rows = []
-    for f in dataclasses.fields(EnvConfig):
-        if f.name == "world":
-            continue
-        k = f.name
-        if k in _BOOLS:
-            allowed = "true|false"
-        elif k in _CHOICES:
-            allowed = "{" + "|".join(_CHOICES[k]) + "}"
-        elif k in _INT_RANGES:
-            allowed = "int in [{}, {}]".format(*_INT_RANGES[k])
-        elif k in _NONNEGATIVE:
-            allowed = f"number in [0, {_NONNEGATIVE[k]}]"
-        else:
-            allowed = "number in ({}, {}]".format(*_FLOAT_RANGES[k])
-        doc = _OVERRIDE_DOCS.get(k, "")
-        if k in _WORLD_KEYS:
-            doc += f" ({', '.join(_WORLD_KEYS[k])} only)"
-        rows.append((k, f.default, allowed, doc))
-    return rows
-
-
-def _check_value(key: str, value: Any) -> Any:
-    """Type/range check of one override; returns the normalised value or raises ValueError."""
-    if key in _BOOLS:
-        if not isinstance(value, bool | np.bool_):
-            raise ValueError(f"bad value for env override {key!r}: {value!r}; expected a bool")
-        return bool(value)
-    if key in _NONNEGATIVE:
-        hi = _NONNEGATIVE[key]
-        if isinstance(value, bool) or not isinstance(value, int | float | np.number) \
-                or not math.isfinite(value) or not 0.0 <= value <= hi:
-            raise ValueError(f"bad value for env override {key!r}: {value!r}; "
-                             f"expected a number in [0, {hi}]")
-        return float(value)
-    if key in _CHOICES:
-        if value not in _CHOICES[key]:
-            raise ValueError(f"bad value for env override {key!r}: {value!r}; "
-                             f"choose one of {_CHOICES[key]}")
-        return value
-    if key in _INT_RANGES:
-        lo, hi = _INT_RANGES[key]
-        is_int = isinstance(value, int | np.integer) and not isinstance(value, bool)
-        if not is_int or not lo <= value <= hi:
-            raise ValueError(f"bad value for env override {key!r}: {value!r}; "
-                             f"expected an int in [{lo}, {hi}]")
-        return int(value)
-    lo, hi = _FLOAT_RANGES[key]
-    if isinstance(value, bool) or not isinstance(value, int | float | np.number) \
-            or not math.isfinite(value) or not lo < value <= hi:
-        raise ValueError(f"bad value for env override {key!r}: {value!r}; "
-                         f"expected a number in ({lo}, {hi}]")
-    return float(value)
-
-
-def resolve_config(name: str, **overrides) -> EnvConfig:
-    """Validate ``overrides`` for world ``name`` into an ``EnvConfig`` (ValueError names the
-    bad key)."""
-    if name not in WORLDS:
-        raise ValueError(f"unknown env {name!r}; choose one of {WORLDS}")
-    known = [f.name for f in dataclasses.fields(EnvConfig) if f.name != "world"]
-    values = {}
-    for key, value in overrides.items():
-        if key not in known:
-            raise ValueError(f"unknown env override {key!r} for {name!r}; valid: {known}")
-        if key in _WORLD_KEYS and name not in _WORLD_KEYS[key]:
-            raise ValueError(f"env override {key!r} does not apply to {name!r} (only to "
-                             f"{_WORLD_KEYS[key]!r})")
-        values[key] = _check_value(key, value)
-    cfg = EnvConfig(world=name, **values)
-    if cfg.clearance <= max(cfg.collision_distance, robot.CHASSIS_RADIUS):
-        raise ValueError(f"bad value for env override 'clearance': {cfg.clearance}; it must "
-                         f"exceed collision_distance ({cfg.collision_distance}) and the chassis "
-                         f"radius ({robot.CHASSIS_RADIUS})")
-    if cfg.rewards in rewards.NEEDS_MAPPING and not cfg.mapping:
-        raise ValueError(f"bad value for env override 'rewards': {cfg.rewards!r} reads the map; "
-                         f"it needs mapping=True")
-    if cfg.collision_distance >= cfg.lidar_max_range:
-        raise ValueError("bad value for env override 'collision_distance': it must be below "
-                         "lidar_max_range")
-    if name == "empty" and cfg.size <= 2 * cfg.clearance:
-        raise ValueError(f"bad value for env override 'size': {cfg.size}; the room must be wider "
-                         f"than 2 * clearance ({2 * cfg.clearance})")
-    if name == "maze" and cfg.maze_cell / 2 - worlds.THICKNESS / 2 <= cfg.clearance:
-        raise ValueError(f"bad value for env override 'maze_cell': {cfg.maze_cell}; half a cell "
-                         f"less half a wall must exceed clearance ({cfg.clearance})")
-    return cfg
 
 
 @jax.tree_util.register_dataclass

@@ -112,7 +112,7 @@ def _benchmarks(env: envs.Env, steps: int, physics: bool):
 def main(argv: list[str] | None = None) -> int:
     on_cpu = jax.default_backend() == "cpu"
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--world", default="circuit2", choices=envs.env.WORLDS)
+    parser.add_argument("--world", default="circuit2", choices=envs.config.WORLDS)
     parser.add_argument("--batches", default="1,16,256" if on_cpu else "1,64,1024,4096,16384")
     parser.add_argument("--steps", type=int, default=20 if on_cpu else 100)
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per number (best)")

@@ -30,7 +30,8 @@ def make_run(root: Path, kind: str, quick: bool) -> Path:
     """A run directory (config.toml + step-0 checkpoint) with a random-init actor."""
     import jax
 
-    from bac import checkpoint, config, runner
+    from bac import build, config
+    from bac.io import checkpoint
 
     sets = [f"agent.kind={kind}", "train.seeds=1"]
     if quick:
@@ -40,7 +41,7 @@ def make_run(root: Path, kind: str, quick: bool) -> Path:
     d = root / f"bench-{kind}"
     d.mkdir(parents=True, exist_ok=True)
     (d / "config.toml").write_text(config.to_toml(cfg))
-    actor, _ = runner.build_networks(cfg)
+    actor, _ = build.build_networks(cfg)
     params = actor.init(jax.random.PRNGKey(0))
     checkpoint.save(d / "checkpoints", 0, {"actor_params": params}, {"kind": kind})
     return d

@@ -21,7 +21,8 @@ import _repo_path  # noqa: F401  (repo root on sys.path)
 import jax
 import jax.numpy as jnp
 
-from bac import gaussian, losses, networks, variational
+from bac.core import gaussian, variational
+from bac.rl import losses, networks
 
 GPU_SIZES = (16, 64, 256, 1024, 4096, 16384, 32768)
 QUICK_SIZES = (16, 64, 256)

@@ -37,12 +37,13 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from _repo_path import REPO  # noqa: E402  (repo root on sys.path)
 
-from bac import a2c, config, parallel, runner  # noqa: E402
+from bac import build, config, parallel, runner  # noqa: E402
+from bac.rl import a2c  # noqa: E402
 
 
 def bench_one(cfg: config.Config, updates: int, repeats: int) -> dict:
     """Compile + time ``repeats`` chunks of ``updates`` updates; returns timings."""
-    comp = runner.build(cfg)
+    comp = build.build(cfg)
     trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
     # The trainer's own sharded chunk: envs split over train.devices devices (0 = all).
     mesh = parallel.make_mesh(cfg.train.devices, cfg.train.num_envs)

@@ -12,7 +12,7 @@ mean-field errors); "live" lets every weight sample use its own batch statistics
 network the posterior actually defines). Levels are posterior variances σ² (ρ = softplus⁻¹(σ²));
 "authors" means ρ = −6.9 (σ² ≈ 1e-3). ``--softmax`` lists the softmax moment approximations to
 compare against the same Monte Carlo draws: "taylor" (the paper's first order) and "mean_field"
-(``bac.gaussian.softmax_mean_field``, variances bounded by p(1 − p)).
+(``bac.core.gaussian.softmax_mean_field``, variances bounded by p(1 − p)).
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bac import gaussian, networks, variational
+from bac.core import gaussian, variational
+from bac.rl import networks
 
 
 def parse_args(argv=None):

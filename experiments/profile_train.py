@@ -27,7 +27,9 @@ import jax.numpy as jnp
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bac import a2c, config, runner  # noqa: E402
+from bac import build, config  # noqa: E402
+from bac.rl import a2c  # noqa: E402
+from bac.rl import rollout as rollout_mod  # noqa: E402
 
 
 def _time(fn, *args, repeats: int = 5) -> tuple[float, float]:
@@ -44,11 +46,11 @@ def _time(fn, *args, repeats: int = 5) -> tuple[float, float]:
 
 
 def parts(cfg: config.Config, repeats: int) -> dict:
-    comp = runner.build(cfg)
+    comp = build.build(cfg)
     trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     a = cfg.agent
-    rollout = a2c.make_rollout(cfg, comp.env, comp.actor, comp.critic)
+    rollout = rollout_mod.make_rollout(cfg, comp.env, comp.actor, comp.critic)
     step_envs = jax.vmap(comp.env.step)
     n, t_len = cfg.train.num_envs, a.rollout_steps
 

@@ -128,13 +128,13 @@ def train_command(stage: str, run: Path, scale: dict) -> list[str]:
 
 def train_progress(run: Path) -> dict:
     """Updates done (common checkpoint of every seed) and in total, from the run directory."""
-    from bac import checkpoint, runner
     from bac import config as config_mod
+    from bac.io import checkpoint, rundir
 
     if not (run / "config.toml").is_file():
         return {"updates_done": 0, "updates_total": None, "done": False}
     cfg = config_mod.load(run / "config.toml")
-    steps = [set(checkpoint.list_steps(d / "checkpoints")) for d in runner.seed_dirs(cfg, run)]
+    steps = [set(checkpoint.list_steps(d / "checkpoints")) for d in rundir.seed_dirs(cfg, run)]
     common = set.intersection(*steps) if steps else set()
     done = max(common) if common else 0
     return {"updates_done": done, "updates_total": cfg.num_updates,
@@ -293,7 +293,7 @@ def _summary(out: Path) -> None:
 def pack(out: Path, stage: str, dest: Path) -> Path:
     """What must come back from the device, in one archive: configs, metrics, progress, the
     latest checkpoint of each seed, logs and results (no MCAP: it can be regenerated)."""
-    from bac import checkpoint
+    from bac.io import checkpoint
 
     dest.mkdir(parents=True, exist_ok=True)
     archive = dest / f"{stage}.tar.gz"

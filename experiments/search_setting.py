@@ -59,11 +59,11 @@ def constant_baselines(name: str, envs_n: int = 64, seed: int = 123) -> dict:
     import jax
     import jax.numpy as jnp
 
+    from bac import build
     from bac import config as config_mod
-    from bac import runner
 
     cfg = config_mod.load(REPO / "experiments/search_base.toml", CANDIDATES[name])
-    env = runner.build_env(cfg)
+    env = build.build_env(cfg)
     max_steps = dict(cfg.env.overrides).get("max_steps", 200)
     keys = jax.random.split(jax.random.PRNGKey(seed), envs_n)
     out = {}

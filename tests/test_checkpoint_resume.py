@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bac import checkpoint
 from bac.errors import UserError
+from bac.io import checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = """

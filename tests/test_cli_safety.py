@@ -24,9 +24,10 @@ import numpy as np
 import pytest
 from test_train import CoinEnv, LinearNet
 
-from bac import checkpoint, cli, config, runner
+from bac import build, cli, config, runner
 from bac.errors import UserError
-from bac.progress import Progress
+from bac.io import checkpoint, rundir
+from bac.io.progress import Progress
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_ACTOR = ["agent.actor_channels=[2,2,2,2,2,2,2,2,2,2]", "agent.actor_batch_norm=false",
@@ -72,7 +73,7 @@ def make_run(root: Path, kind: str, step: int = 0, sets=()) -> Path:
     d = root / kind
     d.mkdir(parents=True)
     (d / "config.toml").write_text(config.to_toml(cfg))
-    actor, _ = runner.build_networks(cfg)
+    actor, _ = build.build_networks(cfg)
     checkpoint.save(d / "checkpoints", step, {"actor_params": actor.init(jax.random.PRNGKey(0))},
                     {"kind": kind, "config_hash": config.config_hash(cfg)})
     return d
@@ -102,7 +103,7 @@ def test_newest_intact_skips_corrupt_checkpoints(tmp_path):
                         {"step_note": step})
     truncate(tmp_path / "checkpoints" / "ckpt-00000009.npz")
     (tmp_path / "checkpoints" / "ckpt-00000006.json").write_text("{not json")
-    step, arrays, metas, skipped = runner.newest_intact(cfg, [tmp_path])
+    step, arrays, metas, skipped = rundir.newest_intact(cfg, [tmp_path])
     assert step == 3 and metas[0]["step_note"] == 3
     np.testing.assert_array_equal(arrays[0]["['w']"], [3.0, 3.0])
     assert len(skipped) == 2 and "ckpt-00000009.npz" in skipped[0]
@@ -191,9 +192,9 @@ def test_resume_keys_and_length_checks(tmp_path, capsys):
     ]
     for extra, needle in cases:
         assert_bad_input(["train", "--resume", str(run), *extra], capsys, tmp_path, needle)
-    cfg = runner.resume_config(run, ["train.total_env_steps=400", "log.every_updates=2"])
+    cfg = rundir.resume_config(run, ["train.total_env_steps=400", "log.every_updates=2"])
     assert cfg.train.total_env_steps == 400 and cfg.log.every_updates == 2
-    assert runner.resume_hash(cfg) == runner.resume_hash(config.load(run / "config.toml"))
+    assert rundir.resume_hash(cfg) == rundir.resume_hash(config.load(run / "config.toml"))
     sched = make_run(tmp_path / "s", "det", step=1, sets=["agent.lr_schedule=linear"])
     assert_bad_input(["train", "--resume", str(sched), "--set", "train.total_env_steps=999999"],
                      capsys, tmp_path, "lr_schedule")
@@ -203,7 +204,7 @@ def test_resume_keys_and_length_checks(tmp_path, capsys):
 def toy_long(tmp_path_factory):
     """The toy config trained for 30 updates (finished): the reference of the tests below."""
     root = tmp_path_factory.mktemp("toy")
-    comp = runner.Components(CoinEnv(), LinearNet(3), LinearNet(1))
+    comp = build.Components(CoinEnv(), LinearNet(3), LinearNet(1))
     long = config.load(None, [*TOY, "train.total_env_steps=600"])  # 30 updates of 4 x 5
     runner.train(long, root / "long", components=comp, quiet=True)
     return root / "long", comp, long
@@ -251,7 +252,7 @@ def test_sigterm_then_extend_past_a_corrupt_checkpoint(toy_long, tmp_path, monke
     capsys.readouterr()
 
     truncate(run / "checkpoints" / "ckpt-00000010.npz")  # the newest is corrupt: use update 5
-    extended = runner.resume_config(run, ["train.total_env_steps=600"])
+    extended = rundir.resume_config(run, ["train.total_env_steps=600"])
     runner.train(extended, run, resume=True, components=comp, quiet=True)
     err = capsys.readouterr().err
     assert "skipping unreadable checkpoint" in err and "ckpt-00000010.npz" in err

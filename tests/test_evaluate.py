@@ -541,7 +541,9 @@ TINY_CHANNELS = "[4,4,4,4,8,8,8,8,8,8]"
 
 def _make_run(root: Path, kind: str, channels: str = TINY_CHANNELS, ckpt_channels=None) -> Path:
     """A run directory with config.toml and a random-init actor checkpoint (no training)."""
-    from bac import checkpoint, config, runner
+    from bac import config
+    from bac.build import build_networks
+    from bac.io import checkpoint
 
     sets = [f"agent.kind={kind}", f"agent.actor_channels={channels}", "env.name=empty",
             "env.lidar_beams=16"]
@@ -551,7 +553,7 @@ def _make_run(root: Path, kind: str, channels: str = TINY_CHANNELS, ckpt_channel
     (d / "config.toml").write_text(config.to_toml(cfg))
     build = cfg if ckpt_channels is None else config.load(
         None, [*sets[:1], f"agent.actor_channels={ckpt_channels}"])
-    actor, _ = runner.build_networks(build)
+    actor, _ = build_networks(build)
     params = actor.init(jax.random.PRNGKey(0))
     checkpoint.save(d / "checkpoints", 0, {"actor_params": params}, {"kind": kind})
     return d

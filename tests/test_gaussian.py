@@ -1,4 +1,4 @@
-"""bac.gaussian against closed-form moments (hand-written numpy), Monte Carlo and check_grads."""
+"""bac.core.gaussian against closed-form moments (numpy by hand), Monte Carlo, check_grads."""
 
 import itertools
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from bac import gaussian
+from bac.core import gaussian
 
 RNG = np.random.default_rng(0)
 

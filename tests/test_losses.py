@@ -1,4 +1,4 @@
-"""bac.losses against hand-written numpy formulas; stop-gradients; stability."""
+"""bac.rl.losses against hand-written numpy formulas; stop-gradients; stability."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from bac import losses
+from bac.rl import losses
 
 R = np.random.default_rng(0)
 

@@ -1,4 +1,4 @@
-"""bac.networks: full-covariance reference, Monte Carlo over sampled weights, PSD, interfaces."""
+"""bac.rl.networks: full-covariance reference, Monte Carlo over sampled weights, PSD, interfaces."""
 
 import itertools
 
@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bac import gaussian, networks, variational
+from bac.core import gaussian, variational
+from bac.rl import networks
 
 NARROW = (4, 4, 4, 4, 6, 6, 6, 8, 8, 8)  # the authors' layout, narrower channels
 

@@ -12,7 +12,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bac import a2c, config, losses, networks, runner, variational
+from bac import build, config, runner
+from bac.core import variational
+from bac.rl import a2c, losses, networks
+from bac.rl import rollout as rollout_mod
 from envs.contract import EnvContract
 
 EIGHTH = [4, 4, 4, 4, 8, 8, 8, 16, 16, 16]  # the authors' layout at an eighth of the width
@@ -149,7 +152,7 @@ def rollout_setup():
     a_par = actor.init(jax.random.PRNGKey(0))
     c_par = critic.init(jax.random.PRNGKey(1))
     state, obs = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(2), 4))
-    rollout = jax.jit(a2c.make_rollout(cfg, env, actor, critic))
+    rollout = jax.jit(rollout_mod.make_rollout(cfg, env, actor, critic))
     _, _, traj = rollout(a_par, c_par, state, obs, jax.random.PRNGKey(3))
     return cfg, actor, a_par, traj
 
@@ -227,7 +230,7 @@ def test_nonfinite_updates_are_skipped_counted_and_warned(tmp_path):
     cfg = config.load(None, ["agent.kind=det", "train.num_envs=2", "agent.rollout_steps=3",
                              "train.total_env_steps=24", "log.mcap=false", "log.every_updates=2",
                              "log.segment_updates=2", "train.checkpoint_every_updates=4"])
-    comp = runner.Components(BrightEnv(), NaNAboveNet(), ValueNet())
+    comp = build.Components(BrightEnv(), NaNAboveNet(), ValueNet())
     with pytest.warns(RuntimeWarning, match="non-finite"):
         runner.train(cfg, tmp_path / "run", components=comp, quiet=True)
     rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))

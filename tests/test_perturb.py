@@ -1,4 +1,4 @@
-"""bac.perturb: noise statistics, SNR, attack losses, FGSM and PGD against independent references.
+"""bac.rl.perturb: noise statistics, SNR, attack losses, FGSM and PGD against references.
 
 Every jitted function sees one batch shape ([16, 32, 32, 1]) so it compiles once per file.
 """
@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bac import networks, perturb, stats
+from bac import stats
+from bac.rl import networks, perturb
 
 # Narrow actors: same layouts and moment propagation as the real ones, cheap to compile.
 CHANNELS = [4, 4, 4, 4, 8, 8, 8, 8, 8, 8]

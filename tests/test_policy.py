@@ -1,11 +1,11 @@
-"""bac.policy.select_action: sampling frequencies, greedy, the authors' uncertainty override."""
+"""bac.rl.policy.select_action: sampling frequencies, greedy, the authors' uncertainty override."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bac import policy
+from bac.rl import policy
 
 
 def _cov(var):

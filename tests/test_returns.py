@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from bac import returns
+from bac.rl import returns
 
 
 def reference_returns(r, v_next, term, trunc, gamma):

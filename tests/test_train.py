@@ -11,7 +11,8 @@ import pytest
 from _trainer_run import short_run
 
 import bac
-from bac import a2c, config
+from bac import config
+from bac.rl import a2c
 from envs.contract import EnvContract
 
 # ------------------------------------------------------------------------------ a tiny fake env
@@ -49,7 +50,7 @@ class CoinEnv(EnvContract):
 
 @dataclasses.dataclass(frozen=True)
 class LinearNet:
-    """Linear actor/critic on the mean pixel, with the bac.networks Network API."""
+    """Linear actor/critic on the mean pixel, with the bac.rl.networks Network API."""
 
     out: int
 
@@ -163,13 +164,13 @@ def test_run_directory_contents():
 def test_seeds_write_one_run_dir_each_and_resume_in_process(tmp_path):
     """train.seeds = 2 with the toy env: one run dir per seed; stopping after 10 updates and
     resuming gives the same final parameters as an uninterrupted run."""
-    from bac import runner
+    from bac import build, runner
 
     sets = ["agent.kind=det", "train.num_envs=4", "agent.rollout_steps=5",
             "train.total_env_steps=400", "train.seeds=2", "train.seed=7",
             "train.checkpoint_every_updates=5", "log.every_updates=5", "log.segment_updates=10"]
     cfg = config.load(None, sets)
-    comp = runner.Components(CoinEnv(), LinearNet(3), LinearNet(1))
+    comp = build.Components(CoinEnv(), LinearNet(3), LinearNet(1))
     full = runner.train(cfg, tmp_path / "full", components=comp, quiet=True)
     part = runner.train(cfg, tmp_path / "part", components=comp, quiet=True,
                         stop_after_updates=10)

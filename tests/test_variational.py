@@ -1,11 +1,11 @@
-"""bac.variational: shapes, init statistics, KL against a hand-written per-weight sum, sampling."""
+"""bac.core.variational: shapes, init statistics, KL against a per-weight sum by hand, sampling."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bac import variational
+from bac.core import variational
 
 
 def _np_kl_per_weight(mean, var, prior_var):

@@ -19,7 +19,7 @@ Critics return (value_mean [B], value_var [B]): "det" is the authors' critic (32
 default: 32→15→6→2→1); "bayes" is the same layout with Bayesian weights (per-unit variance) and
 deterministic biases.
 
-Parameters: Bayesian layers are ``{"mean", "rho"}`` (see ``bac.variational``), deterministic
+Parameters: Bayesian layers are ``{"mean", "rho"}`` (see ``bac.core.variational``), deterministic
 layers ``{"w"}`` (critic: also ``"b"``); ``variational.sample(key, bayes_params)`` gives valid
 parameters for the deterministic network of the same config.
 """
@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bac import gaussian, variational
+from bac.core import gaussian, variational
 
 OBS_SHAPE = (32, 32, 1)
 

@@ -27,8 +27,9 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from bac import losses, policy, returns, variational
 from bac.config import Config
+from bac.core import variational
+from bac.rl import losses, returns, rollout
 
 
 class TrainState(NamedTuple):
@@ -42,7 +43,7 @@ class TrainState(NamedTuple):
     obs: jax.Array  # [N, 32, 32, 1]
     key: jax.Array  # raw uint32 PRNG key [2]
     update: jax.Array  # int32 scalar: updates done
-    stats: dict  # running episode statistics (see _init_stats)
+    stats: dict  # running episode statistics (see rollout.init_stats)
 
 
 class Trainer(NamedTuple):
@@ -81,73 +82,6 @@ def make_optimizer(base_lr: float, cfg: Config) -> optax.GradientTransformation:
     if cfg.agent.max_grad_norm > 0:
         return optax.chain(optax.clip_by_global_norm(cfg.agent.max_grad_norm), adam)
     return adam
-
-
-# --------------------------------------------------------------------------------------------
-# rollout
-
-
-def _init_stats() -> dict:
-    f = jnp.float32
-    return {"episodes": jnp.int32(0), "last_episode_reward": f(0.0),
-            "moving_average_reward": f(0.0), "cumulative_reward": f(0.0),
-            "has_episode": jnp.bool_(False), "nonfinite_updates": jnp.int32(0)}
-
-
-class Transition(NamedTuple):
-    """One env step of all N envs (scan output, stacked to [T, N, ...])."""
-
-    obs: jax.Array
-    action: jax.Array
-    reward: jax.Array
-    terminated: jax.Array
-    truncated: jax.Array
-    next_value: jax.Array  # V(final_obs), no gradient
-    chosen_var: jax.Array
-    overridden: jax.Array
-    done: jax.Array
-    episode_return: jax.Array
-    collision: jax.Array
-    reward_terms: dict
-    probs: jax.Array  # [N, 3]
-    cov: jax.Array  # [N, 3, 3]
-    pose: jax.Array  # [N, 3]
-
-
-def _critic_mean(critic, params, obs):
-    return critic.apply(params, obs)[0]
-
-
-def make_rollout(cfg: Config, env, actor, critic):
-    """rollout(actor_params, critic_params, env_state, obs, key) -> (env_state, obs, Transition)."""
-    a = cfg.agent
-    step_envs = jax.vmap(env.step)
-
-    def one_step(carry, key):
-        actor_params, critic_params, env_state, obs = carry
-        probs, cov = actor.apply(actor_params, obs)
-        action, overridden = policy.select_action(
-            key, probs, cov, mode=a.action_mode, uncertainty_override=a.uncertainty_override,
-            threshold=a.override_threshold)
-        action = action.astype(jnp.int32)
-        env_state, next_obs, reward, done, info = step_envs(env_state, action)
-        next_value = _critic_mean(critic, critic_params, info["final_obs"])
-        chosen_var = policy.chosen_variance(cov, action)
-        tr = Transition(obs=obs, action=action, reward=reward.astype(jnp.float32),
-                        terminated=info["terminated"], truncated=info["truncated"],
-                        next_value=jax.lax.stop_gradient(next_value), chosen_var=chosen_var,
-                        overridden=overridden, done=done, episode_return=info["episode_return"],
-                        collision=info["collision"], reward_terms=info["reward_terms"],
-                        probs=probs, cov=cov, pose=info["pose"])
-        return (actor_params, critic_params, env_state, next_obs), tr
-
-    def rollout(actor_params, critic_params, env_state, obs, key):
-        keys = jax.random.split(key, a.rollout_steps)
-        carry = (actor_params, critic_params, env_state, obs)
-        (_, _, env_state, obs), traj = jax.lax.scan(one_step, carry, keys)
-        return env_state, obs, traj
-
-    return rollout
 
 
 # --------------------------------------------------------------------------------------------
@@ -206,14 +140,14 @@ def actor_moments(actor, params, obs):
     """The actor applied to each rollout step's batch, as when acting (no dropout).
 
     obs [T, N, 32, 32, 1] -> (probs [T, N, A], cov [T, N, A, A]); batch norm normalises over the
-    N envs of each step, exactly as ``make_rollout`` does.
+    N envs of each step, exactly as ``rollout.make_rollout`` does.
     """
     return jax.vmap(lambda o: actor.apply(params, o))(obs)
 
 
 def make_actor_loss(cfg: Config):
     """actor_loss(params, probs [B, A], cov [B, A, A], action [B], adv [B], kl_coef) ->
-    (loss, aux) of the configured agent (terms from bac.losses; aux: nll, kl, kl_term, entropy).
+    (loss, aux) of the configured agent (terms from bac.rl.losses; aux: nll, kl, kl_term, entropy).
     """
     a = cfg.agent
     zero = jnp.float32(0.0)
@@ -295,40 +229,6 @@ def _keep_if(ok, new, old):
     return jax.tree.map(lambda n, o: jnp.where(ok, n, o), new, old)
 
 
-def chosen_variance_stats(chosen_var) -> dict:
-    """Distribution of the chosen action's predicted variance over a rollout [T, N]."""
-    v = chosen_var.reshape(-1)
-    return {"chosen_var_median": jnp.median(v), "chosen_var_p90": jnp.quantile(v, 0.9),
-            "chosen_var_max": jnp.max(v)}
-
-
-def _episode_stats(stats: dict, traj: Transition, ema: float, num_envs: int):
-    """Fold the episodes that ended in this rollout into the running statistics."""
-    done = traj.done.astype(jnp.float32)
-    n_done = jnp.sum(done)
-    mean_ret = jnp.sum(traj.episode_return * done) / jnp.maximum(n_done, 1.0)
-    has = n_done > 0
-    last = jnp.where(has, mean_ret, stats["last_episode_reward"])
-    first = has & ~stats["has_episode"]
-    ma = jnp.where(first, mean_ret,
-                   jnp.where(has, (1 - ema) * stats["moving_average_reward"] + ema * mean_ret,
-                             stats["moving_average_reward"]))
-    return {"episodes": stats["episodes"] + n_done.astype(jnp.int32),
-            "last_episode_reward": last, "moving_average_reward": ma,
-            "cumulative_reward": stats["cumulative_reward"] + jnp.sum(traj.reward) / num_envs,
-            "has_episode": stats["has_episode"] | has}
-
-
-def _trace(env, traj: Transition, env_state) -> dict:
-    """What the host logs of env 0: poses and dones of every step, last frame and policy, and
-    its map after the rollout when the env has a mapper."""
-    trace = {"pose": traj.pose[:, 0], "done": traj.done[:, 0], "depth": traj.obs[-1, 0],
-             "action": traj.action[-1, 0], "probs": traj.probs[-1, 0], "cov": traj.cov[-1, 0]}
-    if env.mapper is not None:
-        trace["map_grid"] = env.mapper.grid(env_state.map_state)[0]
-    return trace
-
-
 class Losses(NamedTuple):
     """One update's losses and what the metrics read of them (all from the same batch)."""
 
@@ -342,7 +242,7 @@ class Losses(NamedTuple):
     critic_grads: Any
 
 
-def update_metrics(steps_per_update: int, new: TrainState, traj: Transition,
+def update_metrics(steps_per_update: int, new: TrainState, traj: rollout.Transition,
                    out: Losses) -> dict:
     """{name: float32 scalar} logged per update (metrics.csv columns)."""
     stats, aux = new.stats, out.actor_aux
@@ -358,7 +258,7 @@ def update_metrics(steps_per_update: int, new: TrainState, traj: Transition,
         "kl_term": aux["kl_term"], "kl_coef": out.kl_coef,
         "nonfinite_updates": stats["nonfinite_updates"].astype(jnp.float32),
         "entropy": aux["entropy"], "action_variance": jnp.mean(traj.chosen_var),
-        **chosen_variance_stats(traj.chosen_var),
+        **rollout.chosen_variance_stats(traj.chosen_var),
         "override_rate": jnp.mean(traj.overridden.astype(jnp.float32)),
         "collision_rate": jnp.mean(traj.collision.astype(jnp.float32)),
         "value_mean": jnp.mean(out.values), "advantage_mean": jnp.mean(out.advantages),
@@ -385,7 +285,7 @@ def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx):
     here, once; the traced function reads no config strings.
     """
     a = cfg.agent
-    rollout = make_rollout(cfg, env, actor, critic)
+    run_rollout = rollout.make_rollout(cfg, env, actor, critic)
     kl_coef_of = make_kl_coef(cfg)
     targets_of = returns.make_targets(a.advantage, a.gamma)
     critic_grads = jax.value_and_grad(make_critic_loss(cfg, critic), has_aux=True)
@@ -395,8 +295,8 @@ def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx):
 
     def update(ts: TrainState):
         key, k_roll, _ = jax.random.split(ts.key, 3)  # (third: the old loss key, unused)
-        env_state, obs, traj = rollout(ts.actor_params, ts.critic_params, ts.env_state,
-                                       ts.obs, k_roll)
+        env_state, obs, traj = run_rollout(ts.actor_params, ts.critic_params, ts.env_state,
+                                           ts.obs, k_roll)
         targets = targets_of(traj.reward, traj.next_value, traj.terminated, traj.truncated)
         kl_coef = kl_coef_of(ts.update)
         # Critic first: its forward pass also gives V(s_t) for the advantages.
@@ -412,14 +312,14 @@ def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx):
         finite = _all_finite(a_loss, c_loss, a_grads, c_grads, a_upd, c_upd)
         actor_params, critic_params, actor_opt, critic_opt = _apply(
             finite, ts, a_upd, actor_opt, c_upd, critic_opt)
-        stats = _episode_stats(ts.stats, traj, ema, num_envs)
+        stats = rollout.episode_stats(ts.stats, traj, ema, num_envs)
         stats["nonfinite_updates"] = ts.stats["nonfinite_updates"] + (~finite).astype(jnp.int32)
         new = TrainState(actor_params=actor_params, critic_params=critic_params,
                          actor_opt=actor_opt, critic_opt=critic_opt, env_state=env_state,
                          obs=obs, key=key, update=ts.update + 1, stats=stats)
         out = Losses(a_loss, c_loss, aux, kl_coef, values, adv, a_grads, c_grads)
         return new, update_metrics(cfg.steps_per_update, new, traj, out), \
-            _trace(env, traj, env_state)
+            rollout.trace(env, traj, env_state)
 
     return update
 
@@ -435,7 +335,7 @@ def make_init(cfg: Config, env, actor, critic, actor_tx, critic_tx):
         return TrainState(actor_params=actor_params, critic_params=critic_params,
                           actor_opt=actor_tx.init(actor_params),
                           critic_opt=critic_tx.init(critic_params), env_state=env_state,
-                          obs=obs, key=k_run, update=jnp.int32(0), stats=_init_stats())
+                          obs=obs, key=k_run, update=jnp.int32(0), stats=rollout.init_stats())
 
     return init
 

@@ -20,7 +20,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-from bac import losses
+from bac.rl import losses
 
 ATTACK_LOSSES = ("ce", "nll")
 # Added to the predictive covariance in the Gaussian NLL, as in the authors' NLL.

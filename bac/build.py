@@ -1,0 +1,68 @@
+"""Build what a config names: the env (``envs.make``) and the actor and critic networks.
+
+The one place a ``Config`` becomes objects; the trainer (``bac.runner``), the evaluator and
+``bac.load`` all build through here, so the same config always gives the same parts. Config
+errors surface as one-line ``UserError``s naming the section.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+from bac import config as config_mod
+from bac.config import Config
+from bac.errors import UserError
+from bac.rl import networks
+
+
+class Components(NamedTuple):
+    """The parts of a run: env (``envs.contract.EnvContract``), actor and critic networks."""
+
+    env: Any
+    actor: Any
+    critic: Any
+
+
+def _env_error(e: Exception) -> UserError:
+    msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+    return UserError(msg if msg.startswith("env") else f"env: {msg}")
+
+
+def check_env(cfg: Config) -> None:
+    """Validate the ``[env]`` section without building the env (cheap; UserError if bad)."""
+    import envs
+
+    try:
+        envs.resolve_config(cfg.env.name, **config_mod.env_overrides(cfg))
+    except (TypeError, ValueError) as e:
+        raise _env_error(e) from None
+
+
+def build_env(cfg: Config):
+    """The environment a config names (``envs.make(name, **overrides)``)."""
+    import envs
+
+    try:
+        return envs.make(cfg.env.name, **config_mod.env_overrides(cfg))
+    except (TypeError, ValueError) as e:
+        raise _env_error(e) from None
+
+
+def build_networks(cfg: Config):
+    """(actor, critic) networks for ``cfg.agent``."""
+    a = cfg.agent
+    opts = {"batch_norm": a.actor_batch_norm, "mean_std": a.actor_init_std,
+            "rho_init": a.actor_rho_init, "softmax": a.softmax_moments}
+    if a.actor_channels:
+        opts["channels"] = a.actor_channels
+    try:
+        actor = networks.make_actor(kind=a.kind, layout=a.actor_layout, **opts)
+        critic = networks.make_critic(kind=a.critic_kind)
+    except (TypeError, ValueError) as e:
+        raise UserError(f"agent: {str(e).splitlines()[0]}") from None
+    return actor, critic
+
+
+def build(cfg: Config) -> Components:
+    """env, actor and critic of ``cfg``."""
+    return Components(build_env(cfg), *build_networks(cfg))

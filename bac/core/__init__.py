@@ -1,0 +1,1 @@
+"""Moment propagation and weight posteriors (``gaussian``, ``variational``); knows nothing of RL."""

@@ -1,0 +1,1 @@
+"""Host-side I/O: checkpoints, run directories, MCAP writers, the run log, progress lines."""

@@ -1,0 +1,113 @@
+"""The rollout of the A2C step: T steps of N vmapped envs under the current policy (``lax.scan``),
+and what one rollout tells of the episodes (running statistics, env 0's trace for the logs).
+
+Shapes: N = train.num_envs, T = agent.rollout_steps, obs [N, 32, 32, 1], A = 3 actions. The env
+is any ``envs.contract.EnvContract``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from bac.config import Config
+from bac.rl import policy
+
+
+def init_stats() -> dict:
+    f = jnp.float32
+    return {"episodes": jnp.int32(0), "last_episode_reward": f(0.0),
+            "moving_average_reward": f(0.0), "cumulative_reward": f(0.0),
+            "has_episode": jnp.bool_(False), "nonfinite_updates": jnp.int32(0)}
+
+
+class Transition(NamedTuple):
+    """One env step of all N envs (scan output, stacked to [T, N, ...])."""
+
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    next_value: jax.Array  # V(final_obs), no gradient
+    chosen_var: jax.Array
+    overridden: jax.Array
+    done: jax.Array
+    episode_return: jax.Array
+    collision: jax.Array
+    reward_terms: dict
+    probs: jax.Array  # [N, 3]
+    cov: jax.Array  # [N, 3, 3]
+    pose: jax.Array  # [N, 3]
+
+
+def _critic_mean(critic, params, obs):
+    return critic.apply(params, obs)[0]
+
+
+def make_rollout(cfg: Config, env, actor, critic):
+    """rollout(actor_params, critic_params, env_state, obs, key) -> (env_state, obs, Transition)."""
+    a = cfg.agent
+    step_envs = jax.vmap(env.step)
+
+    def one_step(carry, key):
+        actor_params, critic_params, env_state, obs = carry
+        probs, cov = actor.apply(actor_params, obs)
+        action, overridden = policy.select_action(
+            key, probs, cov, mode=a.action_mode, uncertainty_override=a.uncertainty_override,
+            threshold=a.override_threshold)
+        action = action.astype(jnp.int32)
+        env_state, next_obs, reward, done, info = step_envs(env_state, action)
+        next_value = _critic_mean(critic, critic_params, info["final_obs"])
+        chosen_var = policy.chosen_variance(cov, action)
+        tr = Transition(obs=obs, action=action, reward=reward.astype(jnp.float32),
+                        terminated=info["terminated"], truncated=info["truncated"],
+                        next_value=jax.lax.stop_gradient(next_value), chosen_var=chosen_var,
+                        overridden=overridden, done=done, episode_return=info["episode_return"],
+                        collision=info["collision"], reward_terms=info["reward_terms"],
+                        probs=probs, cov=cov, pose=info["pose"])
+        return (actor_params, critic_params, env_state, next_obs), tr
+
+    def rollout(actor_params, critic_params, env_state, obs, key):
+        keys = jax.random.split(key, a.rollout_steps)
+        carry = (actor_params, critic_params, env_state, obs)
+        (_, _, env_state, obs), traj = jax.lax.scan(one_step, carry, keys)
+        return env_state, obs, traj
+
+    return rollout
+
+
+def chosen_variance_stats(chosen_var) -> dict:
+    """Distribution of the chosen action's predicted variance over a rollout [T, N]."""
+    v = chosen_var.reshape(-1)
+    return {"chosen_var_median": jnp.median(v), "chosen_var_p90": jnp.quantile(v, 0.9),
+            "chosen_var_max": jnp.max(v)}
+
+
+def episode_stats(stats: dict, traj: Transition, ema: float, num_envs: int):
+    """Fold the episodes that ended in this rollout into the running statistics."""
+    done = traj.done.astype(jnp.float32)
+    n_done = jnp.sum(done)
+    mean_ret = jnp.sum(traj.episode_return * done) / jnp.maximum(n_done, 1.0)
+    has = n_done > 0
+    last = jnp.where(has, mean_ret, stats["last_episode_reward"])
+    first = has & ~stats["has_episode"]
+    ma = jnp.where(first, mean_ret,
+                   jnp.where(has, (1 - ema) * stats["moving_average_reward"] + ema * mean_ret,
+                             stats["moving_average_reward"]))
+    return {"episodes": stats["episodes"] + n_done.astype(jnp.int32),
+            "last_episode_reward": last, "moving_average_reward": ma,
+            "cumulative_reward": stats["cumulative_reward"] + jnp.sum(traj.reward) / num_envs,
+            "has_episode": stats["has_episode"] | has}
+
+
+def trace(env, traj: Transition, env_state) -> dict:
+    """What the host logs of env 0: poses and dones of every step, last frame and policy, and
+    its map after the rollout when the env has a mapper."""
+    trace = {"pose": traj.pose[:, 0], "done": traj.done[:, 0], "depth": traj.obs[-1, 0],
+             "action": traj.action[-1, 0], "probs": traj.probs[-1, 0], "cov": traj.cov[-1, 0]}
+    if env.mapper is not None:
+        trace["map_grid"] = env.mapper.grid(env_state.map_state)[0]
+    return trace
