@@ -29,7 +29,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs import mapping, rewards, robot, sensors, worlds
+from envs import mapping, render, rewards, robot, sensors, worlds
 from envs.config import ACTION_PRESETS, EnvConfig, resolve_config
 from envs.contract import EnvContract
 
@@ -362,6 +362,18 @@ class Env(EnvContract):
         d.mocap_quat[:] = np.asarray(mocap_quat)
         mujoco.mj_forward(self.mj_model, d)
         return d
+
+    def render(self, state: EnvState, width: int = 320, height: int = 240,
+               camera: str = "topdown", distance: float | None = None) -> np.ndarray:
+        """RGB frame [height, width, 3] uint8 of one (unbatched) state from MuJoCo's renderer.
+
+        camera: "topdown" (looking straight down on the robot), "chase" (behind and above it,
+        facing its heading) or "depth" (the robot's own depth camera, in colour). distance:
+        metres from the robot (default: 12 top-down, 2.5 chase). Headless: MuJoCo's OpenGL
+        backend comes from MUJOCO_GL ("egl" is used when unset and there is no display; it
+        needs libEGL, "osmesa" needs libOSMesa). Runs on the host, outside jit.
+        """
+        return render.frame(self, state, width, height, camera, distance)
 
 
 def make(name: str, mapper=None, **overrides) -> Env:
