@@ -75,7 +75,7 @@ def _add_train(sub) -> None:
 
 
 def _add_eval(sub) -> None:
-    from bac.evaluate import add_parser  # lazy: the eval CLI imports this module's helpers
+    from bac.eval.cli import add_parser  # lazy: the eval CLI imports this module's helpers
 
     add_parser(sub)
 
@@ -137,7 +137,7 @@ def stopped_status(e) -> int:
 
 
 # --------------------------------------------------------------------------------------------
-# helpers shared by the subcommands (eval-noise's lives in bac.evaluate)
+# helpers shared by the subcommands (eval-noise's lives in bac.eval.cli)
 
 
 def packaged_config(name: str) -> Path:

@@ -1,11 +1,12 @@
 """`python -m bac render RUN --out video.mp4`: one evaluation episode of a trained agent as a video.
 
 The agent of RUN (its latest checkpoint) drives one episode in the env it was trained on, from
-an evaluation start (bac.evaluate.make_eval_reset, seeded by --seed) with the test-time action
-selection of its config's [eval] section. Every step is drawn by MuJoCo's renderer
-(envs.Env.render: top-down or chase camera, headless through EGL/OSMesa) with the depth image the
-policy saw inset in the top-right corner (colour-mapped: violet = 0 m, yellow = max_depth), and
-written with imageio's ffmpeg plugin (the optional extra 'render': imageio, imageio-ffmpeg).
+an evaluation start (bac.eval.sweep.make_eval_reset, seeded by --seed), acting as the agent
+does by default (its config's agent.action_mode / uncertainty_override). Every step is drawn by
+MuJoCo's renderer (envs.Env.render: top-down or chase camera, headless through EGL/OSMesa) with
+the depth image the policy saw inset in the top-right corner (colour-mapped: violet = 0 m,
+yellow = max_depth), and written with imageio's ffmpeg plugin (the optional extra 'render':
+imageio, imageio-ffmpeg).
 """
 
 from __future__ import annotations
@@ -51,9 +52,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def inset_depth(frame: np.ndarray, obs: np.ndarray, scale: int | None = None,
                 border: int = 2) -> np.ndarray:
     """frame [H, W, 3] uint8 with the depth observation obs [h, w(, 1)] in [0, 1] pasted in
-    the top-right corner, colour-mapped (bac.mcap_log.colormap), upscaled by an integer factor
+    the top-right corner, colour-mapped (bac.io.mcap_log.colormap), upscaled by an integer factor
     (default: to about a third of the frame's height), inside a white border."""
-    from bac.mcap_log import colormap
+    from bac.io.mcap_log import colormap
 
     depth = np.asarray(obs, np.float32).reshape(np.shape(obs)[:2])
     h, w = depth.shape
@@ -73,16 +74,17 @@ def episode_frames(agent, env, camera: str, max_steps: int, seed: int, size):
     """(frames [T, H, W, 3] uint8, episode return, steps, collided) of one greedy episode."""
     import jax
 
-    from bac import evaluate
+    from bac.eval.settings import EVAL_SALT
+    from bac.eval.sweep import make_eval_reset
 
     @jax.jit
     def act(key, obs):  # the agent's own action selection (config.agent)
         return agent.act(key, obs[None])[0][0]
 
     step = jax.jit(env.step)
-    key = jax.random.fold_in(jax.random.PRNGKey(seed), evaluate._EVAL_SALT)
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_SALT)
     k_reset, key = jax.random.split(key)
-    state, obs = jax.jit(evaluate.make_eval_reset(env))(k_reset)
+    state, obs = jax.jit(make_eval_reset(env))(k_reset)
     frames, ret, collided = [], 0.0, False
     width, height = size
     for _ in range(max_steps):

@@ -26,8 +26,8 @@ from bac.config import Config
 from bac.errors import UserError
 from bac.io import rundir
 from bac.io.progress import Progress
+from bac.io.runlog import RunLog, truncate_csv
 from bac.rl import a2c
-from bac.runlog import RunLog, truncate_csv
 
 
 def seed_keys(cfg: Config) -> jax.Array:

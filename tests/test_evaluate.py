@@ -1,4 +1,4 @@
-"""bac.evaluate: first-episode masking, metrics against references, outputs and CLI errors.
+"""bac.eval: first-episode masking, metrics against references, outputs and CLI errors.
 
 The protocol tests use a tiny stand-in env whose episode lengths are known from its own rules and
 a linear-softmax actor (fast to compile). The end-to-end test builds two tiny checkpoints through
@@ -19,8 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bac import evaluate as ev
-from bac import stats
+from bac import eval as ev
+from bac.eval import cli as eval_cli
+from bac.eval import stats
 from envs.contract import EnvContract
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -512,11 +513,11 @@ def test_expand_run_dirs(tmp_path):
     for s in (10, 2):
         (tmp_path / "multi" / f"seed-{s}" / "checkpoints").mkdir(parents=True)
     (tmp_path / "single" / "checkpoints").mkdir(parents=True)
-    got = ev.expand_run_dirs("bayes", [str(tmp_path / "multi"), str(tmp_path / "single")])
+    got = eval_cli.expand_run_dirs("bayes", [str(tmp_path / "multi"), str(tmp_path / "single")])
     assert got == [tmp_path / "multi" / "seed-2", tmp_path / "multi" / "seed-10",
                    tmp_path / "single"]
     with pytest.raises(ValueError, match="twice"):
-        ev.expand_run_dirs("det", [str(tmp_path / "single")] * 2)
+        eval_cli.expand_run_dirs("det", [str(tmp_path / "single")] * 2)
 
 
 def test_eval_starts_differ_from_training_starts():
@@ -689,7 +690,7 @@ def _assert_readable_png(path: Path):
 
 
 def test_wilson_interval_against_closed_form():
-    from bac import figures
+    from bac.eval import figures
 
     z = figures.Z95
     lo, hi = figures.wilson(np.array([0, 10, 3]), np.array([10, 10, 10]))
@@ -702,7 +703,7 @@ def test_wilson_interval_against_closed_form():
 
 
 def test_dodge_and_level_axis():
-    from bac import figures
+    from bac.eval import figures
 
     x = np.array([0.0, 1e-4, 0.1, 0.5])
     assert figures.spans_decades(x) and not figures.spans_decades(np.array([0.1, 0.5]))
@@ -714,7 +715,7 @@ def test_dodge_and_level_axis():
 
 
 def test_figures_render_and_leave_out_empty_panels(toy_results, tmp_path):
-    from bac import figures
+    from bac.eval import figures
 
     if not figures.available():
         pytest.skip("matplotlib (the 'plot' extra) is not installed")

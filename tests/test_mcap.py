@@ -12,7 +12,7 @@ import pytest
 from _trainer_run import short_run
 from mcap.reader import make_reader
 
-from bac import mcap_log
+from bac.io import mcap_log
 
 SCHEMA_DIR = Path(__file__).parent / "schemas"
 PUBLISHED = {f"foxglove.{n}": json.loads((SCHEMA_DIR / f"{n}.json").read_text())

@@ -1,4 +1,4 @@
-"""foxglove.Grid occupancy messages (bac.mcap_grid) against Foxglove's published JSON Schema."""
+"""foxglove.Grid occupancy messages (bac.io.mcap_grid) against Foxglove's published JSON Schema."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import jsonschema
 import numpy as np
 import pytest
 
-from bac import mcap_grid
+from bac.io import mcap_grid
 
 SCHEMA = json.loads((Path(__file__).parent / "schemas" / "Grid.json").read_text())
 

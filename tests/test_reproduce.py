@@ -50,7 +50,7 @@ def test_stages_resume_and_report(repro, tmp_path):
     assert second["updates_done"] == 4 and len(second["calls"]) == 2
     assert "--resume" in second["calls"][-1]["cmd"]
     rows = (out / "train-det" / "seed-0" / "metrics.csv").read_text().strip().splitlines()
-    # one row per update (bac.runlog): none lost, none twice
+    # one row per update (bac.io.runlog): none lost, none twice
     assert [float(r.split(",")[1]) for r in rows[1:]] == [1.0, 2.0, 3.0, 4.0]
     assert not list(out.glob("train-det.partial-*"))
     # 3. a finished stage is a no-op

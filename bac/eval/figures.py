@@ -1,7 +1,7 @@
 """Figures of the noise evaluation (matplotlib, optional extra 'plot'; imported lazily).
 
 Colours follow the paper's Fig. 3: Bayes green, DET red; dashed = clean, solid = perturbed.
-All functions take host-side numbers (numpy arrays / the summary rows of bac.evaluate) and write
+All functions take host-side numbers (numpy arrays / the summary rows of bac.eval.verdict) and write
 one PNG each. Conventions, so that a reader can read them:
 
 - every panel has a legend and axes with units (σ in metres on the raw depth or normalised, as
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bac import stats
+from bac.eval import stats
 
 COLOURS = {"bayes": "tab:green", "det": "tab:red"}
 WIDTHS = {"bayes": 2.2, "det": 2.2}

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bac import mcap_grid, mcap_log
+from bac.io import mcap_grid, mcap_log
 from envs import robot, sensors
 
 # The env's depth camera (envs.env: 32 x 32 px, 60 degree vertical field of view).

@@ -120,7 +120,7 @@ TOPICS: dict[str, str] = {
     "/robot/trajectory": "foxglove.SceneUpdate",
     "/policy/action": "bac.PolicyAction",
     "/log": "foxglove.Log",
-    "/map": "foxglove.Grid",  # env 0's occupancy map (bac.mcap_grid.grid_msg), once per chunk
+    "/map": "foxglove.Grid",  # env 0's occupancy map (bac.io.mcap_grid.grid_msg), once per chunk
     "/map/stats": "bac.MapStats",  # env 0's map entropy and explored fraction per update
     "/robot/lidar": "foxglove.LaserScan",
     "/robot/camera_info": "foxglove.CameraCalibration",

@@ -1,0 +1,281 @@
+"""``python -m bac eval-noise``: Bayes vs DET under Gaussian and adversarial observation noise.
+
+Trains both models with the default training config (or loads ``--bayes`` / ``--det`` run
+directories), sweeps them (``bac.eval.levels``), and writes the report (``bac.eval.report``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from bac.cli import (
+    QUIET_HELP,
+    packaged_config,
+    removed_if_left_empty,
+    write_eval_record,
+)
+from bac.config import describe_fields
+from bac.config import load as config_load
+from bac.errors import UserError
+from bac.eval.levels import evaluate_constant, evaluate_model
+from bac.eval.report import write_csv, write_episodes_csv, write_figures, write_markdown, write_mcap
+from bac.eval.settings import MODELS, settings_from
+from bac.eval.sweep import Model
+from bac.eval.verdict import compare_models, fmt2, sanity_checks, summarise
+
+# Shipped in the package (bac/configs/, the same files as experiments/): found from any folder.
+DEFAULT_CONFIG = packaged_config("eval_noise.toml")
+DEFAULT_TRAIN_CONFIG = packaged_config("default.toml")
+EPILOG = """\
+examples:
+  python -m bac eval-noise                                   # trains bayes + det first
+  python -m bac eval-noise --bayes runs/bayes --det runs/det --out runs/eval
+  python -m bac eval-noise --bayes runs/b1 runs/b2 --det runs/det-3seeds   # seeds as the unit
+  python -m bac eval-noise --bayes runs/bayes --det runs/det \\
+      --set eval.episodes=50 --set eval.pgd_epsilons=[0.01,0.1]
+
+--set keys of the [eval] section steer the sweep; with no run directories the other sections
+(and --train-config) configure the two training runs (see `python -m bac train --help`).
+--out must be new or empty (nothing is overwritten); outputs there: results.csv,
+episodes.csv, results.md, fig3_moving_average.png, fig3_cumulative.png,
+robustness_vs_level.png, uncertainty_vs_level.png, eval-000.mcap, timing.json, config.toml
+(the [eval] settings) and run-bayes.toml / run-det.toml (each evaluated run's own resolved
+config, with its directory, checkpoint step and config hash; run-bayes-<i>.toml, i = 0, 1,
+..., when several training seeds are evaluated).
+
+eval-000.mcap replays one recorded episode per model x perturbation x level in real time; open
+it in Foxglove with experiments/foxglove_eval_layout.json.
+
+eval keys (eval.key = value in the packaged eval_noise.toml  [allowed values]  meaning):
+"""
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Register `eval-noise` on the CLI's subparsers; dispatches to run(args)."""
+    p = subparsers.add_parser(
+        "eval-noise",
+        help="Bayes vs DET under Gaussian and adversarial observation noise",
+        description="Evaluate a Bayesian and a deterministic agent under test-time Gaussian "
+        "noise, FGSM and PGD on the depth image; writes a table, figures and an MCAP.",
+        epilog=EPILOG + describe_fields(("eval",), config_load(DEFAULT_CONFIG)),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--config", metavar="FILE", default=None,
+                   help="TOML config with an [eval] section (default: the packaged "
+                   "eval_noise.toml, i.e. experiments/eval_noise.toml)")
+    p.add_argument("--bayes", metavar="RUN_DIR", nargs="+",
+                   help="run directory of the Bayesian agent: one run, a run with "
+                   "train.seeds > 1 (its seed-<s>/ directories), or several runs")
+    p.add_argument("--det", metavar="RUN_DIR", nargs="+",
+                   help="run directory of the deterministic agent (same forms as --bayes)")
+    p.add_argument("--out", metavar="DIR",
+                   help="output directory, new or empty (default "
+                   "runs/eval-noise-<timestamp>)")
+    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
+                   help="override a config key, VALUE parsed as TOML (repeatable)")
+    p.add_argument("--train-config", metavar="FILE", default=None,
+                   help="config used to train both agents when no run directory is given "
+                   "(default: the packaged default.toml, i.e. experiments/default.toml, with "
+                   "the non-eval --set keys)")
+    p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
+    p.set_defaults(func=run)
+    return p
+
+
+def _log() -> Callable[[str], None]:
+    """Progress lines on stderr (always plain lines; --quiet only drops training's bar)."""
+    import sys
+
+    def say(msg: str) -> None:
+        print(f"eval-noise: {msg}", file=sys.stderr, flush=True)
+
+    return say
+
+
+def _load_config(args):
+    from bac import config as config_mod
+
+    path = DEFAULT_CONFIG if args.config is None else args.config
+    return config_mod.load(path, list(args.overrides))
+
+
+def _train_both(args, out: Path, say) -> dict[str, Path]:
+    """Train bayes and det with the default training config (train.seeds seeds each, as
+    configured); returns their run dirs (the parent of the seed-<s>/ dirs when seeds > 1)."""
+    import bac
+    from bac import build
+    from bac import config as config_mod
+
+    path = DEFAULT_TRAIN_CONFIG if args.train_config is None else args.train_config
+    sets = [s for s in args.overrides if not s.strip().startswith("eval.")]
+    # train.seeds from the config / --set: every seed directory is then evaluated
+    cfgs = {kind: config_mod.load(path, [*sets, f"agent.kind={kind}"]) for kind in MODELS}
+    for cfg in cfgs.values():
+        build.check_env(cfg)  # a bad [env] is one line before anything is trained
+    runs = {}
+    for kind, cfg in cfgs.items():
+        say(f"no run directories given: training {kind} ({cfg.train.total_env_steps} env steps)")
+        runs[kind] = Path(bac.train(cfg, out / f"train-{kind}", quiet=args.quiet))
+    return runs
+
+
+def _check_run_dir(flag: str, path: str) -> Path:
+    d = Path(path)
+    if not d.exists():
+        raise UserError(f"--{flag} {path}: no such run directory")
+    if not d.is_dir():
+        raise UserError(f"--{flag} {path}: not a directory")
+    if not any(d.iterdir()):
+        raise UserError(f"--{flag} {path}: run directory is empty")
+    return d
+
+
+def _seed_number(d: Path) -> int:
+    try:
+        return int(d.name.removeprefix("seed-"))
+    except ValueError:
+        return 1 << 30
+
+
+def expand_run_dirs(flag: str, paths: Sequence[str] | str) -> list[Path]:
+    """The training-seed run directories behind --bayes / --det: each path is a run (it has
+    checkpoints/) or a train.seeds > 1 run (its seed-<s>/ directories, in seed order; see
+    bac.io.rundir.seed_dirs). Every path is checked; duplicates are an error."""
+    paths = [paths] if isinstance(paths, str | Path) else list(paths)
+    out: list[Path] = []
+    for path in paths:
+        d = _check_run_dir(flag, str(path))
+        seeds = sorted((c for c in d.glob("seed-*") if c.is_dir()), key=_seed_number)
+        out += seeds if seeds and not (d / "checkpoints").is_dir() else [d]
+    resolved = [p.resolve() for p in out]
+    if len(set(resolved)) != len(resolved):
+        raise UserError(f"--{flag}: the same run directory is given twice")
+    return out
+
+
+def load_model(flag: str, run_dir: Path) -> tuple[Model, Any]:
+    """(Model, agent) from a run directory; the actor must be of kind `flag` (bayes / det)."""
+    import bac
+
+    try:
+        agent = bac.load(run_dir)
+    except UserError as e:
+        raise UserError(f"--{flag} {run_dir}: {e}") from None
+    kind = agent.config.agent.kind
+    if kind != flag:
+        raise UserError(f"--{flag} {run_dir}: holds a {kind!r} actor, expected {flag!r}")
+    select = _eval_select(agent)
+    return Model(flag, _eval_apply(agent.actor), agent.actor_params, select), agent
+
+
+def _eval_apply(actor) -> Callable:
+    def apply(params, obs):
+        return actor.apply(params, obs, train=False)
+
+    return apply
+
+
+# Test-time action selection: the authors' rule, argmax + least-uncertain override (the
+# threshold is each agent's own agent.override_threshold).
+EVAL_ACTION_MODE = "greedy"
+EVAL_UNCERTAINTY_OVERRIDE = True
+
+
+def _eval_select(agent) -> Callable:
+    """select(key, probs_mean, probs_cov) -> (action, overridden) by the evaluation rule."""
+    from bac.rl import policy
+
+    threshold = agent.config.agent.override_threshold
+
+    def select(key, probs_mean, probs_cov):
+        return policy.select_action(key, probs_mean, probs_cov, mode=EVAL_ACTION_MODE,
+                                    uncertainty_override=EVAL_UNCERTAINTY_OVERRIDE,
+                                    threshold=threshold)
+
+    return select
+
+
+def _same_env(cfgs) -> bool:
+    return len({(c.env.name, c.env.overrides) for c in cfgs}) == 1
+
+
+def run(args) -> int:
+    """eval-noise entry point; returns the exit status (2 with a one-line error on bad input)."""
+    import json
+    import sys
+
+    from bac.io import rundir
+
+    say = _log()
+    try:
+        cfg = _load_config(args)
+        settings = settings_from(cfg.eval)
+        given = {k: getattr(args, k) for k in MODELS if getattr(args, k) is not None}
+        dirs = {k: expand_run_dirs(k, v) for k, v in given.items()}
+        stamp = time.strftime("eval-noise-%Y%m%d-%H%M%S")
+        out = Path(args.out) if args.out else Path("runs") / stamp
+        rundir.check_fresh_out(out, "pick another --out; nothing is overwritten")
+        with removed_if_left_empty(out):
+            if not dirs:
+                out.mkdir(parents=True, exist_ok=True)
+                dirs = {k: expand_run_dirs(k, [str(d)])
+                        for k, d in _train_both(args, out, say).items()}
+            loaded = {k: [load_model(k, d) for d in ds] for k, ds in dirs.items()}
+    except UserError as e:
+        print(f"bac: error: {e}", file=sys.stderr)
+        return 2
+    agents = [agent for runs in loaded.values() for _, agent in runs]
+    if not _same_env([a.config for a in agents]):
+        say("warning: the runs were trained in different envs; evaluating in the first one's")
+    env = agents[0].make_env()
+    out.mkdir(parents=True, exist_ok=True)  # only now: a failed input check leaves no folder
+    write_eval_record(out, cfg, {name: [agent for _, agent in runs]
+                                 for name, runs in loaded.items()})
+
+    results, timing = [], {"backend": jax.default_backend(), "device": str(jax.devices()[0])}
+    t_all = time.perf_counter()
+    try:
+        for name, runs in loaded.items():
+            t0 = time.perf_counter()
+            timing[name] = {}
+            model = runs[0][0]
+            results += evaluate_model(env, model, settings, progress=say, timing=timing[name],
+                                      seed_params=[m.params for m, _ in runs])
+            timing[name]["total_s"] = time.perf_counter() - t0
+            say(f"{name}: {timing[name]['total_s']:.1f}s ({len(runs)} training seed(s))")
+        t0 = time.perf_counter()
+        constant, fixed = evaluate_constant(env, settings)
+    except UserError as e:
+        print(f"bac: error: {e}", file=sys.stderr)
+        return 2
+    timing["constant_s"] = time.perf_counter() - t0
+    best_action = int(np.argmax([np.mean(r.episode_return) for r in fixed]))
+    timing["total_s"] = time.perf_counter() - t_all
+    rows = summarise([*results, constant])
+    comparisons = compare_models(results)
+    checks = sanity_checks(rows, [*results, constant])
+    write_csv(rows, out / "results.csv")
+    write_episodes_csv([*results, constant], out / "episodes.csv")
+    fixed_means = ", ".join(f"action {i}: {fmt2(float(np.mean(r.episode_return)))}"
+                            for i, r in enumerate(fixed))
+    notes = [f"constant = fixed action {best_action} (mean reward of each fixed action: "
+             f"{fixed_means}).",
+             "Runs: " + "; ".join(f"{k} = " + ", ".join(str(d) for d in ds)
+                                  for k, ds in dirs.items())
+             + f". Sweep time {timing['total_s']:.1f}s on {timing['device']}."]
+    sentence = write_markdown(rows, comparisons, settings, out / "results.md", checks, notes)
+    figs = write_figures(rows, results, settings, out)
+    if not figs:
+        say("matplotlib missing (install the 'plot' extra): figures skipped")
+    write_mcap(rows, results, sentence, out, dt_s=float(getattr(env, "control_dt", 0.1)))
+    (out / "timing.json").write_text(json.dumps(timing, indent=2) + "\n")
+    say(sentence)
+    say(f"wrote {out}")
+    return 0

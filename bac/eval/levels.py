@@ -1,0 +1,197 @@
+"""Every perturbation and level of one model through the sweep, as ``LevelResult`` per level.
+
+Keys: episode j of seed s uses the same env key at every level and for both models, so start
+states and noise draws are common random numbers and clean-vs-noisy differences are paired.
+Several levels run side by side in one call (``levels_per_batch``); several training seeds of
+one model share one compilation (parameters swapped). A ``constant`` baseline (the best fixed
+action, same episodes) is evaluated here too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bac.errors import UserError
+from bac.eval.settings import EVAL_SALT, PERTURBATIONS, EvalSettings
+from bac.eval.sweep import EpisodeStats, Model, make_evaluator
+
+
+def episode_keys(settings: EvalSettings) -> tuple[jax.Array, jax.Array]:
+    """Env keys [S, M] (M = episodes / seeds) and group keys [S], one row per seed.
+
+    Episode j of seed s: fold_in(root_s, j) with root_s = fold_in(PRNGKey(seed_s), salt); the
+    group key of seed s is fold_in(root_s, 2^31 - 1). The same keys serve every level.
+    """
+    m = settings.episodes // len(settings.seeds)
+    roots = jnp.stack(
+        [jax.random.fold_in(jax.random.PRNGKey(s), EVAL_SALT) for s in settings.seeds]
+    )
+    env_keys = jax.vmap(lambda r: jax.vmap(lambda j: jax.random.fold_in(r, j))(jnp.arange(m)))(
+        roots
+    )
+    group_keys = jax.vmap(lambda r: jax.random.fold_in(r, 2**31 - 1))(roots)
+    return env_keys, group_keys
+
+
+@dataclasses.dataclass(frozen=True)
+class LevelResult:
+    """Per-episode numpy results of one model x perturbation x level."""
+
+    model: str
+    perturbation: str
+    level: float
+    seed_index: np.ndarray  # [E]
+    episode_return: np.ndarray  # [E]
+    length: np.ndarray  # [E]
+    collided: np.ndarray  # [E] bool
+    truncated: np.ndarray  # [E] bool
+    action_var_sum: np.ndarray  # [E]
+    override_count: np.ndarray  # [E]
+    signal_sq: np.ndarray  # [E]
+    noise_sq: np.ndarray  # [E]
+    frame: np.ndarray  # [H, W] perturbed observation of the level's first episode at step 0
+    explored_fraction: np.ndarray | None = None  # [E] at the episode's end; None: no map
+    map_accuracy: np.ndarray | None = None  # [E] at the episode's end; None: no map
+    change_count: np.ndarray | None = None  # [E] steps whose greedy action changed
+    prob_shift_sum: np.ndarray | None = None  # [E] summed clean-vs-perturbed TV distance
+    var_steps: np.ndarray | None = None  # [E, T] chosen-action variance per step, NaN: unscored
+    clean_var_steps: np.ndarray | None = None  # [E, T] the same on the clean images
+    train_seed: int = 0  # index of the training run (seed directory) the model came from
+    level_space: str = "normalised"  # units of `level`: "metres" or "normalised"
+    # env 0 of eval seed 0, its first episode step by step (see Recording): pose [n, 3],
+    # frame [n, H, W] uint8, action [n], reward [n], walls [K, 5]; None: env without a pose
+    recording: dict | None = None
+
+
+def evaluate_model(
+    env: Any,
+    model: Model,
+    settings: EvalSettings,
+    progress: Callable[[str], None] | None = None,
+    timing: dict | None = None,
+    seed_params: Sequence[Any] | None = None,
+    perturbations: Sequence[str] = PERTURBATIONS,
+) -> list[LevelResult]:
+    """Run every perturbation and level for one model; returns one LevelResult per level.
+
+    seed_params: the actor parameters of each training seed of the model (same architecture;
+    default [model.params]); every seed runs the same sweep through the one compilation, and
+    its results carry train_seed = its index. perturbations: which of PERTURBATIONS to run.
+
+    Each call evaluates `batch_levels` levels x seeds groups of episodes/seeds envs; the last
+    chunk of a perturbation is padded with copies of its last level (results dropped) so that
+    every call has the same shapes and reuses the one compilation (compiled ahead of time; its
+    seconds go to timing["compile_s"], each perturbation's run seconds to timing[name + "_s"]).
+    """
+    env_keys, group_keys = episode_keys(settings)
+    n_seeds, m = env_keys.shape[:2]
+    seed_index = np.repeat(np.arange(n_seeds), m)
+    c = settings.batch_levels
+    all_env_keys, all_group_keys = jnp.tile(env_keys, (c, 1, 1)), jnp.tile(group_keys, (c, 1))
+    timing = {} if timing is None else timing
+
+    def levels_array(chunk):
+        padded = list(chunk) + [chunk[-1]] * (c - len(chunk))
+        return jnp.repeat(jnp.asarray(padded, jnp.float32), n_seeds)
+
+    t0 = time.perf_counter()
+    first = settings.levels("gaussian")[:c] or (0.0,)
+    seed_params = [model.params] if seed_params is None else list(seed_params)
+    ref_tree = jax.tree.structure(model.params)
+    for i, params in enumerate(seed_params):
+        if jax.tree.structure(params) != ref_tree or any(
+            a.shape != b.shape for a, b in zip(jax.tree.leaves(params),
+                                               jax.tree.leaves(model.params), strict=True)):
+            raise UserError(f"{model.name}: training seed {i} has a different architecture "
+                              "from the first seed")
+    evaluate = make_evaluator(env, model, settings).lower(
+        model.params, jnp.int32(0), levels_array(first), all_env_keys, all_group_keys
+    ).compile()
+    timing["compile_s"] = time.perf_counter() - t0
+    if progress:
+        progress(f"{model.name}: compiled in {timing['compile_s']:.1f}s "
+                 f"({c} levels x {n_seeds} seeds x {m} envs per call)")
+    results = []
+    for kind, name in enumerate(PERTURBATIONS):
+        if name not in perturbations:
+            continue
+        levels = settings.levels(name)
+        t_kind = time.perf_counter()
+        for train_seed, params in enumerate(seed_params):
+            for start in range(0, len(levels), c):
+                chunk = levels[start : start + c]
+                t0 = time.perf_counter()
+                out = evaluate(
+                    params, jnp.int32(kind), levels_array(chunk), all_env_keys, all_group_keys
+                )
+                out = jax.tree.map(np.asarray, out)
+                for i, level in enumerate(chunk):
+                    results.append(_level_result(out, i, n_seeds, model.name, name, level,
+                                                 seed_index, train_seed,
+                                                 settings.level_space(name)))
+                if progress:
+                    steps = int(out.length.max()) if out.length.size else 0
+                    progress(f"{model.name} seed {train_seed} {name} {list(chunk)}: "
+                             f"{time.perf_counter() - t0:.1f}s "
+                             f"(longest scored episode {steps} steps)")
+        timing[f"{name}_s"] = time.perf_counter() - t_kind
+    return results
+
+
+def _level_result(out: EpisodeStats, i: int, n_seeds: int, model: str, perturbation: str,
+                  level: float, seed_index: np.ndarray, train_seed: int,
+                  level_space: str) -> LevelResult:
+    """The LevelResult of level slot i of one evaluation call's (numpy) output."""
+    sl = slice(i * n_seeds, (i + 1) * n_seeds)
+    per = {}
+    for f in EpisodeStats._fields:
+        x = getattr(out, f)
+        if f in ("first_frame", "recording") or x is None:
+            continue
+        x = x[sl]
+        per[f] = x.reshape(-1, x.shape[-1]) if f.endswith("var_steps") else x.reshape(-1)
+    frame = out.first_frame[i * n_seeds, 0, :, :, 0]
+    rec = None
+    if out.recording is not None:  # eval seed 0's first env: group i * n_seeds
+        g = i * n_seeds
+        n = int(out.length[g, 0])
+        rec = {"pose": out.recording.pose[g, :n], "frame": out.recording.frame[g, :n],
+               "action": out.recording.action[g, :n], "reward": out.recording.reward[g, :n],
+               "walls": out.recording.walls[g]}
+    return LevelResult(model, perturbation, level, seed_index, frame=frame,
+                       train_seed=train_seed, level_space=level_space, recording=rec, **per)
+
+
+def evaluate_constant(env: Any, settings: EvalSettings) -> tuple[LevelResult, list[LevelResult]]:
+    """The `constant` baseline: each fixed action a in 0..A-1 run on clean observations in the
+    same episodes as the agents (same env keys, hence same starts); returns (best, all), best
+    being the fixed action of highest mean episode reward (model "constant", gaussian, 0)."""
+    clean = dataclasses.replace(settings, gaussian_sigmas=(0.0,), levels_per_batch=1)
+    n = int(env.num_actions)
+    model = _fixed_action_model(n)
+    params = [jnp.int32(a) for a in range(n)]
+    runs = evaluate_model(env, model, clean, seed_params=params, perturbations=("gaussian",))
+    best = max(runs, key=lambda r: float(np.mean(r.episode_return)))
+    return dataclasses.replace(best, train_seed=0), runs
+
+
+def _fixed_action_model(num_actions: int) -> Model:
+    """Model that always takes the action `params` (an int32 scalar, so the fixed actions
+    share one compilation): one-hot probabilities of that action, zero covariance, greedy."""
+
+    def apply(params, obs):
+        a = jnp.full(obs.shape[:1], params, jnp.int32)
+        return (jax.nn.one_hot(a, num_actions, dtype=jnp.float32),
+                jnp.zeros((obs.shape[0], num_actions, num_actions), jnp.float32))
+
+    def select(key, probs_mean, probs_cov):
+        return jnp.argmax(probs_mean, -1).astype(jnp.int32), jnp.zeros(probs_mean.shape[:1], bool)
+
+    return Model("constant", apply, jnp.int32(0), select)

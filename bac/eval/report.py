@@ -1,0 +1,339 @@
+"""Report writers of the evaluation: results CSV, per-episode CSV, results.md, the eval MCAP
+and the figures (``bac.eval.figures``)."""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bac.eval.levels import LevelResult
+from bac.eval.settings import MAP_COLUMNS, MODELS, PERTURBATIONS, EvalSettings
+from bac.eval.verdict import ALPHA, Check, fmt, fmt_level, fmt_p, summarise, verdict
+
+CSV_COLUMNS = (
+    "model",
+    "perturbation",
+    "level",
+    "level_space",
+    "train_seeds",
+    "episodes",
+    "mean_reward",
+    "ci95",
+    "ci_method",
+    "episode_ci95",
+    "reward_std",
+    "seed_std",
+    "drop",
+    "drop_ci95",
+    "collision_rate",
+    "collision_ci95",
+    "episode_length",
+    "truncated_rate",
+    "snr_db",
+    "action_variance",
+    "override_rate",
+    "action_variance_median",
+    "action_variance_p90",
+    "action_change_rate",
+    "prob_shift",
+    "noise_detection_auroc",
+    "explored_fraction",
+    "map_accuracy",
+)
+# Text columns (the rest are numbers or empty).
+TEXT_COLUMNS = ("model", "perturbation", "level_space", "ci_method")
+
+
+def _cell(x: float | None) -> float | str:
+    """A CSV cell: the number, or empty where the metric does not exist (no map)."""
+    return "" if x is None else x
+
+
+def write_csv(rows: Sequence[dict], path: Path) -> None:
+    """results.csv with CSV_COLUMNS (floats in repr precision; inf SNR written as 'inf'; the
+    map columns empty when the env has no map)."""
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_COLUMNS)
+        w.writeheader()
+        for row in rows:
+            w.writerow({k: _cell(row[k]) for k in CSV_COLUMNS})
+
+
+def write_episodes_csv(results: Sequence[LevelResult], path: Path) -> None:
+    """episodes.csv: one row per scored episode (for re-analysis); map columns empty without
+    a map."""
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["model", "perturbation", "level", "level_space", "train_seed", "seed_index",
+                    "episode", "episode_return", "length", "collided", "truncated",
+                    *MAP_COLUMNS])
+        for r in results:
+            maps = [getattr(r, c) for c in MAP_COLUMNS]
+            for j in range(r.episode_return.size):
+                w.writerow([r.model, r.perturbation, r.level, r.level_space, r.train_seed,
+                            int(r.seed_index[j]), j,
+                            float(r.episode_return[j]), int(r.length[j]), int(r.collided[j]),
+                            int(r.truncated[j]), *("" if m is None else float(m[j]) for m in maps)])
+
+
+MD_COLUMNS = ("model", "perturbation", "level", "level_space", "mean_reward", "ci95",
+              "episode_ci95", "drop", "drop_ci95", "collision_rate", "episode_length",
+              "truncated_rate", "snr_db", "action_variance", "action_variance_median",
+              "action_variance_p90", "override_rate", "action_change_rate", "prob_shift",
+              "noise_detection_auroc", *MAP_COLUMNS)
+
+
+def _md_cell(x: Any) -> str:
+    return x if isinstance(x, str) else "—" if x is None else fmt(x)
+
+
+def write_markdown(
+    rows: Sequence[dict], comparisons: Sequence[dict], settings: EvalSettings, path: Path,
+    checks: Sequence[Check] | None = None, notes: Sequence[str] = (),
+) -> str:
+    """results.md: the verdict (checks first, see sanity_checks / verdict), the table, the
+    model comparison and how the numbers were made; returns the verdict."""
+    sentence = verdict(rows, comparisons, checks)
+    cols = MD_COLUMNS
+    lines = ["# Bayes vs DET under observation noise", "", sentence, "",
+             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(_md_cell(r[c]) for c in cols) + " |" for r in rows]
+    if comparisons:
+        lines += ["", "Bayes drop minus DET drop (negative: Bayes lost less); significant = "
+                  f"rejected by Holm's correction across all {len(comparisons)} levels at "
+                  f"family-wise {ALPHA}:", "",
+                  "| perturbation | level | level_space | diff | ci95 | p_value | test | "
+                  "significant |", "|---|---|---|---|---|---|---|---|"]
+        lines += [f"| {c['perturbation']} | {fmt_level(c['level'])} | "
+                  f"{settings.level_space(c['perturbation'])} | {fmt(c['diff'])} | "
+                  f"{fmt(c['ci95'])} | {fmt_p(c['p_value'])} | {c['test']} | "
+                  f"{'yes' if c['significant'] else 'no'} |" for c in comparisons]
+    seeds = ", ".join(str(s) for s in settings.seeds)
+    n_train = max((r["train_seeds"] for r in rows if r["model"] in MODELS), default=1)
+    if n_train > 1:
+        unit = (f"The training seed is the unit: each model's {n_train} training seeds give one "
+                "data point each (its mean over the episodes); ci95 and drop_ci95 are 95% "
+                "t-distribution intervals over training seeds (t quantile computed "
+                "numerically from the regularised incomplete beta); episode_ci95 is the "
+                "secondary CI over all pooled episodes (normal approximation).")
+    else:
+        unit = ("Only one training seed per model: training variance is NOT covered; ci95 "
+                "and drop_ci95 are over episodes (1.96·std/√n, normal approximation) and "
+                "say nothing about how another training run would do.")
+    if settings.noise_space == "metres":
+        noise = ("Gaussian σ is in metres (level_space = metres): N(0, σ²) added to the raw "
+                 "depth image, which then goes through the env's own normalisation "
+                 "(depth / 8 m) with no clipping, as the authors did")
+    else:
+        noise = ("Gaussian σ is in normalised units (level_space = normalised): N(0, σ²) "
+                 "added to depth / 8 m, " + ("then clipped to [0, 1]" if settings.clip
+                                              else "unclipped"))
+    lines += [
+        "",
+        unit,
+        "",
+        f"{settings.episodes} episodes per level and training seed over evaluation seeds "
+        f"{seeds} (first episode of each env only, at most {settings.max_steps} steps; starts "
+        f"drawn from an evaluation spawn table whose key differs from training's). {noise}. "
+        f"FGSM / PGD ε are in normalised units (L-inf on the [0, 1] observation, projected to "
+        f"[0, 1]; ε = 0.1 is 0.8 m of depth). SNR (dB) uses the applied perturbation, in "
+        f"normalised units. Attacks maximise the actor's loss `{settings.attack_loss}` for "
+        f"the action it selects on the clean image (white-box, through the full forward "
+        f"pass); PGD: {settings.pgd_steps} steps of {settings.pgd_step_size}·ε"
+        f"{', random start' if settings.pgd_random_start else ''}. Batch-norm statistics: "
+        f"{settings.batch_stats}.",
+        "",
+        "action_change_rate: fraction of scored steps whose greedy action (argmax of the mean "
+        "probabilities) on the perturbed image differs from that on the clean image of the "
+        "same state, both computed in the same step. prob_shift: mean total-variation distance "
+        "between the clean and perturbed action probabilities. noise_detection_auroc: AUROC "
+        "(ties count 1/2) of the chosen action's predicted variance separating perturbed from "
+        "clean images of the same states, over all scored steps of a level (mean over "
+        "training seeds; — for DET and constant, which predict no variance). "
+        "action_variance_median / _p90: quantiles of the chosen action's per-step variance. "
+        "constant: the best single fixed action on clean images in the same episodes. "
+        "truncated_rate counts the env's own max_steps truncations and the evaluator's cap. "
+        "explored_fraction and map_accuracy: the env map's values at the end of each "
+        "episode, mean over episodes (— when the env keeps no map).",
+        *[ln for n in notes for ln in ("", n)],
+        "",
+    ]
+    path.write_text("\n".join(lines))
+    return sentence
+
+
+_EVAL_METRICS_SCHEMA = {
+    "title": "bac.EvalMetrics",
+    "type": "object",
+    "properties": {
+        **{c: {"type": "string"} for c in TEXT_COLUMNS},
+        **{c: {"type": "number"} for c in CSV_COLUMNS if c not in TEXT_COLUMNS},
+    },
+}
+_EVAL_LABEL_SCHEMA = {
+    "title": "bac.EvalLabel", "type": "object",
+    "properties": {"model": {"type": "string"}, "perturbation": {"type": "string"},
+                   "level": {"type": "number"}, "level_space": {"type": "string"},
+                   "train_seed": {"type": "integer"}, "episode_return": {"type": "number"},
+                   "length": {"type": "integer"}, "text": {"type": "string"}},
+}
+_EVAL_STEP_SCHEMA = {
+    "title": "bac.EvalStep", "type": "object",
+    "properties": {"step": {"type": "integer"}, "reward": {"type": "number"},
+                   "episode_return": {"type": "number"}, "action": {"type": "integer"},
+                   "level": {"type": "number"}},
+}
+EVAL_TOPICS = {
+    "/eval/label": "bac.EvalLabel",  # at each episode's start: which model/perturbation/level
+    "/eval/metrics": "bac.EvalMetrics",  # the results.csv row of that episode's level
+    "/eval/step": "bac.EvalStep",  # every step: reward, return so far, action
+    "/eval/depth": "foxglove.RawImage",  # every step: the perturbed depth the policy saw
+    "/tf": "foxglove.FrameTransform",  # every step: world -> base_link
+    "/world/walls": "foxglove.SceneUpdate",  # at each episode's start: walls and robot
+    "/eval/trajectory": "foxglove.SceneUpdate",  # the episode's path so far
+    "/log": "foxglove.Log",  # the labels as log lines, and the verdict at the end
+}
+_EPISODE_GAP_S = 1.0  # pause between replayed episodes
+
+
+def _unit(level_space: str) -> str:
+    return "m" if level_space == "metres" else "normalised"
+
+
+_MODEL_NAMES = {"bayes": "Bayes", "det": "DET"}
+
+
+def _label(r: LevelResult) -> dict:
+    """The /eval/label message of r's recorded episode (its text names everything in it)."""
+    rewards = np.zeros(0) if r.recording is None else np.asarray(r.recording["reward"])
+    ret = float(np.sum(rewards, dtype=np.float64))
+    sym = "σ" if r.perturbation == "gaussian" else "ε"
+    text = (f"{_MODEL_NAMES.get(r.model, r.model)} · {r.perturbation} {sym} = "
+            f"{fmt_level(r.level)} {_unit(r.level_space)} · training seed {r.train_seed}, "
+            f"eval seed 0, episode 0: {rewards.size} steps, return {ret:.2f}")
+    from bac.io.mcap_log import finite
+
+    return {"model": r.model, "perturbation": r.perturbation, "level": finite(r.level),
+            "level_space": r.level_space, "train_seed": int(r.train_seed),
+            "episode_return": finite(ret), "length": int(rewards.size), "text": text}
+
+
+def write_mcap(
+    rows: Sequence[dict], results: Sequence[LevelResult], sentence: str, out_dir: Path,
+    dt_s: float = 0.1, start_ns: int | None = None, trajectory_every: int = 5,
+) -> Path:
+    """eval-000.mcap: a real-time replay of one episode per (model, perturbation, level).
+
+    The episodes (env 0 of eval seed 0, first training seed; LevelResult.recording) follow one
+    another, each taking its length x dt_s seconds of log time from start_ns (default: now),
+    with a _EPISODE_GAP_S pause between them. At each episode's start: /eval/label (and the
+    same text on /log), its level's /eval/metrics row and the walls with the robot; every step:
+    /tf, /eval/depth (the perturbed image, colour-mapped with the fixed range 0 .. max_depth),
+    /eval/step (reward, episode return so far, action); every trajectory_every steps the path.
+    A level without a recording (env without poses) gets its label, metrics and first frame.
+    Rows of models without episodes here (the constant baseline) and the verdict (/log) close
+    the file.
+    """
+    from bac.io import mcap_log
+
+    schemas = {**mcap_log.SCHEMAS, "bac.EvalMetrics": _EVAL_METRICS_SCHEMA,
+               "bac.EvalLabel": _EVAL_LABEL_SCHEMA, "bac.EvalStep": _EVAL_STEP_SCHEMA}
+    writer = mcap_log.SegmentedMcapWriter(out_dir, "eval", schemas, EVAL_TOPICS)
+    order = {p: i for i, p in enumerate(PERTURBATIONS)}
+    episodes = sorted((r for r in results if r.train_seed == 0),
+                      key=lambda r: (r.model, order.get(r.perturbation, 99), r.level))
+    row_of = {(r["model"], r["perturbation"], r["level"]): r for r in rows}
+    dt_ns = int(round(dt_s * 1e9))
+    t = int(time.time_ns() if start_ns is None else start_ns)
+
+    def metrics_msg(row):  # metrics the env lacks (no map) are left out: no null type
+        return {k: (v if isinstance(v, str) else mcap_log.finite(v))
+                for k, v in row.items() if v is not None}
+
+    written = set()
+    try:
+        for r in episodes:
+            key = (r.model, r.perturbation, r.level)
+            rec = r.recording
+            label = _label(r)
+            writer.write("/eval/label", label, t)
+            writer.write("/log", mcap_log.log_msg(t, label["text"], name="bac.eval"), t)
+            if key in row_of:
+                writer.write("/eval/metrics", metrics_msg(row_of[key]), t)
+                written.add(key)
+            if rec is None or len(rec["reward"]) == 0:
+                writer.write("/eval/depth", mcap_log.depth_image_msg(t, r.frame, color=True), t)
+                t += dt_ns + int(_EPISODE_GAP_S * 1e9)
+                continue
+            writer.write("/world/walls", mcap_log.walls_msg(t, rec["walls"]), t)
+            ret = 0.0
+            for k in range(len(rec["reward"])):
+                writer.write("/tf", mcap_log.frame_transform_msg(t, rec["pose"][k]), t)
+                writer.write("/eval/depth", mcap_log.depth_image_msg(
+                    t, rec["frame"][k].astype(np.float32) / 255.0, color=True), t)
+                ret += float(rec["reward"][k])
+                writer.write("/eval/step", {
+                    "step": k, "reward": mcap_log.finite(rec["reward"][k]),
+                    "episode_return": mcap_log.finite(ret), "action": int(rec["action"][k]),
+                    "level": mcap_log.finite(r.level)}, t)
+                if k % trajectory_every == 0 or k == len(rec["reward"]) - 1:
+                    writer.write("/eval/trajectory",
+                                 mcap_log.trajectory_msg(t, rec["pose"][: k + 1, :2]), t)
+                t += dt_ns
+            t += int(_EPISODE_GAP_S * 1e9)
+        for row in rows:
+            key = (row["model"], row["perturbation"], row["level"])
+            if key not in written:
+                writer.write("/eval/metrics", metrics_msg(row), t)
+        writer.write("/log", mcap_log.log_msg(t, sentence, name="bac.eval"), t)
+    finally:
+        writer.close()
+    return writer.paths[0]
+
+
+def _nearest(levels: Sequence[float], want: float) -> float:
+    return min(levels, key=lambda lv: abs(lv - want))
+
+
+def write_figures(
+    rows: Sequence[dict], results: Sequence[LevelResult], settings: EvalSettings, out_dir: Path
+) -> list[Path]:
+    """Fig. 3 (moving average, cumulative), robustness_vs_level, uncertainty_vs_level PNGs.
+
+    Fig. 3's noisy curves use the Gaussian level nearest eval.fig3_sigma; each (training seed,
+    evaluation seed) pair is its own run of episodes (never chained). With several training
+    seeds the level figures draw each seed's summary thinly. Returns the paths written (none
+    when matplotlib, the 'plot' extra, is missing; a level figure without data is skipped).
+    """
+    from bac.eval import figures
+
+    if not figures.available():
+        return []
+    gauss = [r for r in results if r.perturbation == "gaussian"]
+    sigma = _nearest(sorted({r.level for r in gauss if r.level > 0} or {0.0}), settings.fig3_sigma)
+    curves: dict[tuple[str, str], list[np.ndarray]] = {}
+    for r in gauss:
+        cond = "clean" if r.level == 0.0 else "noisy" if r.level == sigma else None
+        if cond is None:
+            continue
+        for s in np.unique(r.seed_index):
+            curves.setdefault((r.model, cond), []).append(r.episode_return[r.seed_index == s])
+    seeds = sorted({r.train_seed for r in results})
+    seed_rows = None
+    if len(seeds) > 1:
+        seed_rows = [{**row, "train_seed": s} for s in seeds
+                     for row in summarise([r for r in results if r.train_seed == s])]
+    space = gauss[0].level_space if gauss else "normalised"
+    unit = " m" if space == "metres" else " (normalised)"
+    paths = [out_dir / n for n in ("fig3_moving_average.png", "fig3_cumulative.png")]
+    figures.fig3(curves, f"σ = {sigma:g}{unit}", paths[0], paths[1], settings.ma_window)
+    for name, draw in (("robustness_vs_level.png", figures.robustness_vs_level),
+                       ("uncertainty_vs_level.png", figures.uncertainty_vs_level)):
+        if draw(rows, out_dir / name, seed_rows):
+            paths.append(out_dir / name)
+    return paths
