@@ -10,12 +10,12 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from bac import checkpoint, policy
 from bac import config as config_mod
+from bac.build import build_env, build_networks
 from bac.config import Config
 from bac.errors import UserError
-
-_PREFIX = "['actor_params']"
+from bac.io import checkpoint
+from bac.rl import policy
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,15 +77,11 @@ class Agent:
 
     def make_env(self):
         """The environment this agent was trained on."""
-        from bac.runner import build_env
-
         return build_env(self.config)
 
 
 def load(run_dir: str | Path, step: int | None = None) -> Agent:
     """Load the actor of a run directory (latest checkpoint unless ``step`` is given)."""
-    from bac.runner import build_networks
-
     d = Path(run_dir)
     if not d.is_dir():
         raise UserError(f"{d}: no such run directory")
@@ -97,14 +93,6 @@ def load(run_dir: str | Path, step: int | None = None) -> Agent:
         raise UserError(f"{d}: holds {cfg.train.seeds} seeds; load one of its run directories "
                         f"({subs})")
     actor, _ = build_networks(cfg)
-    ckpt = d / "checkpoints"
-    steps = checkpoint.list_steps(ckpt)
-    if not steps:
-        raise UserError(f"{d}: no checkpoint in {ckpt}")
-    step = steps[-1] if step is None else step
-    if step not in steps:
-        raise UserError(f"{d}: no checkpoint at step {step} (have {steps})")
     template = actor.init(jax.random.PRNGKey(0))
-    checkpoint.read_meta(ckpt, step)  # a corrupt checkpoint is one line, not a traceback
-    params = checkpoint.unflatten(template, checkpoint.read_arrays(ckpt, step, _PREFIX))
+    params, step = checkpoint.load_field(d / "checkpoints", template, "actor_params", step)
     return Agent(config=cfg, actor=actor, actor_params=params, step=step, run_dir=d)

@@ -20,10 +20,6 @@ in another. With ``mapping=False`` ``state.map_state`` is ``()`` and ``state.map
 
 from __future__ import annotations
 
-import atexit
-import dataclasses
-import math
-import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,17 +29,13 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs import mapping, rewards, robot, sensors, worlds
+from envs import mapping, render, rewards, robot, sensors, worlds
+from envs.config import ACTION_PRESETS, EnvConfig, resolve_config
+from envs.contract import EnvContract
 
-# (v m/s, omega rad/s) per action: 0 forward, 1 left, 2 right.
-ACTION_PRESETS = {
-    "paper": ((0.10, 0.0), (0.05, 0.3), (0.05, -0.3)),
-    "gym-gazebo-camera": ((0.20, 0.0), (0.05, 0.2), (0.05, -0.2)),
-}
 RESOLUTION = 32
 FOVY_DEG = 60.0
 NEAR, FAR = 0.05, 8.0
-WORLDS = ("circuit2", "empty", "maze")
 ACTION_NAMES = ("forward", "left", "right")
 
 
@@ -106,180 +98,6 @@ def check_action(action, num_actions: int) -> None:
                          f"({', '.join(ACTION_NAMES)}), got {int(a)}")
 
 
-@dataclass(frozen=True)
-class EnvConfig:
-    """Resolved environment settings (every field can be overridden in ``envs.make``).
-
-    world: "circuit2" | "empty" | "maze". actions / rewards: preset names.
-    max_steps: episode length cap (truncation). substeps: physics steps per 0.1 s control step.
-    spawn: "random" (sampled free pose) | "start" (the world's start pose).
-    clearance: minimum distance (m) from a spawned robot centre to any wall.
-    collision_distance: lidar range (m) below which the step is a collision.
-    lidar_beams / lidar_max_range: beam count over 270 degrees, max range (m).
-    spawn_table: fixed worlds only: number of random spawn poses drawn once (seed 0) with their
-    observations rendered once, so a reset costs no rendering (0: sample and render each reset).
-    size: interior side (m) of the ``empty`` room. maze_cells / maze_cell: grid cells per side
-    and cell side (m) of the ``maze``. World-specific keys only apply to their world.
-    mapping: keep an occupancy map per env (``envs.mapping``; its entropy is the paper reward's
-    H and ``info`` gains map_entropy, explored_fraction, map_accuracy, pose_error,
-    map_info_gain); False drops the map state, those keys, and the cost.
-    map_cell_size: map cell side (m); the grid covers the world's extent, one byte per cell per
-    env. Default 0.1 m (circuit2: 94 x 96 cells), not envs.mapping's 0.05 m: the dense update
-    costs O(cells) per step, and at 0.05 m (188 x 191) it is several times the physics + sensor
-    step on CPU (experiments/bench_mapping.py measures both). 0.1 m still resolves the 0.15 m
-    walls and the ~1.6 m corridors. odometry_noise: relative std of the odometry increments the
-    map is built at (0 = the true pose).
-    sensors: how depth and lidar are cast (``envs.sensors``): "planar" (default) the exact 2-D
-    column/beam test for level sensors among vertical wall boxes on a flat floor (the env
-    refuses a model that is not such a world), "mjx" ``vmap(mjx.ray)`` per pixel and beam (any
-    model; the reference, several times slower). Both return the same values.
-    """
-
-    world: str
-    actions: str = "paper"
-    rewards: str = "paper"
-    max_steps: int = 1000
-    substeps: int = 2
-    spawn: str = "random"
-    clearance: float = 0.4
-    collision_distance: float = 0.21
-    lidar_beams: int = 100
-    lidar_max_range: float = 8.0
-    spawn_table: int = 1024
-    size: float = 6.0
-    maze_cells: int = 4
-    maze_cell: float = 1.5
-    mapping: bool = True
-    map_cell_size: float = 0.1
-    odometry_noise: float = 0.05
-    sensors: str = "planar"
-
-
-_WORLD_KEYS = {"size": ("empty",), "spawn_table": ("circuit2", "empty"), "maze_cells": ("maze",),
-               "maze_cell": ("maze",)}
-_CHOICES = {"actions": tuple(ACTION_PRESETS), "rewards": tuple(rewards.PRESETS),
-            "spawn": ("random", "start"), "sensors": sensors.SENSORS}
-_INT_RANGES = {"max_steps": (1, 10**7), "substeps": (1, 20), "lidar_beams": (8, 2000),
-               "spawn_table": (0, 65536), "maze_cells": (2, 10)}
-_BOOLS = ("mapping",)
-_NONNEGATIVE = {"odometry_noise": 10.0}  # closed range [0, hi]
-_FLOAT_RANGES = {"map_cell_size": (0.0, 1.0), "clearance": (0.0, 5.0),
-                 "collision_distance": (0.0, 1.0), "lidar_max_range": (0.5, 100.0),
-                 "size": (1.0, 100.0), "maze_cell": (0.8, 10.0)}
-
-
-_OVERRIDE_DOCS = {
-    "actions": "action preset (forward / left / right twists)",
-    "rewards": "reward preset",
-    "max_steps": "episode length cap (truncation)",
-    "substeps": "physics steps per 0.1 s control step",
-    "spawn": "random free pose, or the world's start pose",
-    "clearance": "min distance (m) of a spawn from any wall",
-    "collision_distance": "lidar range (m) below which a step is a collision",
-    "lidar_beams": "lidar beams over 270 degrees",
-    "lidar_max_range": "lidar max range (m)",
-    "spawn_table": "spawn poses rendered once (0: sample each reset)",
-    "size": "interior side (m) of the room",
-    "maze_cells": "maze cells per side",
-    "maze_cell": "maze cell side (m)",
-    "mapping": "keep an occupancy map (the paper reward's H)",
-    "map_cell_size": "map cell side (m)",
-    "odometry_noise": "relative std of the odometry the map is built at",
-    "sensors": "how depth and lidar are cast: exact 2-D test, or mjx.ray (reference)",
-}
-
-
-def describe_overrides() -> list[tuple[str, Any, str, str]]:
-    """(key, default, allowed values, meaning) of every ``make`` override, for help texts."""
-    rows = []
-    for f in dataclasses.fields(EnvConfig):
-        if f.name == "world":
-            continue
-        k = f.name
-        if k in _BOOLS:
-            allowed = "true|false"
-        elif k in _CHOICES:
-            allowed = "{" + "|".join(_CHOICES[k]) + "}"
-        elif k in _INT_RANGES:
-            allowed = "int in [{}, {}]".format(*_INT_RANGES[k])
-        elif k in _NONNEGATIVE:
-            allowed = f"number in [0, {_NONNEGATIVE[k]}]"
-        else:
-            allowed = "number in ({}, {}]".format(*_FLOAT_RANGES[k])
-        doc = _OVERRIDE_DOCS.get(k, "")
-        if k in _WORLD_KEYS:
-            doc += f" ({', '.join(_WORLD_KEYS[k])} only)"
-        rows.append((k, f.default, allowed, doc))
-    return rows
-
-
-def _check_value(key: str, value: Any) -> Any:
-    """Type/range check of one override; returns the normalised value or raises ValueError."""
-    if key in _BOOLS:
-        if not isinstance(value, bool | np.bool_):
-            raise ValueError(f"bad value for env override {key!r}: {value!r}; expected a bool")
-        return bool(value)
-    if key in _NONNEGATIVE:
-        hi = _NONNEGATIVE[key]
-        if isinstance(value, bool) or not isinstance(value, int | float | np.number) \
-                or not math.isfinite(value) or not 0.0 <= value <= hi:
-            raise ValueError(f"bad value for env override {key!r}: {value!r}; "
-                             f"expected a number in [0, {hi}]")
-        return float(value)
-    if key in _CHOICES:
-        if value not in _CHOICES[key]:
-            raise ValueError(f"bad value for env override {key!r}: {value!r}; "
-                             f"choose one of {_CHOICES[key]}")
-        return value
-    if key in _INT_RANGES:
-        lo, hi = _INT_RANGES[key]
-        is_int = isinstance(value, int | np.integer) and not isinstance(value, bool)
-        if not is_int or not lo <= value <= hi:
-            raise ValueError(f"bad value for env override {key!r}: {value!r}; "
-                             f"expected an int in [{lo}, {hi}]")
-        return int(value)
-    lo, hi = _FLOAT_RANGES[key]
-    if isinstance(value, bool) or not isinstance(value, int | float | np.number) \
-            or not math.isfinite(value) or not lo < value <= hi:
-        raise ValueError(f"bad value for env override {key!r}: {value!r}; "
-                         f"expected a number in ({lo}, {hi}]")
-    return float(value)
-
-
-def resolve_config(name: str, **overrides) -> EnvConfig:
-    """Validate ``overrides`` for world ``name`` into an ``EnvConfig`` (ValueError names the
-    bad key)."""
-    if name not in WORLDS:
-        raise ValueError(f"unknown env {name!r}; choose one of {WORLDS}")
-    known = [f.name for f in dataclasses.fields(EnvConfig) if f.name != "world"]
-    values = {}
-    for key, value in overrides.items():
-        if key not in known:
-            raise ValueError(f"unknown env override {key!r} for {name!r}; valid: {known}")
-        if key in _WORLD_KEYS and name not in _WORLD_KEYS[key]:
-            raise ValueError(f"env override {key!r} does not apply to {name!r} (only to "
-                             f"{_WORLD_KEYS[key]!r})")
-        values[key] = _check_value(key, value)
-    cfg = EnvConfig(world=name, **values)
-    if cfg.clearance <= max(cfg.collision_distance, robot.CHASSIS_RADIUS):
-        raise ValueError(f"bad value for env override 'clearance': {cfg.clearance}; it must "
-                         f"exceed collision_distance ({cfg.collision_distance}) and the chassis "
-                         f"radius ({robot.CHASSIS_RADIUS})")
-    if cfg.rewards in rewards.NEEDS_MAPPING and not cfg.mapping:
-        raise ValueError(f"bad value for env override 'rewards': {cfg.rewards!r} reads the map; "
-                         f"it needs mapping=True")
-    if cfg.collision_distance >= cfg.lidar_max_range:
-        raise ValueError("bad value for env override 'collision_distance': it must be below "
-                         "lidar_max_range")
-    if name == "empty" and cfg.size <= 2 * cfg.clearance:
-        raise ValueError(f"bad value for env override 'size': {cfg.size}; the room must be wider "
-                         f"than 2 * clearance ({2 * cfg.clearance})")
-    if name == "maze" and cfg.maze_cell / 2 - worlds.THICKNESS / 2 <= cfg.clearance:
-        raise ValueError(f"bad value for env override 'maze_cell': {cfg.maze_cell}; half a cell "
-                         f"less half a wall must exceed clearance ({cfg.clearance})")
-    return cfg
-
-
 @jax.tree_util.register_dataclass
 @dataclass(frozen=True)
 class EnvState:
@@ -319,7 +137,7 @@ def _make_world(cfg: EnvConfig) -> worlds.World:
     return worlds.maze_world(cfg.maze_cells, cfg.maze_cell, cfg.clearance)
 
 
-class Env:
+class Env(EnvContract):
     """A differential-drive robot world (static part); see the module docstring.
 
     Attributes: config, num_actions (3), observation_shape (32, 32, 1), action_space
@@ -327,7 +145,8 @@ class Env:
     [0, 1]: depth / max_depth), mj_model, mjx_model,
     max_depth (m), lidar_angles ([n_beams] rad, robot frame), lidar_max_range (m),
     world_extent (xmin, xmax, ymin, ymax) m, walls ([K, 5] for fixed worlds, None for maze),
-    num_walls (K), control_dt (s), camera (sensors.Camera), planar_scene (sensors.PlanarScene
+    num_walls (K), control_dt (s), spawn_table (tabled spawn poses, 0 for none),
+    camera (sensors.Camera), planar_scene (sensors.PlanarScene
     for sensors="planar", else None), reward_preset, mapper.
     """
 
@@ -364,6 +183,8 @@ class Env:
             self.mapper = self._make_mapper()
         self._commands = np.asarray(ACTION_PRESETS[config.actions], np.float32)
         self._spawns = self._spawn_table()
+        self.spawn_table = config.spawn_table if (config.spawn == "random"
+                                                  and self.walls is not None) else 0
 
     def _make_mapper(self) -> mapping.Mapper:
         """The occupancy mapper for this world (ground truth rasterised once if walls are
@@ -438,6 +259,10 @@ class Env:
 
     # --- API -----------------------------------------------------------------------------
 
+    def spawn(self, key) -> jax.Array:
+        """A random free pose [3] (x, y, yaw) among the fixed walls (fixed worlds only)."""
+        return self.world.spawn(key, jnp.asarray(self.walls))
+
     def reset(self, key, pose=None):
         """Start an episode. key: PRNG key; pose: optional [3] (x, y, yaw) instead of a spawn.
 
@@ -475,8 +300,8 @@ class Env:
         """One 0.1 s control step with auto-reset. action: int scalar in {0, 1, 2}
         (0 forward, 1 left, 2 right; see ``action_space``).
 
-        Returns (state, obs [32, 32, 1], reward float32, done bool, info) — see CONVENTIONS for
-        the info keys; ``reward_terms`` holds every named reward term.
+        Returns (state, obs [32, 32, 1], reward float32, done bool, info) — ``envs.contract``
+        lists the info keys; ``reward_terms`` holds every named reward term.
 
         A concrete action (a Python int or a NumPy / JAX array called eagerly) that is not an
         integer in range raises ValueError. Under ``jit`` or ``vmap`` the value is not known
@@ -538,7 +363,6 @@ class Env:
         mujoco.mj_forward(self.mj_model, d)
         return d
 
-
     def render(self, state: EnvState, width: int = 320, height: int = 240,
                camera: str = "topdown", distance: float | None = None) -> np.ndarray:
         """RGB frame [height, width, 3] uint8 of one (unbatched) state from MuJoCo's renderer.
@@ -549,55 +373,7 @@ class Env:
         backend comes from MUJOCO_GL ("egl" is used when unset and there is no display; it
         needs libEGL, "osmesa" needs libOSMesa). Runs on the host, outside jit.
         """
-        if camera not in RENDER_CAMERAS:
-            raise ValueError(f"camera must be one of {RENDER_CAMERAS}, got {camera!r}")
-        if width < 1 or height < 1:
-            raise ValueError(f"width and height must be >= 1, got {width} x {height}")
-        d = self.to_mujoco(state)
-        renderer = self._renderer(width, height)
-        if camera == "depth":
-            renderer.update_scene(d, camera="depth")
-        else:
-            cam = mujoco.MjvCamera()
-            cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-            x, y, yaw = (float(v) for v in d.qpos[:3])
-            cam.lookat[:] = (x, y, 0.2)
-            if camera == "topdown":
-                cam.distance, cam.elevation, cam.azimuth = distance or 12.0, -90.0, 90.0
-            else:
-                cam.distance, cam.elevation = distance or 3.0, -50.0
-                cam.azimuth = float(np.degrees(yaw))
-            renderer.update_scene(d, camera=cam)
-        return renderer.render().copy()
-
-    def _renderer(self, width: int, height: int) -> mujoco.Renderer:
-        """A cached mujoco.Renderer of this size (one GL context per size)."""
-        cache = self.__dict__.setdefault("_renderers", {})
-        if (width, height) not in cache:
-            self.mj_model.vis.global_.offwidth = max(self.mj_model.vis.global_.offwidth, width)
-            self.mj_model.vis.global_.offheight = max(self.mj_model.vis.global_.offheight,
-                                                      height)
-            try:
-                cache[(width, height)] = mujoco.Renderer(self.mj_model, height, width)
-            except Exception as err:  # noqa: BLE001 - any GL failure: one clear line
-                raise RuntimeError(render_backend_error(err)) from None
-            atexit.register(cache[(width, height)].close)  # before the GL library unloads
-        return cache[(width, height)]
-
-
-RENDER_CAMERAS = ("topdown", "chase", "depth")
-_GL_LIBRARIES = {"egl": "libEGL (Debian: apt-get install libegl1 libgl1)",
-                 "osmesa": "libOSMesa (Debian: apt-get install libosmesa6)",
-                 "glfw": "a display and GLFW"}
-
-
-def render_backend_error(err: Exception) -> str:
-    """One-line message for a renderer that cannot start: the backend and the library needed."""
-    backend = os.environ.get("MUJOCO_GL", "glfw").lower()
-    need = _GL_LIBRARIES.get(backend, f"the OpenGL backend {backend!r}")
-    return (f"env.render(): MuJoCo's {backend!r} renderer failed ({type(err).__name__}: "
-            f"{str(err).splitlines()[0] if str(err) else ''}); it needs {need}, or set "
-            f"MUJOCO_GL to another backend (egl, osmesa)")
+        return render.frame(self, state, width, height, camera, distance)
 
 
 def make(name: str, mapper=None, **overrides) -> Env:

@@ -9,7 +9,7 @@ returns, actor + critic Adam steps), after compilation, on whatever device JAX p
   python experiments/bench_train.py --devices 1,2,4,8          # data-parallel scaling (GPUs)
   python experiments/bench_train.py --quick --simulate-cpu-devices 4 --devices 1,2,4  # CPU
 
-Target (issue 4) on one H100: >= 300,000 env-steps/s for Bayes and Bayes/DET <= 2.0.
+Goal on one H100: >= 300,000 env-steps/s for Bayes and Bayes/DET <= 2.0.
 """
 
 from __future__ import annotations
@@ -37,12 +37,13 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from _repo_path import REPO  # noqa: E402  (repo root on sys.path)
 
-from bac import a2c, config, parallel, runner  # noqa: E402
+from bac import build, config, parallel, runner  # noqa: E402
+from bac.rl import a2c  # noqa: E402
 
 
 def bench_one(cfg: config.Config, updates: int, repeats: int) -> dict:
     """Compile + time ``repeats`` chunks of ``updates`` updates; returns timings."""
-    comp = runner.build(cfg)
+    comp = build.build(cfg)
     trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
     # The trainer's own sharded chunk: envs split over train.devices devices (0 = all).
     mesh = parallel.make_mesh(cfg.train.devices, cfg.train.num_envs)

@@ -12,7 +12,7 @@ mean-field errors); "live" lets every weight sample use its own batch statistics
 network the posterior actually defines). Levels are posterior variances σ² (ρ = softplus⁻¹(σ²));
 "authors" means ρ = −6.9 (σ² ≈ 1e-3). ``--softmax`` lists the softmax moment approximations to
 compare against the same Monte Carlo draws: "taylor" (the paper's first order) and "mean_field"
-(``bac.gaussian.softmax_mean_field``, variances bounded by p(1 − p)).
+(``bac.core.gaussian.softmax_mean_field``, variances bounded by p(1 − p)).
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bac import gaussian, networks, variational
+from bac.core import gaussian, variational
+from bac.rl import networks
 
 
 def parse_args(argv=None):
@@ -71,7 +72,7 @@ def monte_carlo(cfg, params, obs, key, samples, chunk, bn_stats):
     def chunk_moments(keys):
         def one(k):
             w = variational.sample(k, params)
-            return networks.actor_forward(cfg, w, obs, bayes=False, bn_stats=bn_stats)[0]
+            return networks.actor_forward(cfg, w, obs, bn_stats=bn_stats)[0]
 
         probs = jax.lax.map(one, keys)  # sequential: vmap over weights makes grouped convs
         return probs.sum(0), (probs * probs).sum(0)
@@ -109,7 +110,7 @@ def main(argv=None) -> int:
         var_w = float(jax.nn.softplus(rho))
         props = {}
         for v, net in nets.items():
-            p, cov, stats = networks.actor_forward(net.config, params, obs, bayes=True,
+            p, cov, stats = networks.actor_forward(net.config, params, obs,
                                                    return_bn_stats=True)
             props[v] = (np.asarray(p, np.float64),
                         np.asarray(jnp.diagonal(cov, axis1=1, axis2=2), np.float64))

@@ -27,7 +27,9 @@ import jax.numpy as jnp
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bac import a2c, config, runner  # noqa: E402
+from bac import build, config  # noqa: E402
+from bac.rl import a2c  # noqa: E402
+from bac.rl import rollout as rollout_mod  # noqa: E402
 
 
 def _time(fn, *args, repeats: int = 5) -> tuple[float, float]:
@@ -44,11 +46,11 @@ def _time(fn, *args, repeats: int = 5) -> tuple[float, float]:
 
 
 def parts(cfg: config.Config, repeats: int) -> dict:
-    comp = runner.build(cfg)
+    comp = build.build(cfg)
     trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
     ts = jax.jit(trainer.init)(jax.random.PRNGKey(0))
     a = cfg.agent
-    rollout = a2c.make_rollout(cfg, comp.env, comp.actor, comp.critic)
+    rollout = rollout_mod.make_rollout(cfg, comp.env, comp.actor, comp.critic)
     step_envs = jax.vmap(comp.env.step)
     n, t_len = cfg.train.num_envs, a.rollout_steps
 
@@ -70,18 +72,20 @@ def parts(cfg: config.Config, repeats: int) -> dict:
     out = {"rollout": {"first_call_s": first, "median_s": med}}
     _, _, traj = roll(*roll_args)
     flat_obs = traj.obs.reshape((-1,) + traj.obs.shape[2:])
-    flat_act = traj.action.reshape(-1)
     targets = jnp.zeros(flat_obs.shape[0], jnp.float32)
-    adv = jnp.ones(flat_obs.shape[0], jnp.float32)
+    adv = jnp.ones(traj.action.shape, jnp.float32)
+    critic_loss = a2c.make_critic_loss(cfg, comp.critic)
+    actor_grads = a2c.make_actor_grads(cfg, comp.actor)
 
     @jax.jit
     def critic_grad(params):
-        return jax.value_and_grad(lambda p: a2c.critic_loss(cfg, comp.critic, p, flat_obs,
-                                                            targets), has_aux=True)(params)
+        return jax.value_and_grad(lambda p: critic_loss(p, flat_obs, targets, jnp.float32(0.0)),
+                                  has_aux=True)(params)
 
     @jax.jit
     def actor_grad(params, key):
-        return a2c.actor_grads(cfg, comp.actor, params, flat_obs, flat_act, adv, key)
+        del key
+        return actor_grads(params, traj.obs, traj.action, adv, jnp.float32(0.0))
 
     update = jax.jit(trainer.update)
     for name, fn, args in (

@@ -4,7 +4,8 @@ import jax
 import numpy as np
 import pytest
 
-from bac import config, networks, runner
+from bac import build, config
+from bac.rl import networks
 
 
 def _count(tree) -> int:
@@ -13,7 +14,7 @@ def _count(tree) -> int:
 
 def test_narrow_critic_has_the_parameters_counted_by_hand():
     cfg = config.from_dict({"agent": {"critic_channels": [8, 16, 16], "critic_hidden": [64]}})
-    _, critic = runner.build_networks(cfg)
+    _, critic = build.build_networks(cfg)
     params = critic.init(jax.random.PRNGKey(0))
     # 32 -> (32-4)/2+1 = 15 -> (15-4)/2+1 = 6 -> (6-3)/2+1 = 2 -> 2x2 max-pool -> 1x1x16
     convs = (4 * 4 * 1 * 8 + 8) + (4 * 4 * 8 * 16 + 16) + (3 * 3 * 16 * 16 + 16)
@@ -24,7 +25,7 @@ def test_narrow_critic_has_the_parameters_counted_by_hand():
 
 
 def test_default_critic_is_the_authors():
-    _, critic = runner.build_networks(config.from_dict({}))
+    _, critic = build.build_networks(config.from_dict({}))
     params = critic.init(jax.random.PRNGKey(0))
     convs = (4 * 4 * 1 * 32 + 32) + (4 * 4 * 32 * 64 + 64) + (3 * 3 * 64 * 64 + 64)
     dense = (64 * 400 + 400) + (400 * 200 + 200) + (200 * 1 + 1)

@@ -1,4 +1,4 @@
-"""bac.perturb: noise statistics, SNR, attack losses, FGSM and PGD against independent references.
+"""bac.rl.perturb: noise statistics, SNR, attack losses, FGSM and PGD against references.
 
 Every jitted function sees one batch shape ([16, 32, 32, 1]) so it compiles once per file.
 """
@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bac import networks, perturb, stats
+from bac.eval import stats
+from bac.rl import networks, perturb
 
 # Narrow actors: same layouts and moment propagation as the real ones, cheap to compile.
 CHANNELS = [4, 4, 4, 4, 8, 8, 8, 8, 8, 8]
@@ -87,7 +88,6 @@ def test_snr_matches_numpy():
     x = rng.uniform(0, 1, (8, 32, 32, 1)).astype(np.float32)
     n = rng.normal(0, 0.1, x.shape).astype(np.float32)
     want = 10 * np.log10(np.sum(x.astype(np.float64) ** 2) / np.sum(n.astype(np.float64) ** 2))
-    assert float(perturb.snr_db(jnp.asarray(x), jnp.asarray(n))) == pytest.approx(want, abs=1e-4)
     sx, sn = np.sum(x.astype(np.float64) ** 2), np.sum(n.astype(np.float64) ** 2)
     got = stats.snr_db(float(sx), float(sn))
     assert got == pytest.approx(want, abs=1e-9)

@@ -11,13 +11,15 @@ import pytest
 from _trainer_run import short_run
 
 import bac
-from bac import a2c, config
+from bac import config
+from bac.rl import a2c
+from envs.contract import EnvContract
 
 # ------------------------------------------------------------------------------ a tiny fake env
 
 
 @dataclasses.dataclass(frozen=True)
-class CoinEnv:
+class CoinEnv(EnvContract):
     """1-D toy with the envs API: action 0 pays +1, others -0.1; episodes end after 5 steps
     (truncation) or when a coin flip with p=0.05 says so (termination)."""
 
@@ -48,7 +50,7 @@ class CoinEnv:
 
 @dataclasses.dataclass(frozen=True)
 class LinearNet:
-    """Linear actor/critic on the mean pixel, with the bac.networks Network API."""
+    """Linear actor/critic on the mean pixel, with the bac.rl.networks Network API."""
 
     out: int
 
@@ -162,13 +164,13 @@ def test_run_directory_contents():
 def test_seeds_write_one_run_dir_each_and_resume_in_process(tmp_path):
     """train.seeds = 2 with the toy env: one run dir per seed; stopping after 10 updates and
     resuming gives the same final parameters as an uninterrupted run."""
-    from bac import runner
+    from bac import build, runner
 
     sets = ["agent.kind=det", "train.num_envs=4", "agent.rollout_steps=5",
             "train.total_env_steps=400", "train.seeds=2", "train.seed=7",
             "train.checkpoint_every_updates=5", "log.every_updates=5", "log.segment_updates=10"]
     cfg = config.load(None, sets)
-    comp = runner.Components(CoinEnv(), LinearNet(3), LinearNet(1))
+    comp = build.Components(CoinEnv(), LinearNet(3), LinearNet(1))
     full = runner.train(cfg, tmp_path / "full", components=comp, quiet=True)
     part = runner.train(cfg, tmp_path / "part", components=comp, quiet=True,
                         stop_after_updates=10)
@@ -200,8 +202,8 @@ def test_actor_microbatches_average_to_the_full_batch_gradient():
     action = jax.random.randint(jax.random.PRNGKey(2), (4, 5), 0, 3)
     adv = jax.random.normal(jax.random.PRNGKey(3), (4, 5))
     coef = jnp.float32(0.0)
-    (l1, _), g1 = a2c.actor_grads(cfg1, net, params, obs, action, adv, coef)
-    (l2, _), g2 = a2c.actor_grads(cfg2, net, params, obs, action, adv, coef)
+    (l1, _), g1 = a2c.make_actor_grads(cfg1, net)(params, obs, action, adv, coef)
+    (l2, _), g2 = a2c.make_actor_grads(cfg2, net)(params, obs, action, adv, coef)
     assert float(l1) == pytest.approx(float(l2), rel=1e-5)
     for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
