@@ -46,7 +46,12 @@ SCALES = {
         "seeds": 5, "num_envs": 512, "steps_per_seed": 6_029_312,  # 736 updates of 512 x 16
         "checkpoint_every_updates": 46, "log_every_updates": 23, "budget_s": 480,
         "train_sets": ["agent.actor_microbatches=1"],
-        "eval_sets": ["eval.episodes=200", "eval.max_steps=1000", "eval.seeds=1"],
+        # the paper's sweep, stated here so that the CPU default's levels can differ
+        "eval_sets": ["eval.episodes=200", "eval.max_steps=1000", "eval.seeds=1",
+                      'eval.noise_space="metres"',
+                      "eval.gaussian_sigmas=[0.0,1e-4,1e-3,0.1,0.2,0.3,0.4,0.5]",
+                      "eval.fgsm_epsilons=[1e-4,1e-3,0.01,0.05,0.1,0.2]",
+                      "eval.pgd_epsilons=[0.01,0.05,0.1,0.2]", "eval.pgd_steps=5"],
     },
     # CPU: the same stages at toy size, to prove the stages, the resume and the report.
     "cpu": {
