@@ -3,9 +3,9 @@
 # machine (so it survives the end of this call), and this call polls it, packing what must
 # come back into $OUT. Run it again in the next call (within the machine's idle window) to keep
 # polling; it never starts a second pipeline while one is running.
-#   bash experiments/reproduce_device.sh OUTDIR POLL_SECONDS
+#   bash experiments/reproduce_device.sh OUTDIR POLL_SECONDS [SCALE]   (SCALE: gpu | gpu-short)
 set -u
-out=${1:?output directory}; poll=${2:-540}
+out=${1:?output directory}; poll=${2:-540}; scale=${3:-gpu}
 if [ ! -d /tmp/site/mujoco ]; then
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --find-links .whl \
     --target /tmp/site mujoco==4.0.1 mujoco-core==4.0.1 mujoco-mjx==3.17.0 trimesh glfw \
@@ -17,9 +17,9 @@ pidf="$out/pipeline.pid"
 if ! { [ -f "$pidf" ] && kill -0 "$(cat "$pidf")" 2>/dev/null; }; then
   if [ ! -f "$out/pipeline.done" ]; then
     setsid nohup bash -c "
-      bash experiments/reproduce.sh train-all '$out' --budget-s 1500
-      bash experiments/reproduce.sh eval '$out' --budget-s 1200
-      bash experiments/reproduce.sh report '$out'
+      bash experiments/reproduce.sh train-all '$out' --scale $scale --budget-s 1500
+      bash experiments/reproduce.sh eval '$out' --scale $scale --budget-s 1200
+      bash experiments/reproduce.sh report '$out' --scale $scale
       touch '$out/pipeline.done'" > "$out/pipeline.log" 2>&1 < /dev/null &
     echo $! > "$pidf"
     echo "pipeline started: pid $(cat "$pidf")"
