@@ -317,6 +317,12 @@ def test_verdict_follows_the_numbers():
     res[3] = _fake("det", "gaussian", 0.5, base - 1 + np.sin(np.arange(40)))
     assert ev.verdict(ev.summarise(res), ev.compare_models(res)).startswith(
         "The evidence does not show")
+    assert "raised" not in ev.verdict(rows, comp)
+    # DET gains 8 under noise (a negative drop), Bayes does not move: the verdict says so
+    res[3] = _fake("det", "gaussian", 0.5, base + 8)
+    text = ev.verdict(ev.summarise(res), ev.compare_models(res))
+    assert text.startswith("Bayes degrades more than DET")
+    assert "raised DET's mean reward" in text and "Bayes and" not in text
 
 
 def test_settings_reject_bad_values():

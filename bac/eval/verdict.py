@@ -306,8 +306,18 @@ def _robustness(rows: Sequence[dict], comparisons: Sequence[dict]) -> str:
         f"{fmt_level(worst['level'])} {unit} Bayes dropped by {f2(b['drop'])} ± "
         f"{f2(b['drop_ci95'])} and DET by {f2(d['drop'])} ± {f2(d['drop_ci95'])} "
         f"(mean reward {f2(b['mean_reward'])} ± {f2(b['ci95'])} vs "
-        f"{f2(d['mean_reward'])} ± {f2(d['ci95'])})."
+        f"{f2(d['mean_reward'])} ± {f2(d['ci95'])}){_gain_note(b, d)}."
     )
+
+
+def _gain_note(b: dict, d: dict) -> str:
+    """Flag a drop whose CI lies below zero: the perturbation raised that agent's reward, so
+    "degrades more/less" compares gains there, not losses."""
+    gained = [name for name, r in (("Bayes", b), ("DET", d)) if r["drop"] + r["drop_ci95"] < 0]
+    if not gained:
+        return ""
+    return (f"; there the perturbation raised {' and '.join(gained)}'s mean reward (a negative "
+            f"drop is a gain)")
 
 
 def fmt2(x: float) -> str:
