@@ -53,13 +53,13 @@ SCALES = {
                       "eval.fgsm_epsilons=[1e-4,1e-3,0.01,0.05,0.1,0.2]",
                       "eval.pgd_epsilons=[0.01,0.05,0.1,0.2]", "eval.pgd_steps=5"],
     },
-    # What fits one 10-minute device call when the lease is short: 3 seeds, half the steps,
-    # 100 episodes per level (the same eval levels as "gpu").
+    # What fits one 10-minute device call when the lease is short: 3 seeds, a third of the
+    # steps, 50 episodes per level (the same eval levels as "gpu").
     "gpu-short": {
-        "seeds": 3, "num_envs": 512, "steps_per_seed": 3_014_656,  # 368 updates of 512 x 16
+        "seeds": 3, "num_envs": 512, "steps_per_seed": 2_015_232,  # 246 updates of 512 x 16
         "checkpoint_every_updates": 46, "log_every_updates": 23, "budget_s": 300,
         "train_sets": ["agent.actor_microbatches=1"],
-        "eval_sets": ["eval.episodes=100", "eval.max_steps=1000", "eval.seeds=1",
+        "eval_sets": ["eval.episodes=50", "eval.max_steps=1000", "eval.seeds=1",
                       'eval.noise_space="metres"',
                       "eval.gaussian_sigmas=[0.0,1e-4,1e-3,0.1,0.2,0.3,0.4,0.5]",
                       "eval.fgsm_epsilons=[1e-4,1e-3,0.01,0.05,0.1,0.2]",
