@@ -125,9 +125,10 @@ def test_dense_cov_closed_form(per_unit):
 
 
 CONV_CASES = [
-    # (H, W, C, O, k, stride, padding, per_kernel, fuse)
+    # (H, W, C, O, k, stride, padding, per_kernel, fuse: True = grouped, False = none, or a name)
     (7, 6, 3, 4, 3, 1, "SAME", True, True),
     (7, 6, 3, 4, 3, 1, "SAME", True, False),
+    (8, 7, 2, 3, 3, 2, "VALID", True, "block"),
     (8, 8, 2, 3, 5, 1, "VALID", True, True),
     (9, 7, 2, 3, 3, 2, "SAME", False, True),
     (9, 7, 2, 3, 4, 2, "VALID", False, False),

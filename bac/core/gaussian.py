@@ -4,14 +4,20 @@ Every function maps the first two moments of its input to those of its output, a
 and inputs are independent Gaussians with elementwise (diagonal) variances. Nonlinearities use a
 first-order Taylor expansion: mu_z = f(mu_x), var_z = var_x * f'(mu_x)**2.
 
-Conventions: images are NHWC, conv kernels HWIO. A variance argument may be ``None``, meaning
+Conventions: images are NHWC, conv kernels HWIO, stated in every convolution's
+``dimension_numbers`` (no transposes in the program). A variance argument may be ``None``, meaning
 exactly zero (a deterministic input); this skips work rather than multiplying by zeros. ``w_var``
 broadcasts against ``w_mean``: per weight (same shape) or per output kernel/unit (size 1 on every
 axis but the last), the latter taking a cheaper path. This module knows nothing of RL.
+
+Precision: ``compute_dtype`` (conv2d, dense, dense_cov) is the operand dtype of their
+convolutions and matrix products only (``bac.core.linear``); every other step here stays in the
+inputs' dtype. None computes everything in the inputs' dtype.
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 
 import jax
@@ -19,8 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from bac.core import linear
+
 Padding = str | Sequence[tuple[int, int]]
-_DIMS = ("NHWC", "HWIO", "NHWC")
 
 
 def _is_per_output(w_var: jax.Array, w_ndim: int) -> bool:
@@ -37,35 +44,37 @@ def _per_output_vector(w_var: jax.Array) -> jax.Array:
 # ----------------------------------------------------------------------------- dense
 
 
-def dense(x_mean, x_var, w_mean, w_var=None):
+def dense(x_mean, x_var, w_mean, w_var=None, compute_dtype=None):
     """Fully connected layer, diagonal in -> diagonal out.
 
     Args:
       x_mean, x_var: [..., n_in] (x_var may be None).
       w_mean: [n_in, n_out]; w_var broadcastable to it ([n_out] or [1, n_out]: per unit), or
         None for deterministic weights.
+      compute_dtype: operand dtype of the matrix products (module docstring); None = inputs'.
     Returns:
       (mean, var), each [..., n_out] (var None when both variances are None):
       mean = x̄ W̄,  var = v_x W̄² + v_x v_W + x̄² v_W  (summed over n_in).
     """
-    mean = x_mean @ w_mean
+    mm = functools.partial(linear.matmul, compute_dtype=compute_dtype)
+    mean = mm(x_mean, w_mean)
     if w_var is None:
-        return mean, (None if x_var is None else x_var @ (w_mean * w_mean))
+        return mean, (None if x_var is None else mm(x_var, w_mean * w_mean))
     sq = x_mean * x_mean if x_var is None else x_mean * x_mean + x_var
     if _is_per_output(w_var, 2):
         # sum_i (x̄_i² + v_i) σ_j²: one reduction instead of a matmul with a rank-1 matrix.
         var = jnp.sum(sq, axis=-1, keepdims=True) * _per_output_vector(w_var)
         if x_var is not None:
-            var = var + x_var @ (w_mean * w_mean)
+            var = var + mm(x_var, w_mean * w_mean)
     else:
         w_var = jnp.broadcast_to(w_var, w_mean.shape)
-        var = sq @ w_var
+        var = mm(sq, w_var)
         if x_var is not None:
-            var = var + x_var @ (w_mean * w_mean)
+            var = var + mm(x_var, w_mean * w_mean)
     return mean, var
 
 
-def dense_cov(x_mean, x_var, w_mean, w_var):
+def dense_cov(x_mean, x_var, w_mean, w_var, compute_dtype=None):
     """Fully connected layer, diagonal in -> full output covariance.
 
     Outputs share the input, so they are correlated through it; different weights are
@@ -75,18 +84,23 @@ def dense_cov(x_mean, x_var, w_mean, w_var):
     Args:
       x_mean, x_var: [..., n_in] (x_var may be None).
       w_mean: [n_in, n_out]; w_var broadcastable to it.
+      compute_dtype: operand dtype of the matrix products (module docstring); None = inputs'.
     Returns:
       (mean [..., n_out], cov [..., n_out, n_out]).
     """
-    mean = x_mean @ w_mean
+    mm = functools.partial(linear.matmul, compute_dtype=compute_dtype)
+    n_in, n_out = w_mean.shape
+    mean = mm(x_mean, w_mean)
     sq = x_mean * x_mean if x_var is None else x_mean * x_mean + x_var
     if _is_per_output(w_var, 2):
         diag = jnp.sum(sq, axis=-1, keepdims=True) * _per_output_vector(w_var)
     else:
-        diag = sq @ jnp.broadcast_to(w_var, w_mean.shape)
-    cov = diag[..., :, None] * jnp.eye(w_mean.shape[-1], dtype=diag.dtype)
+        diag = mm(sq, jnp.broadcast_to(w_var, w_mean.shape))
+    cov = diag[..., :, None] * jnp.eye(n_out, dtype=diag.dtype)
     if x_var is not None:
-        cov = cov + jnp.einsum("...i,ij,ik->...jk", x_var, w_mean, w_mean)
+        # Σ_i v_i W̄_ij W̄_ik as one matrix product with the n_out² columns W̄_ij W̄_ik.
+        outer = (w_mean[:, :, None] * w_mean[:, None, :]).reshape(n_in, n_out * n_out)
+        cov = cov + mm(x_var, outer).reshape(x_var.shape[:-1] + (n_out, n_out))
     return mean, cov
 
 
@@ -104,12 +118,6 @@ def _pads(in_hw, kernel_hw, strides, padding: Padding) -> list[tuple[int, int]]:
     return [(int(lo), int(hi)) for lo, hi in padding]
 
 
-def _conv(x, w, strides, pads, groups=1):
-    return lax.conv_general_dilated(
-        x, w, strides, pads, dimension_numbers=_DIMS, feature_group_count=groups
-    )
-
-
 def box_sum(s, kernel_hw, strides, padding: Padding):
     """Sum of ``s`` [B, H, W] over every conv window (zero padding): a box filter."""
     pads = _pads(s.shape[1:3], kernel_hw, strides, padding)
@@ -118,7 +126,8 @@ def box_sum(s, kernel_hw, strides, padding: Padding):
     )
 
 
-def conv2d(x_mean, x_var, w_mean, w_var=None, stride=1, padding: Padding = "SAME", fuse=False):
+def conv2d(x_mean, x_var, w_mean, w_var=None, stride=1, padding: Padding = "SAME", fuse="none",
+           compute_dtype=None):
     """2-D convolution (cross-correlation), diagonal in -> diagonal out.
 
     Per output position i and kernel k with input patch g:
@@ -132,45 +141,41 @@ def conv2d(x_mean, x_var, w_mean, w_var=None, stride=1, padding: Padding = "SAME
       w_mean: [kh, kw, C, O]; w_var broadcastable to it (per weight, or [O] / [1,1,1,O]), or
         None for deterministic weights (var is then None too when x_var is None).
       stride: int or (sh, sw). padding: "SAME", "VALID" or [(lo, hi), (lo, hi)].
-      fuse: compute the mean and the W̄² variance term in one grouped conv (2 groups) instead
-        of two convs. Off by default: XLA:CPU's grouped-conv gradient is ~3× slower than two
-        plain convs; experiments/bench_networks.py measures both on the target device.
+      fuse: how the mean conv Σ M x̄ and the variance conv Σ M² v are computed when both exist
+        (per-kernel variance, x_var given): "none" two convs; "grouped" one grouped conv (2
+        groups) over [x̄ | v]; "block" one plain conv over the 2C channels [x̄, v] with the
+        block-diagonal kernel [[M, 0], [0, M²]] (twice the MACs, ungrouped kernels). All three
+        compute the same sums (zero blocks add exact zeros); experiments/bench_networks.py
+        measures them (XLA:CPU's grouped-conv gradient is ~3× slower than two plain convs).
+        True / False mean "grouped" / "none".
+      compute_dtype: operand dtype of the convolutions (module docstring); None = inputs'.
     Returns:
       (mean, var), each [B, H', W', O].
     """
+    linear.fuse_mode(fuse)  # checked even where it does not apply
+    conv = functools.partial(linear.conv, compute_dtype=compute_dtype)
     kh, kw = w_mean.shape[:2]
     strides = _as_tuple2(stride)
     pads = _pads(x_mean.shape[1:3], (kh, kw), strides, padding)
     if w_var is None:
-        mean = _conv(x_mean, w_mean, strides, pads)
-        return mean, (None if x_var is None else _conv(x_var, w_mean * w_mean, strides, pads))
+        mean = conv(x_mean, w_mean, strides, pads)
+        return mean, (None if x_var is None else conv(x_var, w_mean * w_mean, strides, pads))
     sq = x_mean * x_mean if x_var is None else x_mean * x_mean + x_var
     if not _is_per_output(w_var, 4):
         w_var = jnp.broadcast_to(w_var, w_mean.shape)
-        mean = _conv(x_mean, w_mean, strides, pads)
+        mean = conv(x_mean, w_mean, strides, pads)
         if x_var is None:
-            return mean, _conv(x_mean * x_mean, w_var, strides, pads)
+            return mean, conv(x_mean * x_mean, w_var, strides, pads)
         stacked_x = jnp.concatenate([x_var, sq], axis=-1)
         stacked_w = jnp.concatenate([w_mean * w_mean, w_var], axis=2)
-        return mean, _conv(stacked_x, stacked_w, strides, pads)
+        return mean, conv(stacked_x, stacked_w, strides, pads)
 
     sigma2 = _per_output_vector(w_var)
     box = box_sum(jnp.sum(sq, axis=-1), (kh, kw), strides, pads)[..., None]
     if x_var is None:
-        return _conv(x_mean, w_mean, strides, pads), sigma2 * box
-    if fuse:
-        both = _conv(
-            jnp.concatenate([x_mean, x_var], axis=-1),
-            jnp.concatenate([w_mean, w_mean * w_mean], axis=-1),
-            strides,
-            pads,
-            groups=2,
-        )
-        n_out = w_mean.shape[-1]
-        mean, var_w = both[..., :n_out], both[..., n_out:]
-    else:
-        mean = _conv(x_mean, w_mean, strides, pads)
-        var_w = _conv(x_var, w_mean * w_mean, strides, pads)
+        return conv(x_mean, w_mean, strides, pads), sigma2 * box
+    mean, var_w = linear.mean_and_var_conv(x_mean, x_var, w_mean, strides, pads, fuse,
+                                           compute_dtype)
     return mean, var_w + sigma2 * box
 
 

@@ -1,0 +1,118 @@
+"""The linear maps of moment propagation — matrix products and NHWC convolutions — at a chosen
+operand precision, and the mean/variance convolution pair of a Bayesian conv, fused or not.
+
+Precision (``compute_dtype``): the dtype of the operands of a product only; ``None`` computes in
+the inputs' own dtype (no casts). With ``jnp.bfloat16`` the operands are rounded to bfloat16 (8
+significant bits; float32's exponent range, so variances of 1e-30 … 1e30 stay representable),
+the products accumulate into a float32 result (``preferred_element_type``), and the gradients are
+computed from bfloat16 operands as well (``_lowp``). Callers keep every other quantity (squares,
+sums of variances, nonlinearities, batch norm, softmax moments, losses) in float32.
+
+Layout: every convolution is NHWC × HWIO → NHWC, stated in its ``dimension_numbers``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+DIMS = ("NHWC", "HWIO", "NHWC")
+FUSE_MODES = ("none", "grouped", "block")
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 3))
+def _lowp(op, a, b, dtype):
+    """``op(a, b)`` (bilinear: a conv or a matmul) on ``dtype`` operands, float32 result.
+
+    Forward: a and b rounded to ``dtype``, products accumulated in float32
+    (``preferred_element_type``). Backward: JAX's own transpose of a mixed-precision op promotes
+    the bfloat16 operand to the float32 cotangent's dtype (float32 / TF32 kernels for the weight
+    and input gradients, the most expensive convolutions of a training step), so the backward
+    here is the vjp of ``op`` with every operand — the cotangent too — in ``dtype`` (XLA:GPU and
+    cuDNN accumulate bfloat16 products in float32; the gradients are rounded to bfloat16 once,
+    then cast back to a's and b's dtypes). The residuals kept are the ``dtype`` operands.
+    """
+    return op(a.astype(dtype), b.astype(dtype), preferred_element_type=jnp.float32)
+
+
+def _lowp_fwd(op, a, b, dtype):
+    a_low, b_low = a.astype(dtype), b.astype(dtype)
+    out = op(a_low, b_low, preferred_element_type=jnp.float32)
+    # Zero-size arrays carry a's and b's dtypes to the backward pass.
+    return out, (a_low, b_low, jnp.zeros((0,), a.dtype), jnp.zeros((0,), b.dtype))
+
+
+def _lowp_bwd(op, dtype, res, g):
+    a_low, b_low, a_proto, b_proto = res
+    _, vjp = jax.vjp(op, a_low, b_low)
+    da, db = vjp(g.astype(dtype))
+    return da.astype(a_proto.dtype), db.astype(b_proto.dtype)
+
+
+_lowp.defvjp(_lowp_fwd, _lowp_bwd)
+
+
+def _matmul_op(a, b, preferred_element_type=None):
+    return jnp.matmul(a, b, preferred_element_type=preferred_element_type)
+
+
+def matmul(a, b, compute_dtype=None):
+    """``a @ b`` ([..., n] @ [n, m]); with ``compute_dtype``: its operands, float32 result."""
+    if compute_dtype is None:
+        return a @ b
+    return _lowp(_matmul_op, a, b, jnp.dtype(compute_dtype))
+
+
+def _conv_op(x, w, strides, pads, groups, preferred_element_type=None):
+    return lax.conv_general_dilated(
+        x, w, strides, pads, dimension_numbers=DIMS, feature_group_count=groups,
+        preferred_element_type=preferred_element_type)
+
+
+def conv(x, w, strides, pads, groups=1, compute_dtype=None):
+    """x [B, H, W, C] * w [kh, kw, C/groups, O] -> [B, H', W', O] (explicit (lo, hi) pads);
+    with ``compute_dtype``: its operands, float32 result."""
+    strides = tuple(int(s) for s in strides)
+    pads = tuple((int(lo), int(hi)) for lo, hi in pads)
+    if compute_dtype is None:
+        return _conv_op(x, w, strides, pads, groups)
+    op = functools.partial(_conv_op, strides=strides, pads=pads, groups=groups)
+    return _lowp(op, x, w, jnp.dtype(compute_dtype))
+
+
+def fuse_mode(fuse) -> str:
+    """A ``FUSE_MODES`` name (True / False, the former flag, mean "grouped" / "none")."""
+    if fuse is True or fuse is False:
+        return "grouped" if fuse else "none"
+    if fuse not in FUSE_MODES:
+        raise ValueError(f"fuse: must be one of {FUSE_MODES}, got {fuse!r}")
+    return fuse
+
+
+def mean_and_var_conv(x_mean, x_var, w_mean, strides, pads, fuse="none", compute_dtype=None):
+    """(x̄ * M, v * M²), each [B, H', W', O]: the two convolutions of a Bayesian conv layer.
+
+    fuse: "none" two convs; "grouped" one grouped conv (2 groups) of [x̄ | v] with [M | M²];
+    "block" one ungrouped conv of the 2C channels [x̄, v] with the block-diagonal kernel
+    [[M, 0], [0, M²]] [kh, kw, 2C, 2O] (twice the MACs; plain kernels). The zero blocks add
+    exact zeros, so all three compute the same sums (up to the order XLA sums them in).
+    """
+    mode = fuse_mode(fuse)
+    w_sq = w_mean * w_mean
+    if mode == "none":
+        return (conv(x_mean, w_mean, strides, pads, compute_dtype=compute_dtype),
+                conv(x_var, w_sq, strides, pads, compute_dtype=compute_dtype))
+    n_out = w_mean.shape[-1]
+    x = jnp.concatenate([x_mean, x_var], axis=-1)
+    if mode == "grouped":
+        w = jnp.concatenate([w_mean, w_sq], axis=-1)
+        both = conv(x, w, strides, pads, groups=2, compute_dtype=compute_dtype)
+    else:
+        zero = jnp.zeros_like(w_mean)
+        w = jnp.concatenate([jnp.concatenate([w_mean, zero], axis=-1),
+                             jnp.concatenate([zero, w_sq], axis=-1)], axis=2)
+        both = conv(x, w, strides, pads, compute_dtype=compute_dtype)
+    return both[..., :n_out], both[..., n_out:]
