@@ -51,13 +51,14 @@ def build_env(cfg: Config):
 def build_networks(cfg: Config):
     """(actor, critic) networks for ``cfg.agent``."""
     a = cfg.agent
+    speed = {"compute_dtype": a.compute_dtype, "fuse": a.conv_fusion}  # bound here, once
     opts = {"batch_norm": a.actor_batch_norm, "mean_std": a.actor_init_std,
-            "rho_init": a.actor_rho_init, "softmax": a.softmax_moments}
+            "rho_init": a.actor_rho_init, "softmax": a.softmax_moments, **speed}
     if a.actor_channels:
         opts["channels"] = a.actor_channels
     try:
         actor = networks.make_actor(kind=a.kind, layout=a.actor_layout, **opts)
-        critic_opts = {"channels": a.critic_channels or None}
+        critic_opts = {"channels": a.critic_channels or None, **speed}
         if a.critic_hidden:
             critic_opts["hidden"] = tuple(a.critic_hidden)
         critic = networks.make_critic(kind=a.critic_kind, **critic_opts)

@@ -63,6 +63,13 @@ class AgentConfig:
     actor_rho_init: float = _spec(-6.9, doc="initial rho (variance softplus(rho)) of Bayes layers")
     actor_microbatches: int = _spec(1, lo=1, doc="split the update's T rollout steps into this "
                                     "many gradient-accumulated parts (memory); must divide T")
+    compute_dtype: str = _spec("float32", choices=("float32", "bfloat16"),
+                               doc="operands of the actor's and critic's convs and dense "
+                               "products (float32 accumulation); variances, softmax, losses, "
+                               "parameters and optimiser stay float32")
+    conv_fusion: str = _spec("none", choices=("none", "grouped", "block"),
+                             doc="Bayes convs: mean and variance as two convs, one grouped "
+                             "conv, or one conv with a block-diagonal kernel (same sums)")
     softmax_moments: str = _spec("taylor", choices=("taylor", "mean_field"),
                                  doc="Bayes actor softmax moments: first-order (paper) or "
                                  "mean-field (variances bounded by p(1-p))")

@@ -19,6 +19,12 @@ Critics return (value_mean [B], value_var [B]): "det" is the authors' critic (32
 default: 32→15→6→2→1); "bayes" is the same layout with Bayesian weights (per-unit variance) and
 deterministic biases.
 
+Speed options (``agent.compute_dtype``, ``agent.conv_fusion``; both configs): ``compute_dtype``
+"bfloat16" gives every conv and dense product of either network bfloat16 operands with float32
+accumulation (``bac.core.linear``); the activations, variances, batch norm and softmax moments
+between them stay float32, and so do the parameters (cast at use). ``fuse`` picks how a Bayesian
+conv computes its mean and variance convs ("none" | "grouped" | "block", the same sums).
+
 Parameters: Bayesian layers are ``{"mean", "rho"}`` (see ``bac.core.variational``), deterministic
 layers ``{"w"}`` (critic: also ``"b"``); ``variational.sample(key, bayes_params)`` gives valid
 parameters for the deterministic network of the same config.
@@ -35,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bac.core import gaussian, variational
+from bac.core import gaussian, linear, variational
 
 OBS_SHAPE = (32, 32, 1)
 
@@ -64,8 +70,9 @@ class ActorConfig:
     variance: str = "kernel"  # "kernel" (per output kernel/unit) | "weight"
     mean_std: float = 0.05
     rho_init: float = -6.9
-    fuse: bool = False  # True: one grouped conv for the mean and the W̄² variance term
+    fuse: str = "none"  # mean and W̄² variance convs: "none" | "grouped" | "block" (linear.py)
     softmax: str = "taylor"  # moments of the softmax: a key of gaussian.SOFTMAX_MOMENTS
+    compute_dtype: str = "float32"  # conv / dense operands: "float32" | "bfloat16"
     obs_shape: tuple[int, int, int] = OBS_SHAPE
 
 
@@ -80,7 +87,8 @@ class CriticConfig:
     variance: str = "kernel"
     mean_std: float = 0.05
     rho_init: float = -6.9
-    fuse: bool = False
+    fuse: str = "none"
+    compute_dtype: str = "float32"
     obs_shape: tuple[int, int, int] = OBS_SHAPE
 
 
@@ -117,12 +125,20 @@ def _layout(name: str, channels=None) -> tuple[ConvSpec, ...]:
     )
 
 
+COMPUTE_DTYPES = {"float32": None, "bfloat16": jnp.bfloat16}
+"""``compute_dtype`` names -> the operand dtype given to bac.core.gaussian (None: the inputs')."""
+
+
 def _replace(cfg, opts: dict, what: str):
     names = {f.name for f in dataclasses.fields(cfg)}
     for k in opts:
         if k not in names:
             raise ValueError(f"{what}: unknown option {k!r}")
-    return dataclasses.replace(cfg, **opts)
+    cfg = dataclasses.replace(cfg, **opts)
+    if cfg.compute_dtype not in COMPUTE_DTYPES:
+        raise ValueError(f"compute_dtype: must be one of {tuple(COMPUTE_DTYPES)}, "
+                         f"got {cfg.compute_dtype!r}")
+    return dataclasses.replace(cfg, fuse=linear.fuse_mode(cfg.fuse))
 
 
 def _spatial_out(cfg) -> tuple[int, int]:
@@ -199,11 +215,13 @@ def actor_forward(cfg: ActorConfig, params, obs, *, key=None, train=False, bn_st
     """
     _check_obs(obs, cfg)
     keys = _layer_keys(key, train, len(cfg.convs))
+    cd = COMPUTE_DTYPES[cfg.compute_dtype]
     m, v = obs.astype(_weights(params["conv1"])[0].dtype), None
     used = []
     for i, s in enumerate(cfg.convs):
         w_mean, w_var = _weights(params[f"conv{i + 1}"])
-        m, v = gaussian.conv2d(m, v, w_mean, w_var, s.stride, s.padding, fuse=cfg.fuse)
+        m, v = gaussian.conv2d(m, v, w_mean, w_var, s.stride, s.padding, fuse=cfg.fuse,
+                               compute_dtype=cd)
         m, v = gaussian.activation(cfg.activation, m, v)
         if cfg.batch_norm:
             stats = gaussian.batch_stats(m) if bn_stats is None else bn_stats[i]
@@ -216,10 +234,11 @@ def actor_forward(cfg: ActorConfig, params, obs, *, key=None, train=False, bn_st
     m = m.reshape(m.shape[0], -1)
     w_mean, w_var = _weights(params["fc"])
     if w_var is None:  # deterministic: a plain softmax, zero covariance
-        p = jax.nn.softmax(m @ w_mean, axis=-1)
+        p = jax.nn.softmax(linear.matmul(m, w_mean, cd), axis=-1)
         out = (p, jnp.zeros(p.shape + p.shape[-1:], p.dtype))
     else:
-        logit_m, logit_cov = gaussian.dense_cov(m, v.reshape(v.shape[0], -1), w_mean, w_var)
+        logit_m, logit_cov = gaussian.dense_cov(m, v.reshape(v.shape[0], -1), w_mean, w_var,
+                                                compute_dtype=cd)
         out = gaussian.SOFTMAX_MOMENTS[cfg.softmax](logit_m, logit_cov)
     return (*out, used) if return_bn_stats else out
 
@@ -231,9 +250,11 @@ def make_actor(kind="bayes", layout="authors", **opts) -> Network:
       kind: "bayes" (moment propagation) or "det" (plain weights, zero covariance).
       layout: "authors" or "paper" (module docstring).
       **opts: ActorConfig fields (activation, batch_norm, bn_eps, variance, mean_std, rho_init,
-        fuse, softmax ("taylor": the paper's first-order moments; "mean_field": bounded
-        variances, ``gaussian.softmax_mean_field``), num_actions), plus ``channels``
-        (per-conv widths, e.g. narrower for tests).
+        fuse ("none" | "grouped" | "block": ``bac.core.linear.mean_and_var_conv``), softmax
+        ("taylor": the paper's first-order moments; "mean_field": bounded variances,
+        ``gaussian.softmax_mean_field``), compute_dtype ("float32" | "bfloat16": the operands
+        of every conv and dense product; variances, softmax and parameters stay float32),
+        num_actions), plus ``channels`` (per-conv widths, e.g. narrower for tests).
     """
     if kind not in ("bayes", "det"):
         raise ValueError(f"kind: must be 'bayes' or 'det', got {kind!r}")
@@ -294,10 +315,12 @@ def _init_critic(cfg: CriticConfig, bayes: bool, key):
 def critic_forward(cfg: CriticConfig, params, obs):
     """Critic forward pass: (value_mean [B], value_var [B]) (deterministic params: var zeros)."""
     _check_obs(obs, cfg)
+    cd = COMPUTE_DTYPES[cfg.compute_dtype]
     m, v = obs.astype(_weights(params["conv1"])[0].dtype), None
     for i, s in enumerate(cfg.convs):
         lay = params[f"conv{i + 1}"]
-        m, v = gaussian.conv2d(m, v, *_weights(lay), s.stride, s.padding, fuse=cfg.fuse)
+        m, v = gaussian.conv2d(m, v, *_weights(lay), s.stride, s.padding, fuse=cfg.fuse,
+                               compute_dtype=cd)
         m, v = gaussian.activation(cfg.activation, m + lay["b"], v)
     if cfg.pool:
         m, v = gaussian.max_pool(m, v, cfg.pool, cfg.pool, "VALID")
@@ -306,7 +329,7 @@ def critic_forward(cfg: CriticConfig, params, obs):
     n_dense = len(cfg.hidden) + 1
     for i in range(n_dense):
         lay = params[f"dense{i + 1}"]
-        m, v = gaussian.dense(m, v, *_weights(lay))
+        m, v = gaussian.dense(m, v, *_weights(lay), compute_dtype=cd)
         m = m + lay["b"]
         if i < n_dense - 1:
             m, v = gaussian.activation(cfg.activation, m, v)
@@ -324,7 +347,8 @@ def make_critic(kind="det", channels=None, **opts) -> Network:
     Args:
       channels: widths of its three convs (default the authors' 32, 64, 64); a narrower critic
         keeps small CPU runs cheap, since the critic costs more than a narrow actor there.
-      **opts: CriticConfig fields (hidden, pool, activation, variance, mean_std, rho_init, fuse).
+      **opts: CriticConfig fields (hidden, pool, activation, variance, mean_std, rho_init, fuse,
+        compute_dtype).
     """
     if kind not in ("bayes", "det"):
         raise ValueError(f"kind: must be 'bayes' or 'det', got {kind!r}")
