@@ -210,3 +210,53 @@ def test_actor_microbatches_average_to_the_full_batch_gradient():
     with pytest.raises(ValueError, match="actor_microbatches"):
         config.load(None, ["train.num_envs=4", "agent.rollout_steps=5",
                            "agent.actor_microbatches=2"])
+
+
+@dataclasses.dataclass(frozen=True)
+class _Limit:
+    max_steps: int = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class LimitedCoinEnv(CoinEnv):
+    """CoinEnv that states its step limit (5) the way envs.Env does (``config.max_steps``)."""
+
+    config: _Limit = _Limit()
+
+
+def test_bootstrap_values_after_the_scan_equal_every_step():
+    """The n-step targets read V(final_obs) only at the last step and at truncations: the
+    rollout that computes just those (after the scan) gives the same targets as computing it
+    at every step, hence the same updates: metrics and parameters after 3 updates agree to
+    float32 tolerance (and so do the bootstrap values of a 4th rollout where they are read)."""
+    from bac.rl import rollout as rollout_mod
+
+    cfg = config.load(None, ["agent.kind=det", "train.num_envs=6", "agent.rollout_steps=5",
+                             "train.total_env_steps=90", "agent.learning_rate=0.05"])
+    env, actor, critic = LimitedCoinEnv(), LinearNet(3), LinearNet(1)
+    trainer = a2c.make_train(cfg, env, actor, critic)
+
+    @jax.jit
+    def both(key):
+        ts0, out = trainer.init(key), {}
+        for mode in ("needed", "every_step"):
+            update = a2c.make_update(cfg, env, actor, critic, trainer.actor_tx,
+                                     trainer.critic_tx, bootstrap=mode)
+            ts, metrics = jax.lax.scan(lambda ts, _, u=update: u(ts)[:2], ts0, None, length=3)
+            out[mode] = (ts.actor_params, ts.critic_params, metrics)
+        roll = rollout_mod.make_rollout(cfg, env, actor, critic)  # a 4th rollout, "needed"
+        return out, roll(ts.actor_params, ts.critic_params, ts.env_state, ts.obs, ts.key)[2]
+
+    out, traj = both(jax.random.PRNGKey(5))
+    (pa_a, pc_a, m_a), (pa_b, pc_b, m_b) = out["needed"], out["every_step"]
+    truncated = np.asarray(traj.truncated)
+    assert truncated[:-1].any() and not truncated[:-1].all()  # truncations mid-rollout
+    read = truncated.copy()
+    read[-1] = True
+    assert np.asarray(traj.next_value)[read].all()  # computed where read (V != 0 a.s.) ...
+    assert not np.asarray(traj.next_value)[~read].any()  # ... and not computed elsewhere
+    for k in m_b:
+        np.testing.assert_allclose(np.asarray(m_a[k]), np.asarray(m_b[k]), rtol=1e-5,
+                                   atol=1e-6, err_msg=k)
+    for a, b in zip(jax.tree.leaves((pa_a, pc_a)), jax.tree.leaves((pa_b, pc_b)), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)

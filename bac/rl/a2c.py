@@ -278,14 +278,15 @@ def _apply(finite, ts: TrainState, a_upd, actor_opt, c_upd, critic_opt):
             _keep_if(finite, actor_opt, ts.actor_opt), _keep_if(finite, critic_opt, ts.critic_opt))
 
 
-def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx):
+def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx, bootstrap="needed"):
     """update(ts) -> (ts, metrics {name: scalar}, trace {env-0 arrays}); pure and jit-able.
 
     Every configured choice (estimator, losses, KL weight, advantage normalisation) is bound
-    here, once; the traced function reads no config strings.
+    here, once; the traced function reads no config strings. ``bootstrap``: which V(final_obs)
+    the rollout computes (``rollout.make_rollout``; "every_step" is the reference).
     """
     a = cfg.agent
-    run_rollout = rollout.make_rollout(cfg, env, actor, critic)
+    run_rollout = rollout.make_rollout(cfg, env, actor, critic, bootstrap)
     kl_coef_of = make_kl_coef(cfg)
     targets_of = returns.make_targets(a.advantage, a.gamma)
     critic_grads = jax.value_and_grad(make_critic_loss(cfg, critic), has_aux=True)

@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from bac.config import Config
 from bac.rl import policy
@@ -31,7 +32,7 @@ class Transition(NamedTuple):
     reward: jax.Array
     terminated: jax.Array
     truncated: jax.Array
-    next_value: jax.Array  # V(final_obs), no gradient
+    next_value: jax.Array  # V(final_obs), no gradient, where the targets read it (make_rollout)
     chosen_var: jax.Array
     overridden: jax.Array
     done: jax.Array
@@ -48,20 +49,57 @@ def _critic_mean(critic, params, obs):
     return critic.apply(params, obs)[0]
 
 
-def make_rollout(cfg: Config, env, actor, critic):
-    """rollout(actor_params, critic_params, env_state, obs, key) -> (env_state, obs, Transition)."""
+BOOTSTRAP_MODES = ("needed", "every_step")
+
+
+def _step_limit(env) -> int | None:
+    """The env's episode step limit (``envs.Env``: ``config.max_steps``), None if it has none."""
+    limit = getattr(getattr(env, "config", None), "max_steps", None)
+    return int(limit) if isinstance(limit, int | np.integer) else None
+
+
+def _per_env(mask, x):
+    """[N] bool -> broadcastable against x [N, ...]."""
+    return mask.reshape(mask.shape + (1,) * (x.ndim - 1))
+
+
+def make_rollout(cfg: Config, env, actor, critic, bootstrap: str = "needed"):
+    """rollout(actor_params, critic_params, env_state, obs, key) -> (env_state, obs, Transition).
+
+    ``Transition.next_value`` [T, N] holds V(final_obs) wherever the critic targets read it
+    (``bac.rl.returns``). The n-step return (``agent.advantage = "nstep"``) reads it only at the
+    last step and where an episode was truncated (termination multiplies it by 0; a step that
+    continues reads G_{t+1}); and an env truncates at most once in T steps when its step limit
+    is at least T. Then the rollout keeps each env's truncated final observation in its carry
+    and runs the critic twice on N observations after the scan (those, and the last step's)
+    instead of once per step; the other entries are 0. The targets are the same as with
+    ``bootstrap="every_step"`` (the critic on every step's final observations: the reference
+    the tests compare with), which is also what the one-step TD target needs and what an env
+    without a known step limit (``env.config.max_steps``), or one shorter than T, gets.
+    """
     a = cfg.agent
+    if bootstrap not in BOOTSTRAP_MODES:
+        raise ValueError(f"bootstrap: must be one of {BOOTSTRAP_MODES}, got {bootstrap!r}")
     step_envs = jax.vmap(env.step)
+    limit = _step_limit(env)
+    after_scan = (bootstrap == "needed" and a.advantage == "nstep" and limit is not None
+                  and limit >= a.rollout_steps)
 
     def one_step(carry, key):
-        actor_params, critic_params, env_state, obs = carry
+        actor_params, critic_params, env_state, obs, kept = carry
         probs, cov = actor.apply(actor_params, obs)
         action, overridden = policy.select_action(
             key, probs, cov, mode=a.action_mode, uncertainty_override=a.uncertainty_override,
             threshold=a.override_threshold)
         action = action.astype(jnp.int32)
         env_state, next_obs, reward, done, info = step_envs(env_state, action)
-        next_value = _critic_mean(critic, critic_params, info["final_obs"])
+        final_obs = info["final_obs"]
+        if after_scan:  # this env's truncated observation (at most one per rollout), and the last
+            next_value = jnp.zeros(action.shape, jnp.float32)
+            kept = (jnp.where(_per_env(info["truncated"], final_obs), final_obs, kept[0]),
+                    final_obs)
+        else:
+            next_value = _critic_mean(critic, critic_params, final_obs)
         chosen_var = policy.chosen_variance(cov, action)
         tr = Transition(obs=obs, action=action, reward=reward.astype(jnp.float32),
                         terminated=info["terminated"], truncated=info["truncated"],
@@ -69,12 +107,20 @@ def make_rollout(cfg: Config, env, actor, critic):
                         overridden=overridden, done=done, episode_return=info["episode_return"],
                         collision=info["collision"], reward_terms=info["reward_terms"],
                         probs=probs, cov=cov, pose=info["pose"], env0=_env0_info(info))
-        return (actor_params, critic_params, env_state, next_obs), tr
+        return (actor_params, critic_params, env_state, next_obs, kept), tr
 
     def rollout(actor_params, critic_params, env_state, obs, key):
         keys = jax.random.split(key, a.rollout_steps)
-        carry = (actor_params, critic_params, env_state, obs)
-        (_, _, env_state, obs), traj = jax.lax.scan(one_step, carry, keys)
+        kept = (jnp.zeros_like(obs), jnp.zeros_like(obs)) if after_scan else ()
+        carry = (actor_params, critic_params, env_state, obs, kept)
+        (_, _, env_state, obs, kept), traj = jax.lax.scan(one_step, carry, keys)
+        if after_scan:
+            truncated_obs, last_obs = kept
+            v_trunc = _critic_mean(critic, critic_params, truncated_obs)
+            v_last = _critic_mean(critic, critic_params, last_obs)
+            next_value = jnp.where(traj.truncated, v_trunc[None], 0.0).astype(v_trunc.dtype)
+            next_value = next_value.at[-1].set(v_last)  # truncated or not: V(final_obs_{T-1})
+            traj = traj._replace(next_value=jax.lax.stop_gradient(next_value))
         return env_state, obs, traj
 
     return rollout
