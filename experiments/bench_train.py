@@ -8,6 +8,13 @@ returns, actor + critic Adam steps), after compilation, on whatever device JAX p
   python experiments/bench_train.py --num-envs 8192 --updates 20 --json out.json
   python experiments/bench_train.py --devices 1,2,4,8          # data-parallel scaling (GPUs)
   python experiments/bench_train.py --quick --simulate-cpu-devices 4 --devices 1,2,4  # CPU
+  python experiments/bench_train.py --compute-dtypes float32,bfloat16   # agent.compute_dtype
+
+Every configuration (kind x compute dtype x device count) is compiled and timed once, then the
+remaining timed chunks go round the configurations in turn, so a load that comes and goes on a
+shared machine touches all of them alike; ratios (Bayes/DET, bfloat16/float32) are of the best
+chunks measured side by side. ``--json`` is rewritten after every measurement, so a run cut short
+by a time cap keeps what it measured.
 
 Goal on one H100: >= 300,000 env-steps/s for Bayes and Bayes/DET <= 2.0.
 """
@@ -41,8 +48,40 @@ from bac import build, config, parallel, runner  # noqa: E402
 from bac.rl import a2c  # noqa: E402
 
 
-def bench_one(cfg: config.Config, updates: int, repeats: int) -> dict:
-    """Compile + time ``repeats`` chunks of ``updates`` updates; returns timings."""
+class Bench:
+    """One configuration's compiled chunk and state: ``time_chunk()`` runs and times a chunk."""
+
+    def __init__(self, cfg: config.Config, updates: int):
+        self.cfg, self.updates = cfg, updates
+        self.chunk, self.ts, self.mesh = _prepare(cfg, updates)
+        t = time.perf_counter()
+        self.ts, m = self.chunk(self.ts)
+        jax.block_until_ready(m)
+        self.compile_s = time.perf_counter() - t
+        self.times, self.metrics = [], m
+
+    def time_chunk(self) -> None:
+        t = time.perf_counter()
+        self.ts, self.metrics = self.chunk(self.ts)
+        jax.block_until_ready(self.metrics)
+        self.times.append(time.perf_counter() - t)
+
+    def result(self) -> dict:
+        cfg, times = self.cfg, self.times
+        steps = self.updates * cfg.steps_per_update * cfg.train.seeds
+        best = min(times)
+        return {"kind": cfg.agent.kind, "compute_dtype": cfg.agent.compute_dtype,
+                "conv_fusion": cfg.agent.conv_fusion, "num_envs": cfg.train.num_envs,
+                "devices": self.mesh.size, "rollout_steps": cfg.agent.rollout_steps,
+                "updates_per_chunk": self.updates, "chunks_timed": len(times),
+                "compile_s": round(self.compile_s, 2), "chunk_s_best": round(best, 4),
+                "chunk_s_median": round(float(np.median(times)), 4),
+                "env_steps_per_s": round(steps / best, 1),
+                "reward_per_step": float(np.asarray(self.metrics["reward_per_step"]).mean())}
+
+
+def _prepare(cfg: config.Config, updates: int):
+    """(chunk(ts) -> (ts, metrics), initial state, mesh) of the trainer's own sharded chunk."""
     comp = build.build(cfg)
     trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
     # The trainer's own sharded chunk: envs split over train.devices devices (0 = all).
@@ -54,35 +93,86 @@ def bench_one(cfg: config.Config, updates: int, repeats: int) -> dict:
         ts, metrics, _ = chunks(updates)(ts)
         return ts, metrics
 
-    t = time.perf_counter()
-    ts, m = chunk(ts)
-    jax.block_until_ready(m)
-    compile_s = time.perf_counter() - t
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        ts, m = chunk(ts)
-        jax.block_until_ready(m)
-        times.append(time.perf_counter() - t)
-    steps = updates * cfg.steps_per_update * cfg.train.seeds
-    best = min(times)
-    return {"kind": cfg.agent.kind, "num_envs": cfg.train.num_envs, "devices": mesh.size,
-            "rollout_steps": cfg.agent.rollout_steps, "updates_per_chunk": updates,
-            "compile_s": round(compile_s, 2), "chunk_s_best": round(best, 4),
-            "chunk_s_median": round(float(np.median(times)), 4),
-            "env_steps_per_s": round(steps / best, 1),
-            "reward_per_step": float(np.asarray(m["reward_per_step"]).mean())}
+    return chunk, ts, mesh
 
 
-def make_cfg(args, kind: str) -> config.Config:
+def make_cfg(args, kind: str, dtype: str | None = None) -> config.Config:
     base = args.config or str(REPO / "experiments" / f"paper_{kind}.toml")
     sets = [f"agent.kind={kind}", "log.mcap=false"] + list(args.set)
+    if dtype is not None:
+        sets.append(f"agent.compute_dtype={dtype}")
     if args.quick:
         sets += ["env.name=empty", "train.num_envs=16",
                  "agent.actor_channels=[4,4,4,4,4,4,4,8,8,8]"]
     if args.num_envs:
         sets.append(f"train.num_envs={args.num_envs}")
     return config.load(base, sets)
+
+
+def _line(r: dict) -> str:
+    return (f"{r['kind']:>5} {r['compute_dtype']:>8} on {r['devices']} device(s): "
+            f"{r['env_steps_per_s']:>12,.0f} env-steps/s  (N={r['num_envs']}, "
+            f"T={r['rollout_steps']}, chunk {r['chunk_s_best']:.3f}s best of "
+            f"{r['chunks_timed']}, compile {r['compile_s']:.0f}s)")
+
+
+def summarise(rows: list[dict], kinds: list[str], dtypes: list[str],
+              device_counts: list[int]) -> dict:
+    """The JSON results: rows, per-kind headline (first dtype, first device count), ratios."""
+    d0 = device_counts[0]
+    first = {(r["kind"], r["compute_dtype"]): r for r in rows if r["devices_arg"] == d0}
+    results = {k: first[(k, dtypes[0])] for k in kinds if (k, dtypes[0]) in first}
+    results["by_dtype"] = {f"{k}/{dt}": r for (k, dt), r in first.items()}
+    ratios = {}
+    for dt in dtypes:
+        b, d = first.get(("bayes", dt)), first.get(("det", dt))
+        if b and d:
+            ratios[f"bayes_over_det_time/{dt}"] = round(
+                d["env_steps_per_s"] / b["env_steps_per_s"], 3)
+    for k in kinds:
+        for dt in dtypes[1:]:
+            a, b = first.get((k, dtypes[0])), first.get((k, dt))
+            if a and b:  # > 1: the dtype is faster
+                ratios[f"{k}_speedup/{dt}_vs_{dtypes[0]}"] = round(
+                    b["env_steps_per_s"] / a["env_steps_per_s"], 3)
+    results["ratios"] = ratios
+    if f"bayes_over_det_time/{dtypes[0]}" in ratios:
+        results["bayes_over_det_time_ratio"] = ratios[f"bayes_over_det_time/{dtypes[0]}"]
+    if len(device_counts) > 1:
+        results["scaling"] = rows
+    return results
+
+
+def print_summary(results: dict, rows: list[dict], kinds, dtypes, device_counts, platform):
+    """Scaling efficiencies (several device counts), the ratios and the throughput target."""
+    if len(device_counts) > 1:
+        print("scaling (same N envs split over D devices; efficiency = rate / (D x rate on 1)):")
+        for k in kinds:
+            for dt in dtypes:
+                sel = [r for r in rows if r["kind"] == k and r["compute_dtype"] == dt]
+                base = next((r for r in sel if r["devices"] == 1), None)
+                for r in sel:
+                    if base is None:  # no 1-device row to compare with
+                        print(f"  {k:>5} {dt:>8} D={r['devices']}: {r['env_steps_per_s']:>12,.0f}")
+                        continue
+                    eff = r["env_steps_per_s"] / (r["devices"] * base["env_steps_per_s"])
+                    r["efficiency"] = round(eff, 3)
+                    print(f"  {k:>5} {dt:>8} D={r['devices']}: {r['env_steps_per_s']:>12,.0f} "
+                          f"env-steps/s  efficiency {eff:.2f}")
+    for name, v in results["ratios"].items():
+        what = ("Bayes/DET time per env-step" if name.startswith("bayes_over_det")
+                else "speed-up (env-steps/s ratio)")
+        print(f"{name}: {v:.2f}x  ({what})")
+    for dt in dtypes:
+        ratio = results["ratios"].get(f"bayes_over_det_time/{dt}")
+        if ratio is None:
+            continue
+        print(f"Bayes/DET time per env-step ({dt}): {ratio:.2f}x  (target <= 2.0)")
+        if platform == "gpu":
+            rate = results["by_dtype"][f"bayes/{dt}"]["env_steps_per_s"]
+            ok = rate >= 3e5 and ratio <= 2.0
+            print(f"target ({dt}: >= 300k env-steps/s Bayes, ratio <= 2):",
+                  "MET" if ok else "NOT MET")
 
 
 def main(argv=None) -> int:
@@ -93,6 +183,9 @@ def main(argv=None) -> int:
     p.add_argument("--updates", type=int, help="updates per timed chunk (default 10; quick 3)")
     p.add_argument("--repeats", type=int, default=3, help="timed chunks (best is reported)")
     p.add_argument("--kinds", default="bayes,det", help="comma list of agent kinds")
+    p.add_argument("--compute-dtypes", default="", metavar="LIST",
+                   help="comma list of agent.compute_dtype values measured side by side, e.g. "
+                   "float32,bfloat16 (default: the config's own)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="extra config override (repeatable)")
     p.add_argument("--json", help="also write the results to this JSON file")
@@ -105,42 +198,40 @@ def main(argv=None) -> int:
     dev = jax.devices()[0]
     print(f"device: {dev.platform} {dev.device_kind}  jax {jax.__version__}", flush=True)
     device_counts = [int(d) for d in args.devices.split(",")]
-    results, scaling = {}, []
-    for kind in args.kinds.split(","):
-        for d in device_counts:
-            cfg = make_cfg(args, kind)
-            cfg = runner.replace_train(cfg, devices=d)
-            r = bench_one(cfg, updates, args.repeats)
-            if d == device_counts[0]:
-                results[kind] = r
-            scaling.append(r)
-            print(f"{kind:>5} on {r['devices']} device(s): {r['env_steps_per_s']:>12,.0f} "
-                  f"env-steps/s  (N={r['num_envs']}, T={r['rollout_steps']}, chunk "
-                  f"{r['chunk_s_best']:.3f}s, compile {r['compile_s']:.0f}s)", flush=True)
-    if len(device_counts) > 1:
-        print("scaling (same N envs split over D devices; efficiency = rate / (D x rate on 1)):")
-        for kind in args.kinds.split(","):
-            rows = [r for r in scaling if r["kind"] == kind]
-            base = next((r for r in rows if r["devices"] == 1), None)
-            for r in rows:
-                if base is None:  # no 1-device row to compare with
-                    print(f"  {kind:>5} D={r['devices']}: {r['env_steps_per_s']:>12,.0f}")
-                    continue
-                eff = r["env_steps_per_s"] / (r["devices"] * base["env_steps_per_s"])
-                r["efficiency"] = round(eff, 3)
-                print(f"  {kind:>5} D={r['devices']}: {r['env_steps_per_s']:>12,.0f} env-steps/s"
-                      f"  efficiency {eff:.2f}")
-        results["scaling"] = scaling
-    if "bayes" in results and "det" in results:
-        ratio = results["det"]["env_steps_per_s"] / results["bayes"]["env_steps_per_s"]
-        results["bayes_over_det_time_ratio"] = round(ratio, 3)
-        print(f"Bayes/DET time per env-step: {ratio:.2f}x  (target <= 2.0)")
-        if dev.platform == "gpu":
-            ok = results["bayes"]["env_steps_per_s"] >= 3e5 and ratio <= 2.0
-            print("target (>= 300k env-steps/s Bayes, ratio <= 2):", "MET" if ok else "NOT MET")
-    results["device"] = f"{dev.platform} {dev.device_kind}"
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=1))
+    kinds = args.kinds.split(",")
+    dtypes = [d for d in args.compute_dtypes.split(",") if d] or [None]
+    benches = []
+    rows: list[dict] = []
+
+    def record() -> dict:
+        rows[:] = [dict(b.result(), devices_arg=d) for b, d in benches]
+        dts = list(dict.fromkeys(r["compute_dtype"] for r in rows))  # in the order measured
+        results = summarise(rows, kinds, dts, device_counts)
+        results["device"] = f"{dev.platform} {dev.device_kind}"
+        if args.json:  # after every measurement: a run cut short keeps what it measured
+            Path(args.json).write_text(json.dumps(results, indent=1))
+        return results
+
+    for kind in kinds:  # compile each configuration and time its first chunk
+        for dt in dtypes:
+            for d in device_counts:
+                cfg = runner.replace_train(make_cfg(args, kind, dt), devices=d)
+                b = Bench(cfg, updates)
+                b.time_chunk()
+                benches.append((b, d))
+                print(_line(b.result()), flush=True)
+                record()
+    for _ in range(args.repeats - 1):  # the other chunks, round the configurations in turn
+        for b, _d in benches:
+            b.time_chunk()
+        record()
+    results = record()
+    if args.repeats > 1:
+        print(f"best of {args.repeats} chunks each, taken in turn:")
+        for r in rows:
+            print("  " + _line(r))
+    dts = list(dict.fromkeys(r["compute_dtype"] for r in rows))
+    print_summary(results, rows, kinds, dts, device_counts, dev.platform)
     return 0
 
 

@@ -2,10 +2,14 @@
 # Every GPU measurement of the throughput issue in one device call (the lent machine is scarce).
 # Usage on a GPU machine (from the repo root):  bash experiments/gpu_benchmarks.sh OUTDIR [STAGES]
 # STAGES: comma list of env,train,profile,networks,mapping,eval
-#   (default env,train,profile,networks,mapping: about 8 minutes on one H100).
+#   (default env,train,profile,networks,mapping: at most 8 minutes on one H100 — the caps below
+#   sum to 480 s; eval is extra).
 # Each stage has its own time cap so one slow stage cannot starve the rest; each writes
-# OUTDIR/<stage>.json (its numbers) and OUTDIR/<stage>.log. Ratios are measured side by side in
-# the same process: planar vs mjx sensors, Bayes vs DET, mapping on vs off.
+# OUTDIR/<stage>.json (its numbers; train and networks rewrite it as they go, so a stage cut by
+# its cap keeps what it measured) and OUTDIR/<stage>.log. Ratios are measured side by side in
+# the same process: planar vs mjx sensors; Bayes vs DET and float32 vs bfloat16
+# (agent.compute_dtype) in train; the conv fusions (agent.conv_fusion) x both dtypes in networks;
+# mapping on vs off.
 set -u
 out=${1:?output directory}; stages=${2:-env,train,profile,networks,mapping}
 mkdir -p "$out"
@@ -21,15 +25,20 @@ stage() {  # stage NAME SECONDS CMD...
   timeout "$secs" "$@" 2>&1 | grep -v -i "warp" | tee "$out/$name.log"
   echo "=== $name done in $((SECONDS - t0))s ==="
 }
-stage env ${CAP_ENV:-90} python3 experiments/bench_env.py --world circuit2 \
-  --batches ${ENV_BATCHES:-1024,4096,16384} --steps ${ENV_STEPS:-50} --json "$out/env.json"
-stage train ${CAP_TRAIN:-170} python3 experiments/bench_train.py --json "$out/train.json" \
-  ${TRAIN_ARGS:-}
+stage env ${CAP_ENV:-60} python3 experiments/bench_env.py --world circuit2 \
+  --batches ${ENV_BATCHES:-4096,16384} --steps ${ENV_STEPS:-50} --json "$out/env.json"
+# Bayes float32, Bayes bfloat16, DET float32, DET bfloat16 (in that order: the Bayes pair
+# first), each compiled once (~1 min for Bayes), then 2 timed chunks of 5 updates, taken in turn.
+stage train ${CAP_TRAIN:-190} python3 experiments/bench_train.py --json "$out/train.json" \
+  --compute-dtypes float32,bfloat16 --updates 5 --repeats 2 ${TRAIN_ARGS:-}
 stage profile ${CAP_PROFILE:-120} python3 experiments/profile_train.py --num-envs 4096 \
   --json "$out/profile.json" --trace /tmp/bac-trace ${PROFILE_ARGS:-}
-stage networks ${CAP_NET:-60} python3 experiments/bench_networks.py --no-fullcov \
-  --json "$out/networks.json" ${NET_ARGS:-}
-stage mapping ${CAP_MAP:-60} python3 experiments/bench_mapping.py --num-envs 4096 \
+# B = 4096 (one rollout step) and 16384 (one update microbatch of paper_bayes.toml); DET and the
+# three Bayes conv fusions, each in float32 and bfloat16.
+stage networks ${CAP_NET:-70} python3 experiments/bench_networks.py --no-fullcov \
+  --compute-dtypes float32,bfloat16 --fusions none,grouped,block \
+  --sizes ${NET_SIZES:-4096,16384} --reps 10 --json "$out/networks.json" ${NET_ARGS:-}
+stage mapping ${CAP_MAP:-40} python3 experiments/bench_mapping.py --num-envs 4096 \
   --out "$out/mapping.json" ${MAP_ARGS:-}
 stage eval ${CAP_EVAL:-300} python3 experiments/bench_eval.py --out "$out/eval"
 exit 0
