@@ -51,10 +51,16 @@ class EnvConfig:
     map_info_gain); False drops the map state, those keys, and the cost.
     map_cell_size: map cell side (m); the grid covers the world's extent, one byte per cell per
     env. Default 0.1 m (circuit2: 94 x 96 cells), not envs.mapping's 0.05 m: the dense update
-    costs O(cells) per step, and at 0.05 m (188 x 191) it is several times the physics + sensor
-    step on CPU (experiments/bench_mapping.py measures both). 0.1 m still resolves the 0.15 m
-    walls and the ~1.6 m corridors. odometry_noise: relative std of the odometry increments the
-    map is built at (0 = the true pose).
+    costs O(cells in the window) per step, and at 0.05 m (188 x 191) it is several times the
+    physics + sensor step on CPU (experiments/bench_mapping.py measures both). 0.1 m still
+    resolves the 0.15 m walls and the ~1.6 m corridors. map_range: the range (m) the map uses
+    of each beam (0: lidar_max_range); returns at or beyond it mark free space up to it (as
+    gmapping's maxUrange). The update's window is sized by it: 2 ceil(1.001 map_range /
+    map_cell_size + 1.35) + 1 cells a side, clipped to the grid (at 8 m every stock world fits
+    in it, so the window is the grid). map_update: "window" recomputes only that window and
+    keeps the map's metrics by increments; "full" (the reference) recomputes every cell and
+    recounts the grid each step; both give the same map and metrics. odometry_noise: relative
+    std of the odometry increments the map is built at (0 = the true pose).
     sensors: how depth and lidar are cast (``envs.sensors``): "planar" (default) the exact 2-D
     column/beam test for level sensors among vertical wall boxes on a flat floor (the env
     refuses a model that is not such a world), "mjx" ``vmap(mjx.ray)`` per pixel and beam (any
@@ -85,6 +91,11 @@ class EnvConfig:
                              doc="maze cell side (m)")
     mapping: bool = _rule(True, doc="keep an occupancy map (the paper reward's H)")
     map_cell_size: float = _rule(0.1, lo=0.0, hi=1.0, lo_open=True, doc="map cell side (m)")
+    map_range: float = _rule(0.0, lo=0.0, hi=100.0,
+                             doc="range (m) the map uses of each beam (0: lidar_max_range)")
+    map_update: str = _rule("window", choices=("window", "full"),
+                            doc="update only the window the scan can reach, or every cell "
+                            "(reference)")
     odometry_noise: float = _rule(0.05, lo=0, hi=10.0,
                                   doc="relative std of the odometry the map is built at")
     sensors: str = _rule("planar", choices=sensors.SENSORS,
@@ -168,6 +179,10 @@ def resolve_config(name: str, **overrides) -> EnvConfig:
     if cfg.rewards in rewards.NEEDS_MAPPING and not cfg.mapping:
         raise ValueError(f"bad value for env override 'rewards': {cfg.rewards!r} reads the map; "
                          f"it needs mapping=True")
+    if cfg.map_range > cfg.lidar_max_range:
+        raise ValueError(f"bad value for env override 'map_range': {cfg.map_range}; it must not "
+                         f"exceed lidar_max_range ({cfg.lidar_max_range}); 0 means "
+                         f"lidar_max_range")
     if cfg.collision_distance >= cfg.lidar_max_range:
         raise ValueError("bad value for env override 'collision_distance': it must be below "
                          "lidar_max_range")

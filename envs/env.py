@@ -12,9 +12,9 @@ fires before the chassis (radius 0.18 m) touches a wall at the commanded speeds.
 Mapping hook: a ``mapper`` with ``init(key, walls, pose) -> map_state`` and
 ``update(key, map_state, pose, lidar) -> (map_state, entropy, metrics)`` (metrics: dict of
 scalars, merged into ``info``; ``map_info_gain`` also feeds the ``explore`` reward). Its entropy
-feeds the reward's H. By default (``mapping=True``) it is ``envs.mapping.Mapper`` built from the
-world and the ``map_cell_size`` / ``odometry_noise`` overrides; ``make(..., mapper=...)`` swaps
-in another. With ``mapping=False`` ``state.map_state`` is ``()`` and ``state.map_entropy`` is
+feeds the reward's H. By default (``mapping=True``) it is ``envs.mapper.Mapper`` built from the
+world and the ``map_*`` / ``odometry_noise`` overrides; ``make(..., mapper=...)`` swaps in
+another. With ``mapping=False`` ``state.map_state`` is ``()`` and ``state.map_entropy`` is
 +inf (the H term is 0).
 """
 
@@ -29,7 +29,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
-from envs import mapping, render, rewards, robot, sensors, worlds
+from envs import mapper as map_hook
+from envs import render, rewards, robot, sensors, worlds
 from envs.config import ACTION_PRESETS, EnvConfig, resolve_config
 from envs.contract import EnvContract
 
@@ -186,15 +187,16 @@ class Env(EnvContract):
         self.spawn_table = config.spawn_table if (config.spawn == "random"
                                                   and self.walls is not None) else 0
 
-    def _make_mapper(self) -> mapping.Mapper:
+    def _make_mapper(self) -> map_hook.Mapper:
         """The occupancy mapper for this world (ground truth rasterised once if walls are
         fixed; the explored fraction then counts the free cells reachable from the start)."""
-        fixed = self.world.fixed_walls
+        fixed, cfg = self.world.fixed_walls, self.config
         try:
-            return mapping.make_mapper(
-                self.world_extent, self.lidar_angles, self.lidar_max_range, fixed_walls=fixed,
-                start=None if fixed is None else tuple(self.world.start[:2]),
-                cell_size=self.config.map_cell_size, odometry_noise=self.config.odometry_noise)
+            return map_hook.make_mapper(
+                self.world_extent, self.lidar_angles, cfg.map_range or self.lidar_max_range,
+                fixed_walls=fixed, start=None if fixed is None else tuple(self.world.start[:2]),
+                cell_size=cfg.map_cell_size, odometry_noise=cfg.odometry_noise,
+                update=cfg.map_update)
         except ValueError as err:
             raise ValueError(f"bad value for env override 'map_cell_size': {err}") from None
 

@@ -10,6 +10,8 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+UPDATES = ("window", "full")  # MapConfig.update
+
 
 @dataclass(frozen=True)
 class MapConfig:
@@ -30,6 +32,10 @@ class MapConfig:
     odometry_noise: relative std of the odometry increments (0 gives the true pose); see
         :func:`integrate_odometry`.
     sensor_offset: (x, y) of the lidar in the robot frame, metres.
+    update: "window" (default) recomputes only the :attr:`window_shape` cells around the
+        sensor, which hold every cell a scan can change, and keeps the map's statistics by
+        increments; "full" recomputes every cell and the statistics by full passes (the
+        reference; both give the same grid and statistics).
     """
 
     extent: tuple[float, float, float, float]
@@ -45,6 +51,7 @@ class MapConfig:
     hit_push: float | None = None
     odometry_noise: float = 0.05
     sensor_offset: tuple[float, float] = (0.0, 0.0)
+    update: str = "window"
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -65,6 +72,38 @@ class MapConfig:
     def push(self) -> float:
         return 0.1 * self.cell_size if self.hit_push is None else self.hit_push
 
+    @property
+    def window_radius(self) -> int:
+        """Cells from the sensor's cell to the window's edge, along each axis:
+        ceil((1.001 R + hit_push) / c + 1.25), R = max_range, c = cell_size.
+
+        Why no cell outside can change (``mapping._fuse``): a cell is free only if its centre
+        is at most R along its nearest beam and at most half its projected width, h <= 0.71 c,
+        across it. The update's Taylor sine and cosine of the bearing offset d are never below
+        the true ones (for |d| <= 1.5; beyond, its sine is >= 0.52), so the centre lies within
+        sqrt(R^2 + h^2) <= R + 0.71 c of the sensor (or 1.4 c), and its row or column within
+        R / c + 1.21 of the sensor's. An occupied cell holds a point at most R + hit_push away:
+        at most (R + push) / c + 1 cells. The 1.001 and 0.04 cover float32 rounding.
+        """
+        return int(math.ceil((1.001 * self.max_range + self.push) / self.cell_size + 1.25))
+
+    @property
+    def window_shape(self) -> tuple[int, int]:
+        """(rows, cols) of the window the "window" update recomputes: 2 * radius + 1 cells
+        centred on the sensor's cell, clipped to the grid (then it is the whole grid)."""
+        side = 2 * self.window_radius + 1
+        rows, cols = self.shape
+        return min(side, rows), min(side, cols)
+
+    @property
+    def entropy_bits(self) -> int:
+        """Fractional bits b of the map's entropy sum: each cell's entropy is stored as an
+        int32 multiple of 2^-b bits, as many bits as keep the all-unknown sum, cells * 2^b, in
+        int32 (at most 24). The sum is then exact, so adding each scan's window difference
+        gives exactly the sum a full pass gives."""
+        rows, cols = self.shape
+        return min(24, int(math.floor(math.log2((2**31 - 1) / (rows * cols)))))
+
     def quanta(self, log_odds: float) -> int:
         """``log_odds`` in stored units (int)."""
         return int(round(log_odds / self.log_odds_step))
@@ -78,14 +117,17 @@ class MapState(NamedTuple):
         cell keeps 4096 maps of circuit2 at 0.05 m in ~150 MB and the update bandwidth-light.
     pose_est: [3] float32 (x, y, yaw) odometry estimate, metres / rad.
     odom_pose: [3] float32 true pose at the last update: the odometer's previous reading.
-    entropy: float32 scalar, :func:`map_entropy` of ``grid``, kept so the per-step information
-        gain needs no second pass over the old grid.
+    entropy: float32 scalar, :func:`map_entropy` of ``grid``: mean cell entropy in [0, 1].
+    entropy_sum: int32 scalar, the cells' entropies summed in units of 2^-entropy_bits bits
+        (``entropy`` is it over cells * 2^entropy_bits); the window update adds each scan's
+        difference, so no step needs a pass over the whole grid.
     """
 
     grid: jax.Array
     pose_est: jax.Array
     odom_pose: jax.Array
     entropy: jax.Array
+    entropy_sum: jax.Array
 
 
 def grid_shape(extent, cell_size: float) -> tuple[int, int]:
@@ -148,6 +190,8 @@ def _check(cfg: MapConfig) -> None:
         v = getattr(cfg, name)
         if v is not None and not (isinstance(v, int | float) and v >= 0):
             raise ValueError(f"{name} must be >= 0 or None, got {v!r}")
+    if cfg.update not in UPDATES:
+        raise ValueError(f"update must be one of {UPDATES}, got {cfg.update!r}")
     if len(cfg.sensor_offset) != 2:
         raise ValueError(f"sensor_offset must be (x, y), got {cfg.sensor_offset!r}")
     rows, cols = cfg.shape

@@ -4,8 +4,9 @@ One env's map is a :class:`MapState` pytree: a log-odds grid over the world's ex
 quanta of ``log_odds_step``; 0 = never observed) and the pose estimate obtained by integrating
 noisy odometry. The ground-truth occupancy used by the metrics is rasterised from the walls
 (:func:`rasterize_walls`) and passed in. Every function works on one env and is jit/vmap-able;
-batches come from ``jax.vmap``. Shapes are static (set by :class:`MapConfig`). :class:`Mapper`
-adapts all this to the env's mapping hook.
+batches come from ``jax.vmap``. Shapes are static (set by :class:`MapConfig`). The statistics
+(entropy, explored fraction, accuracy) are ``envs.map_stats``, re-exported here;
+``envs.mapper.Mapper`` adapts all this to the env's mapping hook.
 
 Grid convention (matches ``foxglove.Grid``): cell ``[i, j]`` (row i, column j) covers
 ``x in [xmin + j c, xmin + (j+1) c)``, ``y in [ymin + i c, ymin + (i+1) c)``; rows go along +y.
@@ -17,13 +18,17 @@ with a return marks the cell containing its end point *occupied* (a scatter of `
 indices; occupied wins over free within one scan). Beams without a return (range >= max range,
 or a negative / non-finite value) only mark free space up to the max range. A cell receives at
 most one update per scan however many beams cross it, so nearby cells are not over-counted.
+
+Only cells within the max range (plus a cell) of the sensor can change, so with
+``MapConfig.update = "window"`` (the default) the model is evaluated on a fixed-shape window
+around the sensor (``lax.dynamic_slice`` / ``dynamic_update_slice``; :func:`scan_window`), which
+gives exactly the grid of the full evaluation (``update = "full"``) because each cell's new
+value is computed from the same inputs by the same operations either way.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -31,6 +36,20 @@ import numpy as np
 
 from envs import worlds
 from envs.map_config import MapConfig, MapState, grid_shape, make_config
+from envs.map_stats import (
+    cell_entropy_bits,
+    entropy_change,
+    entropy_from_sum,
+    entropy_sum,
+    explored_fraction,
+    log_odds,
+    map_accuracy,
+    map_entropy,
+    metrics,
+    observed,
+    occupancy_probability,
+    pose_error,
+)
 
 __all__ = [
     "MapConfig",
@@ -54,12 +73,14 @@ __all__ = [
     "occupancy_probability",
     "log_odds",
     "observed",
-    "MapperState",
-    "Mapper",
-    "make_mapper",
+    "scan_window",
+    "window_origin",
+    "update_window",
+    "entropy_sum",
+    "entropy_change",
+    "entropy_from_sum",
 ]
 
-_LN2 = math.log(2.0)
 _TOUCH = 1e-4  # metres of overlap below which a cell merely touches a wall
 
 
@@ -121,15 +142,18 @@ def reachable_free(truth, cfg: MapConfig, start) -> np.ndarray:
 def init(cfg: MapConfig, pose) -> MapState:
     """An empty map (all unknown) with the pose estimate set to the known start ``pose`` [3]."""
     pose = jnp.asarray(pose, jnp.float32)
+    rows, cols = cfg.shape
     return MapState(grid=jnp.zeros(cfg.shape, jnp.int8), pose_est=pose, odom_pose=pose,
-                    entropy=jnp.float32(1.0))
+                    entropy=jnp.float32(1.0),
+                    entropy_sum=jnp.int32(rows * cols * 2**cfg.entropy_bits))
 
 
 def reset(cfg: MapConfig, pose, ranges) -> MapState:
     """:func:`init` followed by the first scan ``ranges`` [n_beams] taken at ``pose``."""
     state = init(cfg, pose)
     grid = scan_update(cfg, state.grid, state.pose_est, ranges)
-    return state._replace(grid=grid, entropy=map_entropy(cfg, grid))
+    total = entropy_sum(cfg, grid)
+    return state._replace(grid=grid, entropy=entropy_from_sum(cfg, total), entropy_sum=total)
 
 
 def _wrap(a):
@@ -195,21 +219,19 @@ def _nearest_beam(cfg: MapConfig, bearing):
     return k.astype(jnp.int32), offset
 
 
-def scan_update(cfg: MapConfig, grid, pose, ranges):
-    """Fuse one lidar scan ``ranges`` [n_beams] (metres) taken at robot ``pose`` [3].
-
-    grid: [H, W] int8 stored log-odds; returns the updated grid. See the module docstring for
-    the model. A touched cell whose sum comes back to exactly 0 keeps one quantum towards this
-    scan's reading, so "observed" stays equivalent to "grid != 0".
-    """
-    ranges = jnp.asarray(ranges, jnp.float32)
-    xs, ys = cell_centers(cfg)
-    rows, cols = cfg.shape
+def _sensor_xy(cfg: MapConfig, pose):
+    """World (x, y) of the lidar for robot ``pose`` [3]."""
     x, y, yaw = pose[0], pose[1], pose[2]
     ox, oy = cfg.sensor_offset
-    sx = x + jnp.cos(yaw) * ox - jnp.sin(yaw) * oy
-    sy = y + jnp.sin(yaw) * ox + jnp.cos(yaw) * oy
+    return x + jnp.cos(yaw) * ox - jnp.sin(yaw) * oy, y + jnp.sin(yaw) * ox + jnp.cos(yaw) * oy
 
+
+def _fuse(cfg: MapConfig, cells, xs, ys, sx, sy, yaw, ranges, row0=0, col0=0):
+    """Fuse a scan into ``cells`` [h, w] int8: the grid's rows row0.. and columns col0.., whose
+    centres are ys [h] and xs [w]; (sx, sy) the sensor, yaw the robot's heading. Each cell's
+    value depends only on its own centre and stored value, so any block of the grid gives the
+    same values as the whole grid gives there."""
+    rows, cols = cells.shape
     hit = (ranges > 0) & (ranges < cfg.max_range)  # NaN compares False: no return
     free_to = jnp.where(hit, ranges - cfg.margin, cfg.max_range)
 
@@ -233,17 +255,93 @@ def scan_update(cfg: MapConfig, grid, pose, ranges):
     beam_yaw = yaw + jnp.asarray(cfg.lidar_angles, jnp.float32)
     bc, bs = jnp.cos(beam_yaw), jnp.sin(beam_yaw)
     xmin, _, ymin, _ = cfg.extent
-    col = jnp.floor((sx + end * bc - xmin) / cfg.cell_size).astype(jnp.int32)
-    row = jnp.floor((sy + end * bs - ymin) / cfg.cell_size).astype(jnp.int32)
+    col = jnp.floor((sx + end * bc - xmin) / cfg.cell_size).astype(jnp.int32) - col0
+    row = jnp.floor((sy + end * bs - ymin) / cfg.cell_size).astype(jnp.int32) - row0
     inside = hit & (col >= 0) & (col < cols) & (row >= 0) & (row < rows)
     flat = jnp.where(inside, row * cols + col, rows * cols)  # out of range -> dropped
     occ = jnp.zeros(rows * cols, bool).at[flat].set(True, mode="drop").reshape(rows, cols)
 
     q_occ, q_free = cfg.quanta(cfg.l_occ), cfg.quanta(cfg.l_free)
     delta = jnp.where(occ, q_occ, jnp.where(free, q_free, 0)).astype(jnp.int16)
-    new = jnp.clip(grid.astype(jnp.int16) + delta, cfg.quanta(cfg.l_min), cfg.quanta(cfg.l_max))
+    new = jnp.clip(cells.astype(jnp.int16) + delta, cfg.quanta(cfg.l_min), cfg.quanta(cfg.l_max))
     new = jnp.where((new == 0) & (delta != 0), jnp.sign(delta), new)
     return new.astype(jnp.int8)
+
+
+def window_origin(cfg: MapConfig, pose):
+    """(row0, col0) int32: the first cell of the :attr:`MapConfig.window_shape` window of a
+    scan at robot ``pose`` [3]: centred on the sensor's cell, shifted to lie inside the grid
+    (so near an edge it still holds every grid cell within the window radius)."""
+    rows, cols = cfg.shape
+    wh, ww = cfg.window_shape
+    sx, sy = _sensor_xy(cfg, pose)
+    xmin, _, ymin, _ = cfg.extent
+    h = cfg.window_radius
+
+    def first(s, lo, n, w):  # clipped as floats first, so a far-off pose cannot overflow int32
+        return jnp.clip(jnp.floor((s - lo) / cfg.cell_size) - h, 0, n - w).astype(jnp.int32)
+
+    return first(sy, ymin, rows, wh), first(sx, xmin, cols, ww)
+
+
+def scan_window(cfg: MapConfig, grid, pose, ranges):
+    """Fuse one scan into the window around the sensor only (see :attr:`MapConfig.window_radius`
+    for why no cell outside it can change). grid [H, W] int8, pose [3], ranges [n_beams] m.
+
+    Returns (new grid [H, W], (row0, col0) the window's first cell, the window's cells before
+    [h, w] and after [h, w]), so that statistics can be kept by increments. When the window
+    spans the grid, it is the whole grid with origin (0, 0) and no slicing.
+    """
+    ranges = jnp.asarray(ranges, jnp.float32)
+    xs, ys = cell_centers(cfg)
+    sx, sy = _sensor_xy(cfg, pose)
+    if cfg.window_shape == cfg.shape:
+        new = _fuse(cfg, grid, xs, ys, sx, sy, pose[2], ranges)
+        return new, (0, 0), grid, new
+    row0, col0 = window_origin(cfg, pose)
+    wh, ww = cfg.window_shape
+    old = jax.lax.dynamic_slice(grid, (row0, col0), (wh, ww))
+    xw = jax.lax.dynamic_slice(jnp.asarray(xs), (col0,), (ww,))
+    yw = jax.lax.dynamic_slice(jnp.asarray(ys), (row0,), (wh,))
+    new = _fuse(cfg, old, xw, yw, sx, sy, pose[2], ranges, row0, col0)
+    return jax.lax.dynamic_update_slice(grid, new, (row0, col0)), (row0, col0), old, new
+
+
+def scan_update(cfg: MapConfig, grid, pose, ranges):
+    """Fuse one lidar scan ``ranges`` [n_beams] (metres) taken at robot ``pose`` [3].
+
+    grid: [H, W] int8 stored log-odds; returns the updated grid. See the module docstring for
+    the model. A touched cell whose sum comes back to exactly 0 keeps one quantum towards this
+    scan's reading, so "observed" stays equivalent to "grid != 0". ``cfg.update`` = "full"
+    evaluates every cell, "window" only the window around the sensor: the same grid.
+    """
+    if cfg.update == "window":
+        return scan_window(cfg, grid, pose, ranges)[0]
+    xs, ys = cell_centers(cfg)
+    sx, sy = _sensor_xy(cfg, pose)
+    return _fuse(cfg, grid, xs, ys, sx, sy, pose[2], jnp.asarray(ranges, jnp.float32))
+
+
+def update_window(cfg: MapConfig, state: MapState, key, true_pose, ranges):
+    """:func:`update`, also returning what the scan may have changed: (state, (row0, col0),
+    window before [h, w], window after [h, w]). With ``cfg.update`` = "full" the window is the
+    whole grid; with "window" only the window is read, and where it is smaller than the grid
+    the entropy sum is updated by the window's difference (the same integer as a full sum)."""
+    true_pose = jnp.asarray(true_pose, jnp.float32)
+    pose_est = integrate_odometry(key, state.pose_est, state.odom_pose, true_pose,
+                                  cfg.odometry_noise)
+    if cfg.update == "full":
+        grid = scan_update(cfg, state.grid, pose_est, ranges)
+        origin, old, new = (0, 0), state.grid, grid
+    else:
+        grid, origin, old, new = scan_window(cfg, state.grid, pose_est, ranges)
+    if new.shape == cfg.shape:  # the whole grid: summing it reads less than a difference
+        total = entropy_sum(cfg, grid)
+    else:
+        total = state.entropy_sum + entropy_change(cfg, old, new)
+    state = state._replace(grid=grid, pose_est=pose_est, odom_pose=true_pose,
+                           entropy=entropy_from_sum(cfg, total), entropy_sum=total)
+    return state, origin, old, new
 
 
 def update(cfg: MapConfig, state: MapState, key, true_pose, ranges) -> MapState:
@@ -252,147 +350,4 @@ def update(cfg: MapConfig, state: MapState, key, true_pose, ranges) -> MapState:
     The scan is placed at the *estimated* pose, so odometry drift distorts the map the way it
     would for a SLAM front end without loop closure.
     """
-    true_pose = jnp.asarray(true_pose, jnp.float32)
-    pose_est = integrate_odometry(key, state.pose_est, state.odom_pose, true_pose,
-                                  cfg.odometry_noise)
-    grid = scan_update(cfg, state.grid, pose_est, ranges)
-    return state._replace(grid=grid, pose_est=pose_est, odom_pose=true_pose,
-                          entropy=map_entropy(cfg, grid))
-
-
-def log_odds(cfg: MapConfig, grid):
-    """Stored grid [H, W] int8 -> log-odds [H, W] float32."""
-    return grid.astype(jnp.float32) * cfg.log_odds_step
-
-
-def observed(grid):
-    """[H, W] bool: cells touched by at least one scan."""
-    return grid != 0
-
-
-def cell_entropy_bits(log_odds):
-    """Binary entropy (bits) of each cell's occupancy, from log-odds (stable for large |l|)."""
-    p = jax.nn.sigmoid(log_odds)
-    return (jax.nn.softplus(log_odds) - log_odds * p) / _LN2
-
-
-def _entropy_table(cfg: MapConfig) -> np.ndarray:
-    """Entropy (bits) of every int8 value, indexed by value + 128 (numpy, float32 [256])."""
-    l = np.arange(-128, 128, dtype=np.float64) * cfg.log_odds_step
-    p = 1.0 / (1.0 + np.exp(-l))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        h = -(p * np.log2(p) + (1 - p) * np.log2(1 - p))
-    return np.nan_to_num(h, nan=0.0).astype(np.float32)
-
-
-def map_entropy(cfg: MapConfig, grid):
-    """Mean cell entropy in [0, 1] (1 = all unknown), by table lookup on the int8 grid."""
-    table = jnp.asarray(_entropy_table(cfg))
-    return jnp.mean(table[grid.astype(jnp.int32) + 128])
-
-
-def explored_fraction(grid, free):
-    """Fraction of the ``free`` cells ([H, W] bool: the world's free area, e.g. ``~truth`` or
-    :func:`reachable_free`) that have been observed, in [0, 1]."""
-    return jnp.sum(observed(grid) & free) / jnp.maximum(jnp.sum(free), 1)
-
-
-def map_accuracy(grid, truth):
-    """Fraction of observed cells whose occupancy (log-odds > 0) matches the ground truth.
-
-    0 when nothing has been observed.
-    """
-    seen = observed(grid)
-    agree = seen & ((grid > 0) == truth)
-    return jnp.sum(agree) / jnp.maximum(jnp.sum(seen), 1)
-
-
-def pose_error(pose_est, true_pose):
-    """Euclidean position error of the estimate, metres."""
-    return jnp.hypot(pose_est[0] - true_pose[0], pose_est[1] - true_pose[1])
-
-
-def metrics(state: MapState, truth, true_pose, free=None) -> dict[str, jax.Array]:
-    """The four info signals, float32 scalars: map_entropy, explored_fraction, map_accuracy,
-    pose_error. truth: [H, W] bool ground truth (:func:`rasterize_walls`); free: the area the
-    explored fraction is relative to (default ``~truth``)."""
-    f32 = jnp.float32
-    free = ~truth if free is None else free
-    return {
-        "map_entropy": state.entropy.astype(f32),
-        "explored_fraction": explored_fraction(state.grid, free).astype(f32),
-        "map_accuracy": map_accuracy(state.grid, truth).astype(f32),
-        "pose_error": pose_error(state.pose_est, true_pose).astype(f32),
-    }
-
-
-def occupancy_probability(cfg: MapConfig, grid):
-    """Occupancy probability per cell [H, W] in [0, 1] (0.5 = unknown), for display."""
-    return jax.nn.sigmoid(log_odds(cfg, grid))
-
-
-class MapperState(NamedTuple):
-    """The env's ``state.map_state``: the map and, for per-episode walls, its ground truth
-    [H, W] bool (None for fixed worlds, whose truth is one constant shared by all envs)."""
-
-    map: MapState
-    truth: jax.Array | None
-
-
-@dataclass(frozen=True, eq=False)
-class Mapper:
-    """The env's mapping hook (see ``envs.env``): :class:`MapperState` per env, updated each step.
-
-    truth: [H, W] bool ground truth of a fixed world (computed once), or None to rasterise each
-    episode's walls at init (maze). free: [H, W] bool area the explored fraction counts (a fixed
-    world's reachable free cells), None for ``~truth``.
-    """
-
-    config: MapConfig
-    truth: np.ndarray | None = None
-    free: np.ndarray | None = None
-
-    def init(self, key, walls, pose) -> MapperState:
-        """An empty map at the episode's start ``pose`` (exact). The first scan is fused by the
-        first step, which keeps the env's every-step auto-reset branch cheap."""
-        del key
-        truth = None if self.truth is not None else rasterize_walls(walls, self.config)
-        return MapperState(init(self.config, pose), truth)
-
-    def update(self, key, state: MapperState, pose, lidar):
-        """Returns (state, entropy, metrics): metrics are :func:`metrics` plus
-        ``map_info_gain``, this step's entropy decrease in bits x m^2 (normalised entropy
-        decrease times the grid's area), so its scale does not depend on the cell size."""
-        new = update(self.config, state.map, key, pose, lidar)
-        truth = jnp.asarray(self.truth) if state.truth is None else state.truth
-        free = None if self.free is None else jnp.asarray(self.free)
-        out = metrics(new, truth, pose, free)
-        out["map_info_gain"] = ((state.map.entropy - new.entropy) * self.config.area).astype(
-            jnp.float32)
-        return state._replace(map=new), new.entropy, out
-
-    @staticmethod
-    def grid(state: MapperState):
-        """The stored int8 log-odds grid(s) [..., H, W] of a (batched) mapper state, for logs."""
-        return state.map.grid
-
-    @property
-    def geometry(self) -> dict:
-        """Host-side description of :meth:`grid` for display: origin (xmin, ymin) m, cell_size
-        m, log_odds_step (log-odds per stored unit)."""
-        cfg = self.config
-        return {"origin": (cfg.extent[0], cfg.extent[2]), "cell_size": cfg.cell_size,
-                "log_odds_step": cfg.log_odds_step}
-
-
-def make_mapper(extent, lidar_angles, max_range, fixed_walls=None, start=None,
-                **options) -> Mapper:
-    """A :class:`Mapper` for a world. ``fixed_walls`` [K, 5] (None for per-episode walls) lets
-    the ground truth be rasterised once; with ``start`` (x, y) too, the explored fraction counts
-    only the free cells reachable from it. ``options`` are :class:`MapConfig` fields."""
-    cfg = make_config(extent, lidar_angles, max_range, **options)
-    if fixed_walls is None:
-        return Mapper(cfg)
-    truth = np.asarray(rasterize_walls(fixed_walls, cfg))
-    free = None if start is None else reachable_free(truth, cfg, start)
-    return Mapper(cfg, truth, free)
+    return update_window(cfg, state, key, true_pose, ranges)[0]

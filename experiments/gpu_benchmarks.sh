@@ -5,7 +5,7 @@
 #   (default env,train,profile,networks,mapping: about 8 minutes on one H100).
 # Each stage has its own time cap so one slow stage cannot starve the rest; each writes
 # OUTDIR/<stage>.json (its numbers) and OUTDIR/<stage>.log. Ratios are measured side by side in
-# the same process: planar vs mjx sensors, Bayes vs DET, mapping on vs off.
+# the same process: planar vs mjx sensors, Bayes vs DET, mapping off / full / window.
 set -u
 out=${1:?output directory}; stages=${2:-env,train,profile,networks,mapping}
 mkdir -p "$out"
