@@ -58,8 +58,9 @@ class EnvConfig:
     gmapping's maxUrange). The update's window is sized by it: 2 ceil(1.001 map_range /
     map_cell_size + 1.35) + 1 cells a side, clipped to the grid (at 8 m every stock world fits
     in it, so the window is the grid). map_update: "window" recomputes only that window and
-    keeps the map's metrics by increments; "full" (the reference) recomputes every cell and
-    recounts the grid each step; both give the same map and metrics. odometry_noise: relative
+    keeps the map's metrics by increments (a window that is the grid is recounted); "full"
+    (the reference) recomputes every cell and recounts the grid each step; both give the
+    same map and metrics. odometry_noise: relative
     std of the odometry increments the map is built at (0 = the true pose).
     sensors: how depth and lidar are cast (``envs.sensors``): "planar" (default) the exact 2-D
     column/beam test for level sensors among vertical wall boxes on a flat floor (the env

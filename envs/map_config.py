@@ -34,8 +34,9 @@ class MapConfig:
     sensor_offset: (x, y) of the lidar in the robot frame, metres.
     update: "window" (default) recomputes only the :attr:`window_shape` cells around the
         sensor, which hold every cell a scan can change, and keeps the map's statistics by
-        increments; "full" recomputes every cell and the statistics by full passes (the
-        reference; both give the same grid and statistics).
+        increments where that window is smaller than the grid; "full" recomputes every cell
+        and the statistics by full passes (the reference; both give the same grid and
+        statistics).
     """
 
     extent: tuple[float, float, float, float]

@@ -28,8 +28,10 @@ class MapperState(NamedTuple):
 
     map: the :class:`MapState`. classes: [H, W] int8 ground-truth classes of per-episode
     walls (None for fixed worlds, whose classes are one constant shared by all envs).
-    counts: int32 [3], ``map_stats.grid_counts`` of ``map.grid``. n_free: int32, cells in
-    the area the explored fraction counts.
+    counts: int32 [3], ``map_stats.grid_counts`` of ``map.grid``, kept by increments when
+    the window is smaller than the grid; None when each step recounts the grid (then metrics
+    nobody reads cost nothing: XLA drops them). n_free: int32, cells in the area the explored
+    fraction counts.
     """
 
     map: MapState
@@ -59,31 +61,39 @@ class Mapper:
             n_free = jnp.sum((classes & 2) != 0, dtype=jnp.int32)
         else:
             classes, n_free = None, jnp.int32(np.count_nonzero(self.classes & 2))
-        return MapperState(mapping.init(self.config, pose), classes, jnp.zeros(3, jnp.int32),
-                           n_free)
+        counts = None if self._recount else jnp.zeros(3, jnp.int32)
+        return MapperState(mapping.init(self.config, pose), classes, counts, n_free)
+
+    @property
+    def _recount(self) -> bool:
+        """Whether each step recounts the whole grid (full update, or a window spanning it)."""
+        cfg = self.config
+        return cfg.update == "full" or cfg.window_shape == cfg.shape
 
     def update(self, key, state: MapperState, pose, lidar):
         """Returns (state, entropy, metrics): metrics are ``mapping.metrics`` (map_entropy,
         explored_fraction, map_accuracy, pose_error) plus ``map_info_gain``, this step's
         entropy decrease in bits x m^2 (normalised entropy decrease times the grid's area), so
         its scale does not depend on the cell size."""
-        cfg = self.config
+        cfg, old_sum = self.config, state.map.entropy_sum
         new, origin, old_cells, new_cells = mapping.update_window(cfg, state.map, key, pose,
                                                                   lidar)
         classes = jnp.asarray(self.classes) if state.classes is None else state.classes
-        if new_cells.shape == cfg.shape:  # the whole grid: a recount reads less than a change
+        if self._recount:  # the whole grid was recomputed: a recount reads less than a change
             counts = map_stats.grid_counts(new.grid, classes)
+            state = state._replace(map=new)
         else:
             classes = jax.lax.dynamic_slice(classes, origin, new_cells.shape)
             counts = state.counts + map_stats.count_change(old_cells, new_cells, classes)
+            state = state._replace(map=new, counts=counts)
         explored, accuracy = map_stats.counts_metrics(counts, state.n_free)
-        gain = (state.map.entropy_sum - new.entropy_sum).astype(jnp.float32) * np.float32(
+        gain = (old_sum - new.entropy_sum).astype(jnp.float32) * np.float32(
             cfg.cell_size**2 / 2**cfg.entropy_bits)
         out = {"map_entropy": new.entropy.astype(jnp.float32), "explored_fraction": explored,
                "map_accuracy": accuracy,
                "pose_error": map_stats.pose_error(new.pose_est, pose).astype(jnp.float32),
                "map_info_gain": gain}
-        return state._replace(map=new, counts=counts), new.entropy, out
+        return state, new.entropy, out
 
     @staticmethod
     def grid(state: MapperState):
