@@ -9,7 +9,7 @@
 # its cap keeps what it measured) and OUTDIR/<stage>.log. Ratios are measured side by side in
 # the same process: planar vs mjx sensors; Bayes vs DET and float32 vs bfloat16
 # (agent.compute_dtype) in train; the conv fusions (agent.conv_fusion) x both dtypes in networks;
-# mapping on vs off.
+# mapping off / full / window.
 set -u
 out=${1:?output directory}; stages=${2:-env,train,profile,networks,mapping}
 mkdir -p "$out"
