@@ -143,6 +143,10 @@ class EvalConfig:
     pgd_random_start: bool = _spec(True, doc="PGD starts from a random point in the ball")
     batch_stats: str = _spec("across_envs", choices=("per_env", "across_envs"),
                              doc="batch-norm statistics per observation or over all envs")
+    uncertainty_override: bool = _spec(
+        True, doc="test-time action: greedy, and where the greedy action's variance exceeds the "
+        "agent's agent.override_threshold while the least-uncertain action's is below it, that "
+        "action instead (the authors' rule); false: greedy only")
     levels_per_batch: int = _spec(0, lo=0, doc="noise levels per vmapped batch; 0 = all")
     ma_window: int = _spec(20, lo=1, doc="moving-average window (episodes) for Fig. 3")
     fig3_sigma: float = _spec(0.5, lo=0.0, doc="noise sigma of the noisy Fig. 3 curve")

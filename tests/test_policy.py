@@ -47,3 +47,24 @@ def test_jit_and_bad_mode():
     assert a.shape == (4,) and over.dtype == jnp.bool_
     with pytest.raises(ValueError, match="mode"):
         policy.select_action(None, jnp.ones((1, 3)), jnp.zeros((1, 3, 3)), mode="thompson")
+
+
+def test_eval_selection_follows_eval_uncertainty_override():
+    """eval.uncertainty_override picks the evaluator's rule: the authors' override, or argmax."""
+    from types import SimpleNamespace
+
+    from bac import config
+    from bac.eval import cli as eval_cli
+    from bac.eval.settings import settings_from
+
+    p = jnp.array([[0.6, 0.3, 0.1], [0.2, 0.7, 0.1]])
+    cov = _cov([[0.5, 0.1, 0.2], [0.1, 0.2, 0.2]])  # row 0: the override fires (0.5 > 0.4)
+    agent = SimpleNamespace(config=SimpleNamespace(agent=SimpleNamespace(override_threshold=0.4)))
+    assert settings_from(config.load(None).eval).uncertainty_override  # the authors' default
+    off = settings_from(config.load(None, ["eval.uncertainty_override=false"]).eval)
+    a_on, over_on = eval_cli._eval_select(agent, True)(None, p, cov)
+    a_off, over_off = eval_cli._eval_select(agent, off.uncertainty_override)(None, p, cov)
+    np.testing.assert_array_equal(a_on, [1, 1])
+    np.testing.assert_array_equal(over_on, [True, False])
+    np.testing.assert_array_equal(a_off, [0, 1])
+    assert not bool(over_off.any())

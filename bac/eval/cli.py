@@ -160,8 +160,9 @@ def expand_run_dirs(flag: str, paths: Sequence[str] | str) -> list[Path]:
     return out
 
 
-def load_model(flag: str, run_dir: Path) -> tuple[Model, Any]:
-    """(Model, agent) from a run directory; the actor must be of kind `flag` (bayes / det)."""
+def load_model(flag: str, run_dir: Path, override: bool = True) -> tuple[Model, Any]:
+    """(Model, agent) from a run directory; the actor must be of kind `flag` (bayes / det).
+    override: eval.uncertainty_override (the authors' least-uncertain-action rule)."""
     import bac
 
     try:
@@ -171,7 +172,7 @@ def load_model(flag: str, run_dir: Path) -> tuple[Model, Any]:
     kind = agent.config.agent.kind
     if kind != flag:
         raise UserError(f"--{flag} {run_dir}: holds a {kind!r} actor, expected {flag!r}")
-    select = _eval_select(agent)
+    select = _eval_select(agent, override)
     return Model(flag, _eval_apply(agent.actor), agent.actor_params, select), agent
 
 
@@ -182,13 +183,12 @@ def _eval_apply(actor) -> Callable:
     return apply
 
 
-# Test-time action selection: the authors' rule, argmax + least-uncertain override (the
-# threshold is each agent's own agent.override_threshold).
+# Test-time action selection: argmax, plus the authors' least-uncertain override when
+# eval.uncertainty_override (the threshold is each agent's own agent.override_threshold).
 EVAL_ACTION_MODE = "greedy"
-EVAL_UNCERTAINTY_OVERRIDE = True
 
 
-def _eval_select(agent) -> Callable:
+def _eval_select(agent, override: bool) -> Callable:
     """select(key, probs_mean, probs_cov) -> (action, overridden) by the evaluation rule."""
     from bac.rl import policy
 
@@ -196,7 +196,7 @@ def _eval_select(agent) -> Callable:
 
     def select(key, probs_mean, probs_cov):
         return policy.select_action(key, probs_mean, probs_cov, mode=EVAL_ACTION_MODE,
-                                    uncertainty_override=EVAL_UNCERTAINTY_OVERRIDE,
+                                    uncertainty_override=override,
                                     threshold=threshold)
 
     return select
@@ -227,7 +227,8 @@ def run(args) -> int:
                 out.mkdir(parents=True, exist_ok=True)
                 dirs = {k: expand_run_dirs(k, [str(d)])
                         for k, d in _train_both(args, out, say).items()}
-            loaded = {k: [load_model(k, d) for d in ds] for k, ds in dirs.items()}
+            loaded = {k: [load_model(k, d, settings.uncertainty_override) for d in ds]
+                      for k, ds in dirs.items()}
     except UserError as e:
         print(f"bac: error: {e}", file=sys.stderr)
         return 2

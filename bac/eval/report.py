@@ -98,6 +98,8 @@ def write_markdown(
 ) -> str:
     """results.md: the verdict (checks first, see sanity_checks / verdict), the table, the
     model comparison and how the numbers were made; returns the verdict."""
+    override = (", with the authors' least-uncertain override (eval.uncertainty_override)"
+                if settings.uncertainty_override else ", no override")
     sentence = verdict(rows, comparisons, checks)
     cols = MD_COLUMNS
     lines = ["# Bayes vs DET under observation noise", "", sentence, "",
@@ -146,7 +148,7 @@ def write_markdown(
         f"the action it selects on the clean image (white-box, through the full forward "
         f"pass); PGD: {settings.pgd_steps} steps of {settings.pgd_step_size}·ε"
         f"{', random start' if settings.pgd_random_start else ''}. Batch-norm statistics: "
-        f"{settings.batch_stats}.",
+        f"{settings.batch_stats}. Action: greedy{override}.",
         "",
         "action_change_rate: fraction of scored steps whose greedy action (argmax of the mean "
         "probabilities) on the perturbed image differs from that on the clean image of the "
