@@ -83,9 +83,13 @@ ARMS = {  # stage -> (config file, extra --set keys)
     "train-det": ("experiments/paper_det.toml", []),
 }
 
-EVALS = {  # eval sub-run -> the eval-noise flags
+EVALS = {  # eval sub-run -> the eval-noise flags (run stages; "--set": extra eval keys)
     "eval-main": {"--bayes": "train-bayes", "--det": "train-det"},
     "eval-authors": {"--bayes": "train-bayes-authors"},
+    # the authors' test-time override replaced the CPU pilot's greedy Bayes action at a quarter
+    # of the steps (experiments/results/pilot-cpu/README.md): the same agents without it
+    "eval-no-override": {"--bayes": "train-bayes", "--det": "train-det",
+                         "--set": ["eval.uncertainty_override=false"]},
 }
 
 
@@ -256,8 +260,9 @@ def eval_stage(out: Path, scale: dict, budget_s: float) -> dict:
             _set_aside(dest)  # an interrupted sweep: eval-noise refuses a non-empty --out
         cmd = [*_python(), "-m", "bac", "eval-noise", "--quiet", "--out", str(dest)]
         for flag, stage in flags.items():
-            cmd += [flag, str(out / stage)]
-        for s in scale["eval_sets"]:
+            if flag != "--set":
+                cmd += [flag, str(out / stage)]
+        for s in [*scale["eval_sets"], *flags.get("--set", [])]:
             cmd += ["--set", s]
         dest.parent.mkdir(parents=True, exist_ok=True)
         rc, wall = _run_with_budget(cmd, budget_s, out / "eval.log")
