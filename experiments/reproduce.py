@@ -88,8 +88,10 @@ EVALS = {  # eval sub-run -> the eval-noise flags (run stages; "--set": extra ev
     "eval-authors": {"--bayes": "train-bayes-authors"},
     # the authors' test-time override replaced the CPU pilot's greedy Bayes action at a quarter
     # of the steps (experiments/results/pilot-cpu/README.md): the same agents without it
+    # (Gaussian levels only: the attacks' gradients do not depend on the selection rule)
     "eval-no-override": {"--bayes": "train-bayes", "--det": "train-det",
-                         "--set": ["eval.uncertainty_override=false"]},
+                         "--set": ["eval.uncertainty_override=false", "eval.fgsm_epsilons=[]",
+                                   "eval.pgd_epsilons=[]"]},
 }
 
 
