@@ -144,9 +144,10 @@ class EvalConfig:
     batch_stats: str = _spec("across_envs", choices=("per_env", "across_envs"),
                              doc="batch-norm statistics per observation or over all envs")
     uncertainty_override: bool = _spec(
-        True, doc="test-time action: greedy, and where the greedy action's variance exceeds the "
-        "agent's agent.override_threshold while the least-uncertain action's is below it, that "
-        "action instead (the authors' rule); false: greedy only")
+        False, doc="test-time action: false (the paper's text): greedy on the mean "
+        "probabilities; true (the authors' code): greedy, and where the greedy action's variance "
+        "exceeds the agent's agent.override_threshold while the least-uncertain action's is "
+        "below it, that action instead")
     levels_per_batch: int = _spec(0, lo=0, doc="noise levels per vmapped batch; 0 = all")
     ma_window: int = _spec(20, lo=1, doc="moving-average window (episodes) for Fig. 3")
     fig3_sigma: float = _spec(0.5, lo=0.0, doc="noise sigma of the noisy Fig. 3 curve")

@@ -86,12 +86,11 @@ ARMS = {  # stage -> (config file, extra --set keys)
 EVALS = {  # eval sub-run -> the eval-noise flags (run stages; "--set": extra eval keys)
     "eval-main": {"--bayes": "train-bayes", "--det": "train-det"},
     "eval-authors": {"--bayes": "train-bayes-authors"},
-    # the authors' test-time override replaced the CPU pilot's greedy Bayes action at a quarter
-    # of the steps (experiments/results/pilot-cpu/README.md): the same agents without it
-    # (Gaussian levels only: the attacks' gradients do not depend on the selection rule)
-    "eval-no-override": {"--bayes": "train-bayes", "--det": "train-det",
-                         "--set": ["eval.uncertainty_override=false", "eval.fgsm_epsilons=[]",
-                                   "eval.pgd_epsilons=[]"]},
+    # the same agents with the authors' test-time override (the default follows the paper:
+    # argmax only); Gaussian levels only, the attacks' gradients do not depend on the rule
+    "eval-override": {"--bayes": "train-bayes", "--det": "train-det",
+                      "--set": ["eval.uncertainty_override=true", "eval.fgsm_epsilons=[]",
+                                "eval.pgd_epsilons=[]"]},
 }
 
 

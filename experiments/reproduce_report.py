@@ -116,8 +116,8 @@ def write(out: Path, dest: Path, arms, evals) -> Path:
              *answers(main_rows, authors_rows, verdict), ""]
     if len(names) > 2:
         lines += [", ".join(f"{n}/results.md" for n in names[2:]) + ": the same agents under "
-                  "other evaluation settings (eval-no-override: without the authors' test-time "
-                  "least-uncertain override).", ""]
+                  "other evaluation settings (eval-override: with the authors' test-time "
+                  "least-uncertain override, Gaussian levels).", ""]
     (dest / "results.md").write_text("\n".join(lines))
     for name in ("results.csv", "episodes.csv"):
         if names and (out / "eval" / names[0] / name).is_file():

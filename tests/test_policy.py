@@ -60,9 +60,9 @@ def test_eval_selection_follows_eval_uncertainty_override():
     p = jnp.array([[0.6, 0.3, 0.1], [0.2, 0.7, 0.1]])
     cov = _cov([[0.5, 0.1, 0.2], [0.1, 0.2, 0.2]])  # row 0: the override fires (0.5 > 0.4)
     agent = SimpleNamespace(config=SimpleNamespace(agent=SimpleNamespace(override_threshold=0.4)))
-    assert settings_from(config.load(None).eval).uncertainty_override  # the authors' default
-    off = settings_from(config.load(None, ["eval.uncertainty_override=false"]).eval)
-    a_on, over_on = eval_cli._eval_select(agent, True)(None, p, cov)
+    off = settings_from(config.load(None).eval)  # the paper's default: argmax only
+    on = settings_from(config.load(None, ["eval.uncertainty_override=true"]).eval)
+    a_on, over_on = eval_cli._eval_select(agent, on.uncertainty_override)(None, p, cov)
     a_off, over_off = eval_cli._eval_select(agent, off.uncertainty_override)(None, p, cov)
     np.testing.assert_array_equal(a_on, [1, 1])
     np.testing.assert_array_equal(over_on, [True, False])

@@ -26,7 +26,7 @@ def repro(monkeypatch):
     monkeypatch.setattr(mod, "TRAIN_STAGES", ("train-det",))
     monkeypatch.setattr(mod, "STAGES", ("train-det", "eval", "report"))
     monkeypatch.setattr(mod, "EVALS", {"eval-main": {"--det": "train-det", "--set": [
-        "eval.uncertainty_override=false"]}})
+        "eval.uncertainty_override=true"]}})
     scale = dict(mod.SCALES["cpu"], steps_per_seed=4 * 16 * 2)  # 2 updates per seed first
     monkeypatch.setitem(mod.SCALES, "cpu", scale)
     return mod
@@ -63,7 +63,8 @@ def test_stages_resume_and_report(repro, tmp_path):
     assert summary["next_stage"] is None, summary
     report = out / "report"
     assert (report / "eval-main" / "results.md").is_file()
-    assert "Action: greedy, no override." in (report / "eval-main" / "results.md").read_text()
+    md = (report / "eval-main" / "results.md").read_text()
+    assert "with the authors' least-uncertain override" in md
     assert (report / "learning_curves.png").stat().st_size > 10_000
     assert sorted(p.name for p in (report / "metrics" / "train-det").iterdir()) == \
         ["seed-0.csv", "seed-1.csv"]
