@@ -7,6 +7,8 @@ directories), sweeps them (``bac.eval.levels``), and writes the report (``bac.ev
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import functools
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -15,6 +17,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from bac import side_by_side
 from bac.cli import (
     QUIET_HELP,
     packaged_config,
@@ -119,11 +122,24 @@ def _train_both(args, out: Path, say) -> dict[str, Path]:
     cfgs = {kind: config_mod.load(path, [*sets, f"agent.kind={kind}"]) for kind in MODELS}
     for cfg in cfgs.values():
         build.check_env(cfg)  # a bad [env] is one line before anything is trained
+    if _on_cpu() and not any(c.train.num_processes for c in cfgs.values()):
+        dirs = {kind: out / f"train-{kind}" for kind in cfgs}
+        say(f"no run directories given: training {' and '.join(cfgs)} side by side on the CPU "
+            f"({cfgs['bayes'].train.total_env_steps} env steps each; one process each, output "
+            f"in {side_by_side.log_path(dirs['bayes']).name} / "
+            f"{side_by_side.log_path(dirs['det']).name})")
+        return side_by_side.train_all(cfgs, dirs, say)
     runs = {}
     for kind, cfg in cfgs.items():
         say(f"no run directories given: training {kind} ({cfg.train.total_env_steps} env steps)")
         runs[kind] = Path(bac.train(cfg, out / f"train-{kind}", quiet=args.quiet))
     return runs
+
+
+def _on_cpu() -> bool:
+    """Train and sweep the models side by side: on a CPU one of them leaves a core idle much of
+    the time (bac.side_by_side); a GPU runs one program at a time best."""
+    return jax.default_backend() == "cpu"
 
 
 def _check_run_dir(flag: str, path: str) -> Path:
@@ -225,8 +241,12 @@ def run(args) -> int:
         with removed_if_left_empty(out):
             if not dirs:
                 out.mkdir(parents=True, exist_ok=True)
-                dirs = {k: expand_run_dirs(k, [str(d)])
-                        for k, d in _train_both(args, out, say).items()}
+                try:
+                    trained = _train_both(args, out, say)
+                except side_by_side.RunsStopped as e:
+                    print(f"bac: {'error: ' if e.status == 2 else ''}{e}", file=sys.stderr)
+                    return e.status
+                dirs = {k: expand_run_dirs(k, [str(d)]) for k, d in trained.items()}
             loaded = {k: [load_model(k, d, settings.uncertainty_override) for d in ds]
                       for k, ds in dirs.items()}
     except UserError as e:
@@ -240,23 +260,35 @@ def run(args) -> int:
     write_eval_record(out, cfg, {name: [agent for _, agent in runs]
                                  for name, runs in loaded.items()})
 
-    results, timing = [], {"backend": jax.default_backend(), "device": str(jax.devices()[0])}
+    timing = {"backend": jax.default_backend(), "device": str(jax.devices()[0])}
     t_all = time.perf_counter()
-    try:
-        for name, runs in loaded.items():
-            t0 = time.perf_counter()
-            timing[name] = {}
-            model = runs[0][0]
-            results += evaluate_model(env, model, settings, progress=say, timing=timing[name],
-                                      seed_params=[m.params for m, _ in runs])
-            timing[name]["total_s"] = time.perf_counter() - t0
-            say(f"{name}: {timing[name]['total_s']:.1f}s ({len(runs)} training seed(s))")
+
+    def sweep(name, runs):
         t0 = time.perf_counter()
-        constant, fixed = evaluate_constant(env, settings)
+        timing[name] = {}
+        out = evaluate_model(env, runs[0][0], settings, progress=say, timing=timing[name],
+                             seed_params=[m.params for m, _ in runs])
+        timing[name]["total_s"] = time.perf_counter() - t0
+        say(f"{name}: {timing[name]['total_s']:.1f}s ({len(runs)} training seed(s))")
+        return out
+
+    def constant_sweep():
+        t0 = time.perf_counter()
+        out = evaluate_constant(env, settings)
+        timing["constant_s"] = time.perf_counter() - t0
+        return out
+
+    jobs = [functools.partial(sweep, name, runs) for name, runs in loaded.items()]
+    try:
+        # on a CPU the sweeps run side by side in threads (1.25x less wall time for the two
+        # agents and the constant baseline on 2 cores, same numbers); a GPU takes them in turn
+        with concurrent.futures.ThreadPoolExecutor(len(jobs) + 1 if _on_cpu() else 1) as pool:
+            futures = [pool.submit(j) for j in [*jobs, constant_sweep]]
+            *swept, (constant, fixed) = [f.result() for f in futures]
     except UserError as e:
         print(f"bac: error: {e}", file=sys.stderr)
         return 2
-    timing["constant_s"] = time.perf_counter() - t0
+    results = [r for rs in swept for r in rs]
     best_action = int(np.argmax([np.mean(r.episode_return) for r in fixed]))
     timing["total_s"] = time.perf_counter() - t_all
     rows = summarise([*results, constant])

@@ -1,0 +1,106 @@
+"""Several ``bac train`` runs at once, one process each (eval-noise's two agents on a CPU).
+
+On the 2-core CPU box one training process kept 1.3 cores busy (user 409 s over 305 s wall for
+120 updates of default.toml, Bayes), and Bayes and DET side by side took 317 s: about the time
+of the Bayes run alone (2026-12-17). A GPU is better served by one run at a time, so callers use
+this on the CPU backend only.
+
+Each child is ``python -m bac train --config <resolved TOML> --out DIR --quiet`` in its own
+session, with its output in ``DIR.log``. SIGINT/SIGTERM sent to this process are passed on to
+every child, which saves its checkpoint and stops (exit 130/143) as a lone ``bac train`` does.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+from bac import config as config_mod
+from bac.config import Config
+
+
+class RunsStopped(Exception):  # noqa: N818 - an outcome with an exit status, not a crash
+    """A child run did not finish; ``status`` is the exit status to return, str(e) the line."""
+
+    def __init__(self, message: str, status: int):
+        super().__init__(message)
+        self.status = status
+
+
+def log_path(run_dir: Path) -> Path:
+    """Where a child's output goes: ``<run_dir>.log`` beside the run directory."""
+    return run_dir.with_name(run_dir.name + ".log")
+
+
+@contextlib.contextmanager
+def _forward_signals(procs: dict[str, subprocess.Popen]) -> Iterator[list[int]]:
+    """While open, SIGINT/SIGTERM go to every running child; yields the signals received."""
+    got: list[int] = []
+
+    def forward(signum, frame):
+        got.append(signum)
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signum)
+
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield got
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _last_line(path: Path, prefix: str = "") -> str:
+    lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines()
+             if ln.strip().startswith(prefix)]
+    return lines[-1] if lines else ""
+
+
+def train_all(cfgs: dict[str, Config], dirs: dict[str, Path],
+              say: Callable[[str], None]) -> dict[str, Path]:
+    """Train ``cfgs[name]`` into ``dirs[name]`` for every name at once; returns ``dirs``.
+
+    Raises RunsStopped (status 128 + signal) when a signal stopped the runs (their checkpoints
+    are saved), or (status 2, the child's own error line; 1 for any other failure) when one
+    failed; the others are let finish first, so nothing half-written is left behind.
+    """
+    import bac
+
+    package_root = str(Path(bac.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        p for p in (package_root, os.environ.get("PYTHONPATH", "")) if p)}
+    procs: dict[str, subprocess.Popen] = {}
+    with tempfile.TemporaryDirectory() as tmp, _forward_signals(procs) as got:
+        for name, cfg in cfgs.items():
+            toml = Path(tmp) / f"{name}.toml"
+            toml.write_text(config_mod.to_toml(cfg))
+            cmd = [sys.executable, "-m", "bac", "train", "--config", str(toml),
+                   "--out", str(dirs[name]), "--quiet"]
+            with open(log_path(dirs[name]), "w") as log:
+                procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                               env=env, start_new_session=True)
+        status = {name: p.wait() for name, p in procs.items()}
+    for name, rc in status.items():
+        if rc == 0:
+            say(f"{name}: {_last_line(log_path(dirs[name]), 'done:')}")
+    if got or any(rc in (128 + signal.SIGINT, 128 + signal.SIGTERM) for rc in status.values()):
+        signum = got[0] if got else next(rc - 128 for rc in status.values() if rc > 128)
+        runs = " ".join(str(dirs[n]) for n in cfgs)
+        raise RunsStopped(f"training stopped by signal {signum}, checkpoints saved; continue "
+                          f"each of {runs} with `python -m bac train --resume DIR`",
+                          128 + signum)
+    for name, rc in status.items():
+        if rc == 2:
+            line = _last_line(log_path(dirs[name]), "bac: error:")
+            raise RunsStopped(f"training {name}: {line.removeprefix('bac: error: ')}", 2)
+        if rc != 0:
+            raise RunsStopped(f"training {name} exited with status {rc}; its output is in "
+                              f"{log_path(dirs[name])}", 1)
+    return dirs
