@@ -1,0 +1,97 @@
+"""bac.side_by_side: `bac train` runs in parallel processes (eval-noise's two agents on a CPU).
+
+The reference is the same config trained in this process by bac.train: the side-by-side run
+must give the same metrics and parameters. Exit statuses and signal forwarding are checked with
+stand-in children (no training)."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+import bac
+from bac import config, side_by_side
+
+TINY = ["env.name=empty", "env.lidar_beams=16", "env.max_steps=30",
+        "agent.actor_channels=[4,4,4,4,4,4,4,4,4,4]", "agent.critic_channels=[4,4,4]",
+        "agent.critic_hidden=[8]", "agent.rollout_steps=4", "train.num_envs=2",
+        "train.total_env_steps=24", "log.mcap=false", "log.every_updates=1"]
+
+
+def _metrics(path):
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return [{k: v for k, v in r.items() if k != "steps_per_second"} for r in rows]
+
+
+@pytest.mark.slow
+def test_side_by_side_equals_training_in_process(tmp_path):
+    cfgs = {k: config.load(None, [*TINY, f"agent.kind={k}"]) for k in ("bayes", "det")}
+    dirs = {k: tmp_path / f"train-{k}" for k in cfgs}
+    said = []
+    assert side_by_side.train_all(cfgs, dirs, said.append) == dirs
+    assert [s.split(":")[0] for s in said] == ["bayes", "det"]  # each run's "done:" line
+    assert all("done: 3 updates" in s for s in said), said
+    for d in dirs.values():
+        assert "done: 3 updates" in side_by_side.log_path(d).read_text()
+    ref = bac.train(cfgs["bayes"], tmp_path / "in-process", quiet=True)
+    assert _metrics(dirs["bayes"] / "metrics.csv") == _metrics(ref / "metrics.csv")
+    for a, b in zip(jax.tree.leaves(bac.load(dirs["bayes"]).actor_params),
+                    jax.tree.leaves(bac.load(ref).actor_params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert bac.load(dirs["det"]).config.agent.kind == "det"
+
+
+def _stand_in(script):
+    """A Popen replacement whose child runs `sh -c script` instead of `bac train`."""
+    real = subprocess.Popen
+
+    def popen(cmd, **kw):
+        return real(["sh", "-c", script], **kw)
+
+    return popen
+
+
+@pytest.mark.parametrize("script, status, words", [
+    ("echo 'bac: error: bad value for env override x'; exit 2", 2,
+     "training bayes: bad value for env override x"),
+    ("exit 143", 143, "stopped by signal 15, checkpoints saved"),
+    ("exit 130", 130, "stopped by signal 2, checkpoints saved"),
+    ("echo Traceback; exit 1", 1, "training bayes exited with status 1; its output is in"),
+])
+def test_exit_status_of_the_children(tmp_path, monkeypatch, script, status, words):
+    monkeypatch.setattr(side_by_side.subprocess, "Popen", _stand_in(script))
+    cfg = config.load(None, TINY)
+    dirs = {k: tmp_path / f"train-{k}" for k in ("bayes", "det")}
+    with pytest.raises(side_by_side.RunsStopped) as e:
+        side_by_side.train_all({k: cfg for k in dirs}, dirs, lambda s: None)
+    assert e.value.status == status and words in str(e.value), str(e.value)
+    assert "\n" not in str(e.value)
+    if status in (130, 143):
+        assert "--resume" in str(e.value) and str(dirs["det"]) in str(e.value)
+
+
+def test_signals_reach_every_child():
+    procs = {k: subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"],
+                                 start_new_session=True) for k in ("a", "b")}
+    try:
+        with side_by_side._forward_signals(procs) as got:
+            os.kill(os.getpid(), signal.SIGTERM)
+            t0 = time.monotonic()
+            while any(p.poll() is None for p in procs.values()) and time.monotonic() - t0 < 20:
+                time.sleep(0.05)
+        assert got == [signal.SIGTERM]
+        assert [p.returncode for p in procs.values()] == [-signal.SIGTERM] * 2
+    finally:
+        for p in procs.values():
+            p.kill()
+            p.wait()
+    assert signal.getsignal(signal.SIGTERM) is not None  # the old handler is back
