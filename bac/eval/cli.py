@@ -176,7 +176,7 @@ def expand_run_dirs(flag: str, paths: Sequence[str] | str) -> list[Path]:
     return out
 
 
-def load_model(flag: str, run_dir: Path, override: bool = True) -> tuple[Model, Any]:
+def load_model(flag: str, run_dir: Path, override: bool = False) -> tuple[Model, Any]:
     """(Model, agent) from a run directory; the actor must be of kind `flag` (bayes / det).
     override: eval.uncertainty_override (the authors' least-uncertain-action rule)."""
     import bac
