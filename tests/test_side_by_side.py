@@ -34,20 +34,23 @@ def _metrics(path):
 
 @pytest.mark.slow
 def test_side_by_side_equals_training_in_process(tmp_path):
-    cfgs = {k: config.load(None, [*TINY, f"agent.kind={k}"]) for k in ("bayes", "det")}
-    dirs = {k: tmp_path / f"train-{k}" for k in cfgs}
+    # two DET runs (its compile is the cheaper one); bit-identical Bayes checkpoints of the
+    # default config, side by side and in turn, are in experiments/results/pilot-cpu/README.md
+    cfgs = {name: config.load(None, [*TINY, "agent.kind=det", f"train.seed={seed}"])
+            for name, seed in (("a", 0), ("b", 1))}
+    dirs = {name: tmp_path / f"train-{name}" for name in cfgs}
     said = []
     assert side_by_side.train_all(cfgs, dirs, said.append) == dirs
-    assert [s.split(":")[0] for s in said] == ["bayes", "det"]  # each run's "done:" line
+    assert [s.split(":")[0] for s in said] == ["a", "b"]  # each run's "done:" line
     assert all("done: 3 updates" in s for s in said), said
     for d in dirs.values():
         assert "done: 3 updates" in side_by_side.log_path(d).read_text()
-    ref = bac.train(cfgs["bayes"], tmp_path / "in-process", quiet=True)
-    assert _metrics(dirs["bayes"] / "metrics.csv") == _metrics(ref / "metrics.csv")
-    for a, b in zip(jax.tree.leaves(bac.load(dirs["bayes"]).actor_params),
+    ref = bac.train(cfgs["a"], tmp_path / "in-process", quiet=True)
+    assert _metrics(dirs["a"] / "metrics.csv") == _metrics(ref / "metrics.csv")
+    assert _metrics(dirs["a"] / "metrics.csv") != _metrics(dirs["b"] / "metrics.csv")
+    for a, b in zip(jax.tree.leaves(bac.load(dirs["a"]).actor_params),
                     jax.tree.leaves(bac.load(ref).actor_params), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert bac.load(dirs["det"]).config.agent.kind == "det"
 
 
 def _stand_in(script):
