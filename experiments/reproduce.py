@@ -87,7 +87,7 @@ EVALS = {  # eval sub-run -> the eval-noise flags (run stages; "--set": extra ev
     "eval-main": {"--bayes": "train-bayes", "--det": "train-det"},
     "eval-authors": {"--bayes": "train-bayes-authors"},
     # the same agents with the authors' test-time override (the default follows the paper:
-    # argmax only); Gaussian levels only, the attacks' gradients do not depend on the rule
+    # argmax only); Gaussian levels only, to keep the stage short
     "eval-override": {"--bayes": "train-bayes", "--det": "train-det",
                       "--set": ["eval.uncertainty_override=true", "eval.fgsm_epsilons=[]",
                                 "eval.pgd_epsilons=[]"]},
