@@ -82,6 +82,12 @@ class AgentConfig:
     kl_form: str = _spec("closed", choices=("closed", "authors"),
                          doc="exact KL to N(0,1), or the authors' regulariser")
     entropy_coef: float = _spec(0.0, lo=0.0, doc="entropy bonus weight")
+    entropy_anneal: str = _spec("constant", choices=("constant", "linear"),
+                                doc="entropy bonus over the run: constant, or linearly to 0 at "
+                                "the last update (the greedy policy is then the trained one)")
+    rho_learning_rate: float = _spec(0.0, lo=0.0, hi=1.0,
+                                     doc="Adam step size of the Bayes actor's rho (posterior "
+                                     "variances); 0 = agent.learning_rate")
     action_mode: str = _spec("sample", choices=("sample", "greedy"),
                              doc="action selection during training")
     uncertainty_override: bool = _spec(False, doc="authors' least-uncertain-action override")

@@ -85,7 +85,8 @@ def parts(cfg: config.Config, repeats: int) -> dict:
     @jax.jit
     def actor_grad(params, key):
         del key
-        return actor_grads(params, traj.obs, traj.action, adv, jnp.float32(0.0))
+        return actor_grads(params, traj.obs, traj.action, adv,
+                           (jnp.float32(0.0), jnp.float32(0.0)))
 
     update = jax.jit(trainer.update)
     for name, fn, args in (

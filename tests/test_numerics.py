@@ -52,8 +52,9 @@ def test_near_identical_images_give_finite_loss_and_gradients():
     assert np.isfinite(float(nll))
     assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
     adv = jnp.linspace(-1.0, 1.0, 8)
+    coefs = (jnp.float32(1e-5), jnp.float32(0.0))
     loss, aux = a2c.make_actor_objective(cfg, actor)(params, obs[None], action[None],
-                                                     adv[None], jnp.float32(1e-5))
+                                                     adv[None], coefs)
     assert np.isfinite(float(loss)) and np.isfinite(float(aux["nll"]))
 
 
@@ -180,7 +181,7 @@ def test_microbatches_along_steps_equal_the_full_gradient_with_batch_norm(rollou
     actor = networks.make_actor("det", "authors", channels=[4] * 7 + [8] * 3)
     params = actor.init(jax.random.PRNGKey(4))
     adv = jax.random.normal(jax.random.PRNGKey(5), traj.action.shape)
-    coef = jnp.float32(1e-4)
+    coef = (jnp.float32(1e-4), jnp.float32(0.0))
     (l1, _), g1 = a2c.make_actor_grads(cfg, actor)(params, traj.obs, traj.action, adv, coef)
     (l2, _), g2 = a2c.make_actor_grads(cfg2, actor)(params, traj.obs, traj.action, adv, coef)
     assert float(l1) == pytest.approx(float(l2), rel=1e-4)

@@ -201,7 +201,7 @@ def test_actor_microbatches_average_to_the_full_batch_gradient():
     obs = jax.random.uniform(jax.random.PRNGKey(1), (4, 5, 32, 32, 1))
     action = jax.random.randint(jax.random.PRNGKey(2), (4, 5), 0, 3)
     adv = jax.random.normal(jax.random.PRNGKey(3), (4, 5))
-    coef = jnp.float32(0.0)
+    coef = (jnp.float32(0.0), jnp.float32(0.0))
     (l1, _), g1 = a2c.make_actor_grads(cfg1, net)(params, obs, action, adv, coef)
     (l2, _), g2 = a2c.make_actor_grads(cfg2, net)(params, obs, action, adv, coef)
     assert float(l1) == pytest.approx(float(l2), rel=1e-5)

@@ -76,12 +76,43 @@ def make_schedule(base_lr: float, cfg: Config) -> optax.Schedule:
     return optax.join_schedules([optax.linear_schedule(0.0, base_lr, warm), main], [warm])
 
 
-def make_optimizer(base_lr: float, cfg: Config) -> optax.GradientTransformation:
-    """Adam (configurable schedule) after optional global-norm clipping."""
-    adam = optax.adam(make_schedule(base_lr, cfg), eps=cfg.agent.adam_eps)
+def _rho_labels(params):
+    """"rho" for every posterior-variance leaf (a Bayes layer's ``rho``), else "rest"."""
+    def label(path, _):
+        last = path[-1]
+        return "rho" if getattr(last, "key", None) == "rho" else "rest"
+    return jax.tree_util.tree_map_with_path(label, params)
+
+
+def make_optimizer(base_lr: float, cfg: Config, rho_lr: float = 0.0
+                   ) -> optax.GradientTransformation:
+    """Adam (configurable schedule) after optional global-norm clipping.
+
+    ``rho_lr > 0`` gives the posterior variances (every ``rho`` leaf) their own Adam step size:
+    Adam moves a parameter by about its step size per update whatever the gradient's scale, so
+    at 1e-3 a ρ of −6.9 needs thousands of updates to change σ² visibly.
+    """
+    def adam(lr):
+        return optax.adam(make_schedule(lr, cfg), eps=cfg.agent.adam_eps)
+    step = (adam(base_lr) if rho_lr <= 0 else
+            optax.multi_transform({"rest": adam(base_lr), "rho": adam(rho_lr)}, _rho_labels))
     if cfg.agent.max_grad_norm > 0:
-        return optax.chain(optax.clip_by_global_norm(cfg.agent.max_grad_norm), adam)
-    return adam
+        return optax.chain(optax.clip_by_global_norm(cfg.agent.max_grad_norm), step)
+    return step
+
+
+def make_entropy_coef(cfg: Config):
+    """entropy_coef(update) -> the entropy bonus weight of this update (bound here from
+    agent.entropy_anneal): constant, or linear from agent.entropy_coef to 0 at the last
+    update. ``update`` is the number of updates done before this one (traced)."""
+    coef, n = cfg.agent.entropy_coef, cfg.num_updates
+    if cfg.agent.entropy_anneal == "constant" or n <= 1:
+        return lambda update: jnp.float32(coef)
+
+    def entropy_coef(update):
+        frac = jnp.clip(update.astype(jnp.float32) / float(n - 1), 0.0, 1.0)
+        return jnp.float32(coef) * (1.0 - frac)
+    return entropy_coef
 
 
 # --------------------------------------------------------------------------------------------
@@ -146,14 +177,15 @@ def actor_moments(actor, params, obs):
 
 
 def make_actor_loss(cfg: Config):
-    """actor_loss(params, probs [B, A], cov [B, A, A], action [B], adv [B], kl_coef) ->
+    """actor_loss(params, probs [B, A], cov [B, A, A], action [B], adv [B], coefs) ->
     (loss, aux) of the configured agent (terms from bac.rl.losses; aux: nll, kl, kl_term, entropy).
+    coefs: (kl_coef, entropy_coef) of this update (``make_kl_coef``, ``make_entropy_coef``).
     """
     a = cfg.agent
     zero = jnp.float32(0.0)
     if a.kind == "det":
-        def det_loss(params, probs, cov, action, adv, kl_coef):
-            loss, aux = losses.det_actor_loss(probs, action, adv, entropy_coef=a.entropy_coef)
+        def det_loss(params, probs, cov, action, adv, coefs):
+            loss, aux = losses.det_actor_loss(probs, action, adv, entropy_coef=coefs[1])
             nll = -jnp.mean(losses.log_prob(probs, action))
             return loss, {"nll": nll, "kl": zero, "kl_term": zero, "entropy": aux["entropy"]}
         return det_loss
@@ -161,23 +193,24 @@ def make_actor_loss(cfg: Config):
              else losses.authors_actor_loss)
     kl_of = functools.partial(variational.kl, form=a.kl_form)
 
-    def bayes_loss(params, probs, cov, action, adv, kl_coef):
+    def bayes_loss(params, probs, cov, action, adv, coefs):
+        kl_coef, entropy_coef = coefs
         kl = kl_of(params)
         loss, aux = terms(probs, cov, action, adv, kl, kl_weight=kl_coef)
-        return loss - a.entropy_coef * aux["entropy"], {
+        return loss - entropy_coef * aux["entropy"], {
             "nll": aux["nll"], "kl": kl, "kl_term": aux["kl_term"], "entropy": aux["entropy"]}
     return bayes_loss
 
 
 def make_actor_objective(cfg: Config, actor):
-    """objective(params, obs [T, N, 32, 32, 1], action [T, N] int32, adv [T, N], kl_coef) ->
+    """objective(params, obs [T, N, 32, 32, 1], action [T, N] int32, adv [T, N], coefs) ->
     (loss, aux): the actor applied per rollout step (``actor_moments``), scored by
     ``make_actor_loss`` on the flattened batch (advantages held constant)."""
     actor_loss = make_actor_loss(cfg)
 
-    def objective(params, obs, action, adv, kl_coef):
+    def objective(params, obs, action, adv, coefs):
         probs, cov = actor_moments(actor, params, obs)
-        return actor_loss(params, _flat(probs), _flat(cov), _flat(action), _flat(adv), kl_coef)
+        return actor_loss(params, _flat(probs), _flat(cov), _flat(action), _flat(adv), coefs)
     return objective
 
 
@@ -186,7 +219,7 @@ def make_actor_objective(cfg: Config, actor):
 
 
 def make_actor_grads(cfg: Config, actor):
-    """grads(params, obs, action, adv, kl_coef) -> ((loss, aux), grads) of the actor objective
+    """grads(params, obs, action, adv, coefs) -> ((loss, aux), grads) of the actor objective
     over a rollout [T, N, ...].
 
     With ``agent.actor_microbatches = M > 1`` the T steps are split into M parts of T/M whole
@@ -202,9 +235,9 @@ def make_actor_grads(cfg: Config, actor):
     def split(x):
         return x.reshape((m, x.shape[0] // m) + x.shape[1:])
 
-    def accumulated(params, obs, action, adv, kl_coef):
+    def accumulated(params, obs, action, adv, coefs):
         def one(part):
-            return grad_of(params, *part, kl_coef)
+            return grad_of(params, *part, coefs)
         parts = (split(obs), split(action), split(adv))
         shapes = jax.eval_shape(one, tuple(x[0] for x in parts))
         zero = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
@@ -288,6 +321,7 @@ def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx, bootstrap=
     a = cfg.agent
     run_rollout = rollout.make_rollout(cfg, env, actor, critic, bootstrap)
     kl_coef_of = make_kl_coef(cfg)
+    entropy_coef_of = make_entropy_coef(cfg)
     targets_of = returns.make_targets(a.advantage, a.gamma)
     critic_grads = jax.value_and_grad(make_critic_loss(cfg, critic), has_aux=True)
     actor_grads = make_actor_grads(cfg, actor)
@@ -305,7 +339,7 @@ def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx, bootstrap=
                                                  _flat(targets), kl_coef)
         adv = normalise(targets - jax.lax.stop_gradient(values).reshape(targets.shape))
         (a_loss, aux), a_grads = actor_grads(ts.actor_params, traj.obs, traj.action, adv,
-                                             kl_coef)
+                                             (kl_coef, entropy_coef_of(ts.update)))
         a_upd, actor_opt = actor_tx.update(a_grads, ts.actor_opt, ts.actor_params)
         c_upd, critic_opt = critic_tx.update(c_grads, ts.critic_opt, ts.critic_params)
         # A non-finite loss or gradient would poison the parameters and Adam's moments for
@@ -343,7 +377,8 @@ def make_init(cfg: Config, env, actor, critic, actor_tx, critic_tx):
 
 def make_train(cfg: Config, env, actor, critic) -> Trainer:
     """All pure functions of a run (see module docstring)."""
-    actor_tx = make_optimizer(cfg.agent.learning_rate, cfg)
+    rho_lr = cfg.agent.rho_learning_rate if cfg.agent.kind == "bayes" else 0.0
+    actor_tx = make_optimizer(cfg.agent.learning_rate, cfg, rho_lr)
     critic_tx = make_optimizer(cfg.agent.critic_learning_rate, cfg)
     init = make_init(cfg, env, actor, critic, actor_tx, critic_tx)
     update = make_update(cfg, env, actor, critic, actor_tx, critic_tx)

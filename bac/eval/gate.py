@@ -1,0 +1,171 @@
+"""The competence gate: does a trained policy drive, use its eyes, and beat a fixed action?
+
+A robustness claim about a policy means something only if the policy is competent on clean
+images. ``gate_episodes`` plays clean evaluation episodes (the evaluation's spawn table and
+keys) under an action rule and measures, per episode and per state:
+
+- ``survived``: the episode reached the step cap without a collision;
+- ``forward_clone``: every action of the episode was action 0 (forward). The dynamics are
+  deterministic, so such an episode's trajectory *is* the always-forward one from its start;
+- action counts (the share of the commonest action flags a collapsed policy);
+- a sample of the states it visited, for ``image_swap_change``: the fraction of states whose
+  greedy action changes when their image is replaced by another visited state's image.
+
+``gate_row`` condenses one seed's episodes into the gate's columns; ``GATE_DEFAULTS`` are the
+thresholds (config keys ``eval.gate_*``). Pure JAX inside, numpy out.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from bac.eval import stats
+from bac.eval.sweep import make_eval_reset
+
+RULES = ("greedy", "sample")
+# Thresholds of the gate (also eval.gate_* config keys): image_swap_change >= 10%,
+# forward_clone_rate <= 20%, a policy giving > 95% of its steps to one action is collapsed.
+GATE_DEFAULTS = {"min_swap_change": 0.10, "max_forward_clone": 0.20, "max_action_share": 0.95}
+# Key family of the gate's own episodes (apart from training's and the noise sweep's).
+GATE_SALT = 0x6A7E_0001 % (2**31)
+
+
+class GateEpisodes(NamedTuple):
+    """Per-episode numpy results of ``gate_episodes`` (E episodes, A actions, K snapshots)."""
+
+    episode_return: np.ndarray  # [E] float
+    length: np.ndarray  # [E] int
+    survived: np.ndarray  # [E] bool: reached max_steps without a collision
+    forward_clone: np.ndarray  # [E] bool: only action 0 was taken
+    action_counts: np.ndarray  # [E, A] int: steps per action while the episode ran
+    snapshots: np.ndarray  # [S, H, W, C]: observations of states the episodes visited
+
+
+def episode_keys(seed: int, episodes: int) -> jax.Array:
+    """E reset keys of the gate's clean episodes for evaluation seed ``seed``."""
+    root = jax.random.fold_in(jax.random.PRNGKey(seed), GATE_SALT)
+    return jax.vmap(lambda j: jax.random.fold_in(root, j))(jnp.arange(episodes))
+
+
+def make_gate_rollout(env: Any, apply: Callable, max_steps: int, rule: str = "greedy",
+                      snapshot_every: int = 25) -> Callable:
+    """Jitted rollout(params, keys [E]) -> dict of per-episode arrays and snapshots.
+
+    apply(params, obs [E, ...]) -> (probs_mean [E, A], probs_cov [E, A, A]) (batch-norm batch:
+    the E envs). rule: "greedy" (argmax of the mean) or "sample" (a categorical draw from it).
+    Every ``snapshot_every`` steps each live env's observation is kept for the swap test.
+    """
+    if rule not in RULES:
+        raise ValueError(f"rule: must be one of {RULES}, got {rule!r}")
+    from bac.rl import policy
+
+    reset = jax.vmap(make_eval_reset(env))
+    step = jax.vmap(env.step)
+    n_snap = max(1, -(-max_steps // snapshot_every))
+    num_actions = int(env.num_actions)
+
+    def rollout(params, keys):
+        split = jax.vmap(jax.random.split)(keys)
+        state, obs = reset(split[:, 0])
+        run_key = split[0, 1]
+        e = keys.shape[0]
+        snaps = jnp.zeros((n_snap, *obs.shape), obs.dtype)
+        snap_ok = jnp.zeros((n_snap, e), bool)
+
+        def body(carry, t):
+            state, obs, alive, ret, length, collided, counts, snaps, snap_ok = carry
+            probs, cov = apply(params, obs)
+            action, _ = policy.select_action(jax.random.fold_in(run_key, t), probs, cov,
+                                             mode=rule)
+            is_snap = (t % snapshot_every) == 0
+            slot = t // snapshot_every
+            snaps = jnp.where(is_snap, snaps.at[slot].set(obs), snaps)
+            snap_ok = jnp.where(is_snap, snap_ok.at[slot].set(alive), snap_ok)
+            state, obs, reward, done, info = step(state, action)
+            live = alive.astype(jnp.float32)
+            ret = ret + live * reward
+            length = length + alive
+            collided = collided | (alive & done & info["collision"])
+            counts = counts + alive[:, None] * jax.nn.one_hot(action, num_actions,
+                                                              dtype=jnp.int32)
+            return (state, obs, alive & ~done, ret, length, collided, counts, snaps,
+                    snap_ok), None
+
+        zf, zi = jnp.zeros((e,), jnp.float32), jnp.zeros((e,), jnp.int32)
+        init = (state, obs, jnp.ones((e,), bool), zf, zi, jnp.zeros((e,), bool),
+                jnp.zeros((e, num_actions), jnp.int32), snaps, snap_ok)
+        (_, _, _, ret, length, collided, counts, snaps, snap_ok), _ = jax.lax.scan(
+            body, init, jnp.arange(max_steps))
+        return {"episode_return": ret, "length": length, "collided": collided,
+                "action_counts": counts, "snapshots": snaps, "snapshot_ok": snap_ok}
+
+    return jax.jit(rollout)
+
+
+def gate_episodes(env: Any, apply: Callable, params: Any, *, episodes: int, max_steps: int,
+                  rule: str = "greedy", seed: int = 0) -> GateEpisodes:
+    """Play ``episodes`` clean episodes (first episode of each env) under ``rule``."""
+    out = jax.device_get(make_gate_rollout(env, apply, max_steps, rule)(
+        params, episode_keys(seed, episodes)))
+    counts = np.asarray(out["action_counts"])
+    length = np.asarray(out["length"])
+    snaps = np.asarray(out["snapshots"])[np.asarray(out["snapshot_ok"])]
+    return GateEpisodes(
+        episode_return=np.asarray(out["episode_return"], np.float64), length=length,
+        survived=(~np.asarray(out["collided"])) & (length >= max_steps),
+        forward_clone=counts[:, 0] == length, action_counts=counts, snapshots=snaps)
+
+
+def swap_permutation(n: int, seed: int = 0) -> np.ndarray:
+    """A permutation of range(n) with no fixed point (n >= 2): a shuffled cycle, so every state
+    gets another state's image."""
+    order = np.random.default_rng(seed).permutation(n)
+    perm = np.empty(n, np.int64)
+    perm[order] = np.roll(order, 1)
+    return perm
+
+
+def image_swap_change(greedy: Callable, params: Any, snapshots: np.ndarray,
+                      seed: int = 0) -> float:
+    """Fraction of states whose greedy action changes when their image is swapped for
+    another state's (``swap_permutation``). greedy(params, obs [S, ...]) -> actions [S].
+    NaN with fewer than 2 states."""
+    n = len(snapshots)
+    if n < 2:
+        return float("nan")
+    obs = jnp.asarray(snapshots)
+    own = np.asarray(greedy(params, obs))
+    swapped = np.asarray(greedy(params, obs[swap_permutation(n, seed)]))
+    return float(np.mean(own != swapped))
+
+
+def gate_row(eps: GateEpisodes, swap_change: float) -> dict:
+    """One seed's gate columns from its clean episodes."""
+    share = eps.action_counts.sum(0) / max(1, int(eps.action_counts.sum()))
+    return {"reward": float(np.mean(eps.episode_return)),
+            "survival": float(np.mean(eps.survived)),
+            "forward_clone_rate": float(np.mean(eps.forward_clone)),
+            "image_swap_change": swap_change,
+            "max_action_share": float(np.max(share)),
+            **{f"action_share_{i}": float(s) for i, s in enumerate(share)}}
+
+
+def passes(row: dict, thresholds: dict | None = None) -> dict:
+    """The per-seed gate parts (2-4) as booleans, and the threshold values used."""
+    th = {**GATE_DEFAULTS, **(thresholds or {})}
+    return {"uses_eyes": row["image_swap_change"] >= th["min_swap_change"],
+            "not_forward_clone": row["forward_clone_rate"] <= th["max_forward_clone"],
+            "not_collapsed": row["max_action_share"] <= th["max_action_share"]}
+
+
+def beats_fixed(rewards: np.ndarray, best_fixed: float, alpha: float = 0.05) -> dict:
+    """Gate part 1 over training seeds: one-sided one-sample t-test of the seeds' clean
+    rewards against the best fixed action's (a number, the same spawns for every seed)."""
+    r = np.asarray(rewards, np.float64) - best_fixed
+    p = stats.one_sided_p(r)
+    return {"mean_minus_fixed": float(np.mean(r)), "p": p, "beats": bool(p < alpha)}
