@@ -154,6 +154,23 @@ class EvalConfig:
         "probabilities; true (the authors' code): greedy, and where the greedy action's variance "
         "exceeds the agent's agent.override_threshold while the least-uncertain action's is "
         "below it, that action instead")
+    dither: bool = _spec(True, doc="random-dither control: clean images with the greedy action "
+                         "replaced by a random other one at each Gaussian level's measured "
+                         "action-change rate (a reward change it reproduces is no robustness "
+                         "effect)")
+    gate_min_swap_change: float = _spec(0.10, lo=0.0, hi=1.0,
+                                        doc="competence gate: least image_swap_change (share "
+                                        "of states whose greedy action changes when their "
+                                        "image is swapped for another state's)")
+    gate_max_forward_clone: float = _spec(0.20, lo=0.0, hi=1.0,
+                                          doc="competence gate: most forward_clone_rate (share "
+                                          "of clean episodes driven straight ahead throughout)")
+    gate_max_action_share: float = _spec(0.95, lo=0.0, hi=1.0,
+                                         doc="competence gate: a seed giving more of its steps "
+                                         "to one action is flagged as collapsed")
+    gate_min_seed_share: float = _spec(0.8, lo=0.0, hi=1.0,
+                                       doc="competence gate: share of training seeds that must "
+                                       "pass parts 2-4 for the model to pass")
     levels_per_batch: int = _spec(0, lo=0, doc="noise levels per vmapped batch; 0 = all")
     ma_window: int = _spec(20, lo=1, doc="moving-average window (episodes) for Fig. 3")
     fig3_sigma: float = _spec(0.5, lo=0.0, doc="noise sigma of the noisy Fig. 3 curve")

@@ -91,11 +91,12 @@ def evaluate_run(run: Path, episodes: int, max_steps: int) -> dict:
 
     greedy = jax.jit(lambda params, obs: jnp.argmax(apply(params, obs)[0], axis=-1))
     rows = []
+    rollout = gate.make_gate_rollout(env, apply, max_steps)
     for d, agent in zip(seed_dirs, agents, strict=True):
         row = {"seed_dir": d.name}
         for rule in gate.RULES:
             eps = gate.gate_episodes(env, apply, agent.actor_params, episodes=episodes,
-                                     max_steps=max_steps, rule=rule)
+                                     max_steps=max_steps, rule=rule, rollout=rollout)
             swap = gate.image_swap_change(greedy, agent.actor_params, eps.snapshots)
             r = gate.gate_row(eps, swap)
             row.update({f"{rule}_{k}": v for k, v in r.items()})
@@ -103,11 +104,15 @@ def evaluate_run(run: Path, episodes: int, max_steps: int) -> dict:
                 row.update(gate.passes(r))
         rows.append(row)
     fixed = {}
+
+    def const(a, obs):  # the fixed action a (traced: one compile for all)
+        p = jax.nn.one_hot(jnp.full(obs.shape[:1], a), env.num_actions)
+        return p, jnp.zeros(p.shape + (env.num_actions,))
+
+    const_rollout = gate.make_gate_rollout(env, const, max_steps)
     for a in range(env.num_actions):
-        def const(params, obs, a=a):
-            p = jax.nn.one_hot(jnp.full(obs.shape[:1], a), env.num_actions)
-            return p, jnp.zeros(p.shape + (env.num_actions,))
-        eps = gate.gate_episodes(env, const, None, episodes=episodes, max_steps=max_steps)
+        eps = gate.gate_episodes(env, const, jnp.int32(a), episodes=episodes,
+                                 max_steps=max_steps, rollout=const_rollout)
         fixed[a] = {"reward": float(eps.episode_return.mean()),
                     "survival": float(eps.survived.mean())}
     best = max(fixed.values(), key=lambda f: f["reward"])

@@ -21,7 +21,7 @@ import pytest
 
 from bac import eval as ev
 from bac.eval import cli as eval_cli
-from bac.eval import stats
+from bac.eval import stats, sweep
 from envs.contract import EnvContract
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -365,6 +365,37 @@ def test_variance_quantiles_against_numpy(toy_results):
     assert row["action_variance_p90"] == pytest.approx(np.quantile(vals, 0.9), rel=1e-4)
 
 
+def test_each_level_draws_its_own_noise(toy_results):
+    """Same episodes, independent noise: the level-0.5 noise is not the level-0.05 noise
+    scaled (a single draw scaled across levels would make the levels one event)."""
+    clean = _get(toy_results, "bayes", "gaussian", 0.0).frame
+    z_small = (_get(toy_results, "bayes", "gaussian", 0.05).frame - clean) / 0.05
+    z_big = (_get(toy_results, "bayes", "gaussian", 0.5).frame - clean) / 0.5
+    assert np.std(z_small) == pytest.approx(1.0, abs=0.5)  # standard normal draws...
+    assert np.std(z_big) == pytest.approx(1.0, abs=0.5)
+    assert abs(np.corrcoef(z_small.ravel(), z_big.ravel())[0, 1]) < 0.8  # ...not the same one
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    g, _ = sweep.level_keys(keys, keys[:, None], jnp.int32(0), jnp.asarray([0.1, 0.1]))
+    g2, _ = sweep.level_keys(keys, keys[:, None], jnp.int32(1), jnp.asarray([0.1, 0.1]))
+    assert not np.array_equal(np.asarray(g), np.asarray(g2))  # the kind matters too
+
+
+def test_dither_control_changes_actions_at_the_measured_rate(toy_results):
+    """The dither rows mirror each perturbed Gaussian level: clean images (no noise), and the
+    greedy action replaced by another at that level's measured change rate."""
+    for model in ("bayes", "det"):
+        for sigma in (0.05, 0.5):
+            g = _get(toy_results, model, "gaussian", sigma)
+            d = _get(toy_results, model, "dither", sigma)
+            rate = g.change_count.sum() / g.length.sum()
+            assert d.dither_rate == pytest.approx(rate)
+            assert d.noise_sq.sum() == 0.0  # the image is the clean one
+            n = d.length.sum()
+            got = d.change_count.sum() / n
+            assert abs(got - rate) <= 4 * math.sqrt(max(rate * (1 - rate), 1e-3) / n) + 1e-9
+            np.testing.assert_array_equal(d.action_counts.sum(1), d.length)
+
+
 class ToyDepthEnv(ToyEnv):
     """ToyEnv whose observations are depth / 8 m (so metres noise applies); the episode ends
     by the env's own truncation (info["truncated"]) iff its limit is even."""
@@ -380,7 +411,7 @@ class ToyDepthEnv(ToyEnv):
 def test_metres_noise_in_evaluator_and_env_truncations():
     settings = ev.EvalSettings(**{**_fields(SETTINGS), "noise_space": "metres", "clip": True,
                                   "gaussian_sigmas": (0.0, 0.8), "fgsm_epsilons": (),
-                                  "pgd_epsilons": ()})
+                                  "pgd_epsilons": (), "dither": False})
     clean, noisy = ev.evaluate_model(ToyDepthEnv(), toy_model("det", 0.0), settings)
     # applied noise power: (0.8 m / 8 m)^2 per pixel and step, unclipped
     pixels = 16 * noisy.length.sum()

@@ -62,3 +62,15 @@ def test_auroc_against_brute_force_pairs():
         assert stats.auroc(pos, neg) == pytest.approx(brute, abs=1e-12)
     assert stats.auroc([1.0, 1.0], [1.0]) == 0.5
     assert stats.auroc([2.0, 3.0], [0.0, 1.0]) == 1.0 and stats.auroc([0.0], [1.0]) == 0.0
+
+
+def test_mcnemar_exact_hand_computed():
+    # b = 1, c = 6: 7 discordant pairs; P(X <= 1) = (1 + 7) / 2^7 = 1/16, two-sided 1/8
+    assert stats.mcnemar_exact(1, 6) == pytest.approx(0.125, abs=1e-12)
+    assert stats.mcnemar_exact(6, 1) == pytest.approx(0.125, abs=1e-12)
+    # b = 0, c = 5: 2 * (1/2)^5 = 1/16
+    assert stats.mcnemar_exact(0, 5) == pytest.approx(0.0625, abs=1e-12)
+    # b = 2, c = 10: 2 * (1 + 12 + 66) / 4096 = 158 / 4096
+    assert stats.mcnemar_exact(2, 10) == pytest.approx(158 / 4096, abs=1e-12)
+    assert stats.mcnemar_exact(3, 3) == 1.0 and stats.mcnemar_exact(0, 0) == 1.0
+    assert stats.binom_cdf(3, 10, 0.3) == pytest.approx(0.6496107184, abs=1e-9)

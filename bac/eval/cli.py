@@ -27,11 +27,26 @@ from bac.cli import (
 from bac.config import describe_fields
 from bac.config import load as config_load
 from bac.errors import UserError
+from bac.eval import gate
 from bac.eval.levels import evaluate_constant, evaluate_model
-from bac.eval.report import write_csv, write_episodes_csv, write_figures, write_markdown, write_mcap
+from bac.eval.report import (
+    write_csv,
+    write_episodes_csv,
+    write_figures,
+    write_gate_csv,
+    write_markdown,
+    write_mcap,
+)
 from bac.eval.settings import MODELS, settings_from
 from bac.eval.sweep import Model
-from bac.eval.verdict import compare_models, fmt2, sanity_checks, summarise
+from bac.eval.verdict import (
+    compare_models,
+    fmt2,
+    gate_checks,
+    gate_thresholds,
+    sanity_checks,
+    summarise,
+)
 
 # Shipped in the package (bac/configs/, the same files as experiments/): found from any folder.
 DEFAULT_CONFIG = packaged_config("eval_noise.toml")
@@ -266,11 +281,18 @@ def run(args) -> int:
     def sweep(name, runs):
         t0 = time.perf_counter()
         timing[name] = {}
+        params = [m.params for m, _ in runs]
         out = evaluate_model(env, runs[0][0], settings, progress=say, timing=timing[name],
-                             seed_params=[m.params for m, _ in runs])
+                             seed_params=params)
+        t_gate = time.perf_counter()
+        clean = sorted((r for r in out if r.perturbation == "gaussian" and r.level == 0.0),
+                       key=lambda r: r.train_seed)
+        rows = gate.seed_rows(env, runs[0][0], params, clean, episodes=settings.episodes,
+                              max_steps=settings.max_steps)
+        timing[name]["gate_s"] = time.perf_counter() - t_gate
         timing[name]["total_s"] = time.perf_counter() - t0
         say(f"{name}: {timing[name]['total_s']:.1f}s ({len(runs)} training seed(s))")
-        return out
+        return out, rows
 
     def constant_sweep():
         t0 = time.perf_counter()
@@ -288,13 +310,16 @@ def run(args) -> int:
     except UserError as e:
         print(f"bac: error: {e}", file=sys.stderr)
         return 2
-    results = [r for rs in swept for r in rs]
+    results = [r for rs, _ in swept for r in rs]
+    gate_rows = [row for _, rows in swept for row in rows]
     best_action = int(np.argmax([np.mean(r.episode_return) for r in fixed]))
     timing["total_s"] = time.perf_counter() - t_all
     rows = summarise([*results, constant])
     comparisons = compare_models(results)
-    checks = sanity_checks(rows, [*results, constant])
+    checks = sanity_checks(rows, [*results, constant]) + gate_checks(
+        gate_rows, gate_thresholds(settings))
     write_csv(rows, out / "results.csv")
+    write_gate_csv(gate_rows, out / "gate.csv")
     write_episodes_csv([*results, constant], out / "episodes.csv")
     fixed_means = ", ".join(f"action {i}: {fmt2(float(np.mean(r.episode_return)))}"
                             for i, r in enumerate(fixed))
@@ -303,7 +328,8 @@ def run(args) -> int:
              "Runs: " + "; ".join(f"{k} = " + ", ".join(str(d) for d in ds)
                                   for k, ds in dirs.items())
              + f". Sweep time {timing['total_s']:.1f}s on {timing['device']}."]
-    sentence = write_markdown(rows, comparisons, settings, out / "results.md", checks, notes)
+    sentence = write_markdown(rows, comparisons, settings, out / "results.md", checks, notes,
+                              gate_rows=gate_rows)
     figs = write_figures(rows, results, settings, out)
     if not figs:
         say("matplotlib missing (install the 'plot' extra): figures skipped")

@@ -52,16 +52,15 @@ def episode_keys(seed: int, episodes: int) -> jax.Array:
     return jax.vmap(lambda j: jax.random.fold_in(root, j))(jnp.arange(episodes))
 
 
-def make_gate_rollout(env: Any, apply: Callable, max_steps: int, rule: str = "greedy",
+def make_gate_rollout(env: Any, apply: Callable, max_steps: int,
                       snapshot_every: int = 25) -> Callable:
-    """Jitted rollout(params, keys [E]) -> dict of per-episode arrays and snapshots.
+    """Jitted rollout(params, keys [E], sample: bool) -> dict of per-episode arrays and
+    snapshots; one compilation serves both rules (``sample`` is traced).
 
     apply(params, obs [E, ...]) -> (probs_mean [E, A], probs_cov [E, A, A]) (batch-norm batch:
-    the E envs). rule: "greedy" (argmax of the mean) or "sample" (a categorical draw from it).
+    the E envs). sample False: greedy (argmax of the mean); True: a categorical draw from it.
     Every ``snapshot_every`` steps each live env's observation is kept for the swap test.
     """
-    if rule not in RULES:
-        raise ValueError(f"rule: must be one of {RULES}, got {rule!r}")
     from bac.rl import policy
 
     reset = jax.vmap(make_eval_reset(env))
@@ -69,7 +68,7 @@ def make_gate_rollout(env: Any, apply: Callable, max_steps: int, rule: str = "gr
     n_snap = max(1, -(-max_steps // snapshot_every))
     num_actions = int(env.num_actions)
 
-    def rollout(params, keys):
+    def rollout(params, keys, sample):
         split = jax.vmap(jax.random.split)(keys)
         state, obs = reset(split[:, 0])
         run_key = split[0, 1]
@@ -80,8 +79,9 @@ def make_gate_rollout(env: Any, apply: Callable, max_steps: int, rule: str = "gr
         def body(carry, t):
             state, obs, alive, ret, length, collided, counts, snaps, snap_ok = carry
             probs, cov = apply(params, obs)
-            action, _ = policy.select_action(jax.random.fold_in(run_key, t), probs, cov,
-                                             mode=rule)
+            drawn, _ = policy.select_action(jax.random.fold_in(run_key, t), probs, cov,
+                                            mode="sample")
+            action = jnp.where(sample, drawn, jnp.argmax(probs, -1).astype(jnp.int32))
             is_snap = (t % snapshot_every) == 0
             slot = t // snapshot_every
             snaps = jnp.where(is_snap, snaps.at[slot].set(obs), snaps)
@@ -108,10 +108,15 @@ def make_gate_rollout(env: Any, apply: Callable, max_steps: int, rule: str = "gr
 
 
 def gate_episodes(env: Any, apply: Callable, params: Any, *, episodes: int, max_steps: int,
-                  rule: str = "greedy", seed: int = 0) -> GateEpisodes:
-    """Play ``episodes`` clean episodes (first episode of each env) under ``rule``."""
-    out = jax.device_get(make_gate_rollout(env, apply, max_steps, rule)(
-        params, episode_keys(seed, episodes)))
+                  rule: str = "greedy", seed: int = 0,
+                  rollout: Callable | None = None) -> GateEpisodes:
+    """Play ``episodes`` clean episodes (first episode of each env) under ``rule``.
+    rollout: a ``make_gate_rollout`` of the same env/apply/max_steps to reuse its compile."""
+    if rule not in RULES:
+        raise ValueError(f"rule: must be one of {RULES}, got {rule!r}")
+    rollout = rollout or make_gate_rollout(env, apply, max_steps)
+    out = jax.device_get(rollout(params, episode_keys(seed, episodes),
+                                 jnp.bool_(rule == "sample")))
     counts = np.asarray(out["action_counts"])
     length = np.asarray(out["length"])
     snaps = np.asarray(out["snapshots"])[np.asarray(out["snapshot_ok"])]
@@ -169,3 +174,42 @@ def beats_fixed(rewards: np.ndarray, best_fixed: float, alpha: float = 0.05) -> 
     r = np.asarray(rewards, np.float64) - best_fixed
     p = stats.one_sided_p(r)
     return {"mean_minus_fixed": float(np.mean(r)), "p": p, "beats": bool(p < alpha)}
+
+
+def seed_rows(env: Any, model: Any, seed_params: list, clean: list, *, episodes: int,
+              max_steps: int) -> list[dict]:
+    """The gate's per-training-seed rows of one evaluated model.
+
+    clean: that model's clean sweep results (``LevelResult``, gaussian σ = 0), one per training
+    seed in order: reward, survival, forward_clone_rate and action shares come from them (the
+    same episodes as every other number of the sweep). The gate's own clean episodes give
+    image_swap_change (greedy, states visited every 25 steps) and the sampled rule's reward and
+    survival, so both action rules are reported side by side.
+    """
+    rollout = make_gate_rollout(env, model.apply, max_steps)
+
+    def greedy_fn(params, obs):
+        return jnp.argmax(model.apply(params, obs)[0], axis=-1)
+
+    greedy = jax.jit(greedy_fn)
+    rows = []
+    for i, (params, res) in enumerate(zip(seed_params, clean, strict=True)):
+        counts = res.action_counts
+        share = counts.sum(0) / max(1, int(counts.sum()))
+        greedy_eps = gate_episodes(env, model.apply, params, episodes=episodes,
+                                   max_steps=max_steps, rule="greedy", rollout=rollout)
+        sampled = gate_episodes(env, model.apply, params, episodes=episodes,
+                                max_steps=max_steps, rule="sample", rollout=rollout)
+        rows.append({
+            "model": model.name, "train_seed": i,
+            "reward": float(np.mean(res.episode_return)),
+            "survival": float(np.mean(~res.collided)),
+            "forward_clone_rate": float(np.mean(counts[:, 0] == res.length)),
+            "image_swap_change": image_swap_change(greedy, params, greedy_eps.snapshots, seed=i),
+            "max_action_share": float(np.max(share)),
+            **{f"action_share_{a}": float(x) for a, x in enumerate(share)},
+            "sampled_reward": float(np.mean(sampled.episode_return)),
+            "sampled_survival": float(np.mean(sampled.survived)),
+            "swap_states": int(len(greedy_eps.snapshots)),
+        })
+    return rows

@@ -63,6 +63,10 @@ class LevelResult:
     prob_shift_sum: np.ndarray | None = None  # [E] summed clean-vs-perturbed TV distance
     var_steps: np.ndarray | None = None  # [E, T] chosen-action variance per step, NaN: unscored
     clean_var_steps: np.ndarray | None = None  # [E, T] the same on the clean images
+    action_counts: np.ndarray | None = None  # [E, A] steps of each episode on each action
+    # the random-dither control (perturbation "dither", level = the Gaussian sigma it mirrors):
+    # the probability with which the greedy action was replaced by a random other action
+    dither_rate: float | None = None
     train_seed: int = 0  # index of the training run (seed directory) the model came from
     level_space: str = "normalised"  # units of `level`: "metres" or "normalised"
     # env 0 of eval seed 0, its first episode step by step (see Recording): pose [n, 3],
@@ -125,17 +129,21 @@ def evaluate_model(
         levels = settings.levels(name)
         t_kind = time.perf_counter()
         for train_seed, params in enumerate(seed_params):
+            # the dither control's levels are this seed's measured Gaussian change rates
+            values = (_change_rates(results, train_seed, levels) if name == "dither"
+                      else levels)
             for start in range(0, len(levels), c):
                 chunk = levels[start : start + c]
                 t0 = time.perf_counter()
-                out = evaluate(
-                    params, jnp.int32(kind), levels_array(chunk), all_env_keys, all_group_keys
-                )
+                out = evaluate(params, jnp.int32(kind), levels_array(values[start : start + c]),
+                               all_env_keys, all_group_keys)
                 out = jax.tree.map(np.asarray, out)
                 for i, level in enumerate(chunk):
-                    results.append(_level_result(out, i, n_seeds, model.name, name, level,
-                                                 seed_index, train_seed,
-                                                 settings.level_space(name)))
+                    r = _level_result(out, i, n_seeds, model.name, name, level, seed_index,
+                                      train_seed, settings.level_space(name))
+                    if name == "dither":
+                        r = dataclasses.replace(r, dither_rate=float(values[start + i]))
+                    results.append(r)
                 if progress:
                     steps = int(out.length.max()) if out.length.size else 0
                     progress(f"{model.name} seed {train_seed} {name} {list(chunk)}: "
@@ -143,6 +151,19 @@ def evaluate_model(
                              f"(longest scored episode {steps} steps)")
         timing[f"{name}_s"] = time.perf_counter() - t_kind
     return results
+
+
+def _change_rates(results: Sequence[LevelResult], train_seed: int,
+                  sigmas: Sequence[float]) -> list[float]:
+    """Per Gaussian sigma: the action-change rate (changed steps / scored steps) that training
+    seed ``train_seed`` showed at that level (0 where it was not evaluated)."""
+    rates = []
+    for sigma in sigmas:
+        r = [x for x in results if x.perturbation == "gaussian" and x.level == sigma
+             and x.train_seed == train_seed and x.change_count is not None]
+        rates.append(float(r[0].change_count.sum() / max(int(r[0].length.sum()), 1))
+                     if r else 0.0)
+    return rates
 
 
 def _level_result(out: EpisodeStats, i: int, n_seeds: int, model: str, perturbation: str,
@@ -156,7 +177,8 @@ def _level_result(out: EpisodeStats, i: int, n_seeds: int, model: str, perturbat
         if f in ("first_frame", "recording") or x is None:
             continue
         x = x[sl]
-        per[f] = x.reshape(-1, x.shape[-1]) if f.endswith("var_steps") else x.reshape(-1)
+        per[f] = (x.reshape(-1, x.shape[-1]) if f.endswith("var_steps") or f == "action_counts"
+                  else x.reshape(-1))
     frame = out.first_frame[i * n_seeds, 0, :, :, 0]
     rec = None
     if out.recording is not None:  # eval seed 0's first env: group i * n_seeds

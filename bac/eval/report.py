@@ -13,6 +13,7 @@ import numpy as np
 
 from bac.eval.levels import LevelResult
 from bac.eval.settings import MAP_COLUMNS, MODELS, PERTURBATIONS, EvalSettings
+from bac.eval.stats import mean_ci95_t
 from bac.eval.verdict import ALPHA, Check, fmt, fmt_level, fmt_p, summarise, verdict
 
 CSV_COLUMNS = (
@@ -42,6 +43,12 @@ CSV_COLUMNS = (
     "action_change_rate",
     "prob_shift",
     "noise_detection_auroc",
+    "survival_rate",
+    "survival_ci95",
+    "survival_mcnemar_p",
+    "forward_share",
+    "forward_clone_rate",
+    "dither_rate",
     "explored_fraction",
     "map_accuracy",
 )
@@ -81,11 +88,97 @@ def write_episodes_csv(results: Sequence[LevelResult], path: Path) -> None:
                             int(r.truncated[j]), *("" if m is None else float(m[j]) for m in maps)])
 
 
+GATE_COLUMNS = ("model", "train_seed", "reward", "survival", "forward_clone_rate",
+                "image_swap_change", "max_action_share", "action_share_0", "action_share_1",
+                "action_share_2", "sampled_reward", "sampled_survival", "swap_states")
+
+
+def write_gate_csv(gate_rows: Sequence[dict], path: Path) -> None:
+    """gate.csv: the competence gate's columns, one row per model and training seed."""
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=GATE_COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        for r in gate_rows:
+            w.writerow({k: r.get(k, "") for k in GATE_COLUMNS})
+
+
+def _gate_lines(gate_rows: Sequence[dict], checks: Sequence[Check]) -> list[str]:
+    """results.md's competence-gate section: one row per model and training seed, then the
+    mean ± t-CI over seeds per model, then which parts each model passed."""
+    if not gate_rows:
+        return []
+    cols = ("reward", "survival", "forward_clone_rate", "image_swap_change", "max_action_share",
+            "sampled_reward", "sampled_survival")
+    lines = ["## Competence gate (clean images; greedy unless named sampled)", "",
+             "| model | seed | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+    lines += [f"| {r['model']} | {r['train_seed']} | "
+              + " | ".join(fmt(r[c]) for c in cols) + " |" for r in gate_rows]
+    for m in MODELS:
+        mine = [r for r in gate_rows if r["model"] == m]
+        if len(mine) >= 2:
+            cells = []
+            for c in cols:
+                mean, ci = mean_ci95_t(np.asarray([r[c] for r in mine], np.float64))
+                cells.append(f"{fmt(mean)} ± {fmt(ci)}")
+            lines.append(f"| {m} | mean ± t-CI | " + " | ".join(cells) + " |")
+    lines.append("")
+    for c in checks:
+        lines.append(f"- {c.model}, {c.name}: {'pass' if c.passed else 'FAIL'} ({c.text})")
+    return [*lines, ""]
+
+
+SUMMARY_COLUMNS = ("model", "perturbation", "level", "mean_reward", "drop", "survival_rate",
+                   "action_change_rate", "noise_detection_auroc")
+
+
+def _summary_lines(rows: Sequence[dict]) -> list[str]:
+    """The short table: reward, drop, survival, action change and detection AUROC per model
+    and level (the controls and the full table follow)."""
+    def cell(r, c):
+        if c in ("mean_reward", "drop", "survival_rate"):
+            ci = r.get({"mean_reward": "ci95", "drop": "drop_ci95",
+                        "survival_rate": "survival_ci95"}[c])
+            return f"{fmt(r[c])} ± {fmt(ci)}"
+        return _md_cell(r[c])
+    lines = ["## Summary", "", "| " + " | ".join(SUMMARY_COLUMNS) + " |",
+             "|" + "---|" * len(SUMMARY_COLUMNS)]
+    lines += ["| " + " | ".join(cell(r, c) for c in SUMMARY_COLUMNS) + " |"
+              for r in rows if r["perturbation"] != "dither"]
+    return [*lines, ""]
+
+
+def _control_lines(rows: Sequence[dict]) -> list[str]:
+    """The controls: the forward-action share per Gaussian level (the turning bias) and the
+    random-dither control beside the Gaussian level it mirrors."""
+    by = {(r["model"], r["perturbation"], r["level"]): r for r in rows}
+    gauss = [r for r in rows if r["perturbation"] == "gaussian" and r["model"] in MODELS]
+    if not gauss:
+        return []
+    lines = ["## Controls", "",
+             "forward_share: share of steps on action 0 (forward). dither: clean images with "
+             "the greedy action replaced by a random other action at the rate the Gaussian "
+             "level changed it (dither_rate); a reward change that the dither reproduces is no "
+             "robustness effect.", "",
+             "| model | σ | forward_share | gaussian drop | gaussian survival McNemar p | "
+             "dither_rate | dither drop | dither survival McNemar p |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in gauss:
+        d = by.get((r["model"], "dither", r["level"]))
+        dcells = (["—"] * 3 if d is None else
+                  [fmt(d["dither_rate"]), f"{fmt(d['drop'])} ± {fmt(d['drop_ci95'])}",
+                   _md_cell(d["survival_mcnemar_p"])])
+        lines.append(f"| {r['model']} | {fmt_level(r['level'])} | {_md_cell(r['forward_share'])}"
+                     f" | {fmt(r['drop'])} ± {fmt(r['drop_ci95'])} | "
+                     f"{_md_cell(r['survival_mcnemar_p'])} | " + " | ".join(dcells) + " |")
+    return [*lines, ""]
+
+
 MD_COLUMNS = ("model", "perturbation", "level", "level_space", "mean_reward", "ci95",
               "episode_ci95", "drop", "drop_ci95", "collision_rate", "episode_length",
               "truncated_rate", "snr_db", "action_variance", "action_variance_median",
               "action_variance_p90", "override_rate", "action_change_rate", "prob_shift",
-              "noise_detection_auroc", *MAP_COLUMNS)
+              "noise_detection_auroc", "survival_rate", "survival_mcnemar_p", "forward_share",
+              "forward_clone_rate", "dither_rate", *MAP_COLUMNS)
 
 
 def _md_cell(x: Any) -> str:
@@ -95,6 +188,7 @@ def _md_cell(x: Any) -> str:
 def write_markdown(
     rows: Sequence[dict], comparisons: Sequence[dict], settings: EvalSettings, path: Path,
     checks: Sequence[Check] | None = None, notes: Sequence[str] = (),
+    gate_rows: Sequence[dict] = (),
 ) -> str:
     """results.md: the verdict (checks first, see sanity_checks / verdict), the table, the
     model comparison and how the numbers were made; returns the verdict."""
@@ -103,6 +197,8 @@ def write_markdown(
     sentence = verdict(rows, comparisons, checks)
     cols = MD_COLUMNS
     lines = ["# Bayes vs DET under observation noise", "", sentence, "",
+             *_gate_lines(gate_rows, [c for c in checks or ()]),
+             *_summary_lines(rows), *_control_lines(rows), "## Full table", "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(_md_cell(r[c]) for c in cols) + " |" for r in rows]
     if comparisons:

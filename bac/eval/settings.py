@@ -14,7 +14,10 @@ from bac.config import EvalConfig, check_value
 from bac.errors import UserError
 from bac.rl import perturb
 
-PERTURBATIONS = ("gaussian", "fgsm", "pgd")
+# "dither" is the random-dither control: clean images, and with probability q the greedy action
+# replaced by a random other action, q being the action-change rate measured at a Gaussian level
+# (its levels are set at run time from those rates; see bac.eval.levels.evaluate_model).
+PERTURBATIONS = ("gaussian", "fgsm", "pgd", "dither")
 MODELS = ("bayes", "det")
 BATCH_STATS = ("per_env", "across_envs")
 # Mixed into the user's seeds so evaluation streams differ from the training ones.
@@ -80,11 +83,13 @@ class EvalSettings(EvalConfig):
         """The levels evaluated for one perturbation (gaussian always includes sigma = 0)."""
         if perturbation == "gaussian":
             return self.clean_sigmas
+        if perturbation == "dither":  # mirrors the perturbed Gaussian levels (rates at run time)
+            return tuple(s for s in self.clean_sigmas if s > 0) if self.dither else ()
         return tuple(float(e) for e in getattr(self, f"{perturbation}_epsilons"))
 
     def level_space(self, perturbation: str) -> str:
         """Units of a perturbation's levels: "metres" (raw depth) or "normalised" ([0, 1])."""
-        return self.noise_space if perturbation == "gaussian" else "normalised"
+        return self.noise_space if perturbation in ("gaussian", "dither") else "normalised"
 
     @property
     def batch_levels(self) -> int:
@@ -96,7 +101,7 @@ class EvalSettings(EvalConfig):
         """
         if self.levels_per_batch:
             return self.levels_per_batch
-        weights = {"gaussian": 1.0, "fgsm": 2.0, "pgd": self.pgd_steps + 2.0}
+        weights = {"gaussian": 1.0, "fgsm": 2.0, "pgd": self.pgd_steps + 2.0, "dither": 1.0}
         counts = {p: len(self.levels(p)) for p in PERTURBATIONS}
 
         def cost(c: int) -> float:

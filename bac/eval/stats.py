@@ -182,3 +182,26 @@ def auroc(positive: np.ndarray, negative: np.ndarray) -> float:
     mid_rank = np.cumsum(counts) - 0.5 * (counts - 1)  # 1-based mid-rank of each value
     rank_sum = float(mid_rank[inverse[: pos.size]].sum())
     return (rank_sum - pos.size * (pos.size + 1) / 2.0) / (pos.size * neg.size)
+
+
+def binom_cdf(k: int, n: int, p: float = 0.5) -> float:
+    """P(X <= k) for X ~ Binomial(n, p), summed exactly in log space."""
+    if k < 0:
+        return 0.0
+    if k >= n:
+        return 1.0
+    logs = [math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1)
+            + i * math.log(p) + (n - i) * math.log1p(-p) for i in range(k + 1)]
+    top = max(logs)
+    return float(min(1.0, math.exp(top) * sum(math.exp(v - top) for v in logs)))
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar test of paired binary outcomes: b and c are the discordant
+    counts (e.g. survived clean but crashed perturbed, and the reverse); under H0 each
+    discordant pair goes either way with probability 1/2, so p = min(1, 2 P(X <= min(b, c)))
+    with X ~ Binomial(b + c, 1/2). No discordant pair: p = 1."""
+    n = int(b) + int(c)
+    if n == 0:
+        return 1.0
+    return min(1.0, 2.0 * binom_cdf(min(int(b), int(c)), n))

@@ -66,6 +66,15 @@ class StepOut(NamedTuple):
     prob_shift: jax.Array  # [B] total-variation distance of the two action distributions
 
 
+def dither(key, action, num_actions: int, rate):
+    """action [B] with each entry replaced, with probability ``rate``, by a uniformly drawn
+    OTHER action: the random-dither control changes the action at exactly that rate."""
+    k_flip, k_other = jax.random.split(key)
+    flip = jax.random.uniform(k_flip, action.shape) < rate
+    other = (action + jax.random.randint(k_other, action.shape, 1, num_actions)) % num_actions
+    return jnp.where(flip, other, action).astype(jnp.int32)
+
+
 def make_policy_step(
     model: Model, settings: EvalSettings, max_depth: float | None = None
 ) -> Callable:
@@ -116,22 +125,31 @@ def make_policy_step(
             per_sample=settings.batch_stats == "per_env",  # BN couples a group's samples
         )
 
+    def dither_branch(params, kind, noise_key, target, obs, level):
+        return obs, jnp.zeros_like(obs)
+
+    is_dither_kind = PERTURBATIONS.index("dither")
+
     def policy_step(params, key, obs, level, kind):
         noise_key, sel_key = jax.random.split(key)
         clean_action, clean_overridden, clean_pm, clean_pc = select(params, sel_key, obs)
-        branch = jnp.minimum(kind, 1)  # 0: gaussian, 1: fgsm or pgd
+        # 0: gaussian, 1: fgsm or pgd, 2: dither (clean image)
+        branch = jnp.where(kind == is_dither_kind, 2, jnp.minimum(kind, 1))
         observed, noise = jax.lax.switch(
-            branch, (gaussian_branch, attack_branch), params, kind, noise_key, clean_action,
-            obs, level
+            branch, (gaussian_branch, attack_branch, dither_branch), params, kind, noise_key,
+            clean_action, obs, level
         )
         action, overridden, pm, pc = select(params, sel_key, observed)
+        dithered = dither(noise_key, clean_action, pm.shape[-1], level)
+        action = jnp.where(kind == is_dither_kind, dithered, action)
         # An unperturbed batch (sigma = 0, eps = 0) is the clean batch: reuse its outputs so
         # the two forward passes' float rounding (fused differently by XLA) cannot differ.
         same = jnp.all(observed == obs)
         action, overridden, pm, pc = jax.tree.map(
             lambda p, c: jnp.where(same, c, p), (action, overridden, pm, pc),
             (clean_action, clean_overridden, clean_pm, clean_pc))
-        changed = jnp.argmax(pm, -1) != jnp.argmax(clean_pm, -1)
+        changed = jnp.where(kind == is_dither_kind, action != clean_action,
+                            jnp.argmax(pm, -1) != jnp.argmax(clean_pm, -1))
         shift = 0.5 * jnp.sum(jnp.abs(pm - clean_pm), -1)
         return StepOut(action.astype(jnp.int32), chosen_variance(pc, action), overridden,
                        observed, noise, chosen_variance(clean_pc, clean_action), changed, shift)
@@ -179,6 +197,7 @@ class EpisodeStats(NamedTuple):
     first_frame: jax.Array  # [G, M, H, W, C] the perturbed observation at step 0
     change_count: jax.Array  # steps whose greedy action differs from the clean one (int32)
     prob_shift_sum: jax.Array  # sum over its steps of the clean-vs-perturbed TV distance
+    action_counts: jax.Array  # [G, M, A] steps of its first episode spent on each action
     var_steps: jax.Array  # [G, M, max_steps] chosen-action variance per step (NaN: unscored)
     clean_var_steps: jax.Array  # [G, M, max_steps] the same on the clean image
     explored_fraction: jax.Array | None = None
@@ -276,6 +295,22 @@ def make_eval_reset(env: Any) -> Callable:
     return reset
 
 
+def level_keys(group_keys: jax.Array, run_keys: jax.Array, kind: jax.Array,
+               levels: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Noise keys of each group made distinct per (perturbation kind, level): group_keys [G],
+    run_keys [G, M], levels [G] float32. Without this every level would scale ONE standard
+    normal draw, so the levels of a sweep would be one random event, not several."""
+    tag = jax.lax.bitcast_convert_type(levels.astype(jnp.float32), jnp.uint32)
+    tag = tag ^ (kind.astype(jnp.uint32) * jnp.uint32(0x9E3779B1))
+
+    def fold(key, t):
+        return jax.random.fold_in(key, t)
+
+    groups = jax.vmap(fold)(group_keys, tag)
+    runs = jax.vmap(lambda keys, t: jax.vmap(fold, in_axes=(0, None))(keys, t))(run_keys, tag)
+    return groups, runs
+
+
 def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
     """Jitted evaluate(params, kind, levels [G], env_keys [G, M], group_keys [G]) -> EpisodeStats.
 
@@ -292,17 +327,21 @@ def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
     env_reset = _vmap2(make_eval_reset(env))
     per_env_keys = settings.batch_stats == "per_env"
     fold = jax.vmap(jax.random.fold_in, in_axes=(0, None))
+    num_actions = int(env.num_actions)
 
     def evaluate(params, kind, levels, env_keys, group_keys):
         split = _vmap2(jax.random.split)(env_keys)  # [G, M, 2, key]
         reset_keys, run_keys = split[:, :, 0], split[:, :, 1]
+        # the same episodes (reset keys) at every level, but each level's own noise draws
+        group_keys, run_keys = level_keys(group_keys, run_keys, kind, levels)
         state, obs = env_reset(reset_keys)
         shape = env_keys.shape[:2]
         zf, zi = jnp.zeros(shape, jnp.float32), jnp.zeros(shape, jnp.int32)
         zb = jnp.zeros(shape, bool)
         zm = zf if _has_map(env_step, state, shape) else None
         trace = jnp.full((*shape, settings.max_steps), jnp.nan, jnp.float32)
-        acc0 = EpisodeStats(zf, zi, zb, zb, zf, zi, zf, zf, jnp.zeros_like(obs), zi, zf,
+        za = jnp.zeros((*shape, num_actions), jnp.int32)
+        acc0 = EpisodeStats(zf, zi, zb, zb, zf, zi, zf, zf, jnp.zeros_like(obs), zi, zf, za,
                             trace, trace, zm, zm, _recording0(state, obs, settings.max_steps))
         init = (jnp.int32(0), state, obs, jnp.ones(shape, bool), acc0)
 
@@ -338,6 +377,8 @@ def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
                 jnp.where(t == 0, out.observed, acc.first_frame),
                 acc.change_count + (alive & out.changed),
                 acc.prob_shift_sum + live * out.prob_shift,
+                acc.action_counts + alive[..., None] * jax.nn.one_hot(
+                    out.action, num_actions, dtype=jnp.int32),
                 acc.var_steps.at[:, :, t].set(jnp.where(alive, out.action_var, nan)),
                 acc.clean_var_steps.at[:, :, t].set(jnp.where(alive, out.clean_var, nan)),
                 # info at a done step describes the step just ended (before auto-reset)

@@ -112,6 +112,9 @@ def summarise(results: Sequence[LevelResult]) -> list[dict]:
             means = [r.episode_return[r.seed_index == s].mean() for s in np.unique(r.seed_index)]
             eval_seed_std.append(float(np.std(means, ddof=1)) if len(means) > 1 else 0.0)
         var = _per_step(runs, "var_steps")
+        survived = [~r.collided for r in runs]
+        surv, surv_ci, _ = _seed_ci([float(x.mean()) for x in survived],
+                                    np.concatenate(survived).astype(np.float64))
         rows.append(
             {
                 "model": model,
@@ -142,10 +145,47 @@ def summarise(results: Sequence[LevelResult]) -> list[dict]:
                 "action_change_rate": _rate(runs, "change_count"),
                 "prob_shift": _rate(runs, "prob_shift_sum"),
                 "noise_detection_auroc": _detection_auroc(runs),
+                "survival_rate": surv,
+                "survival_ci95": surv_ci,
+                "survival_mcnemar_p": _survival_mcnemar(runs, clean),
+                "forward_share": _forward_share(runs),
+                "forward_clone_rate": _forward_clone_rate(runs),
+                "dither_rate": (float(np.mean([r.dither_rate for r in runs]))
+                                if runs[0].dither_rate is not None else None),
                 **{c: _mean_or_none(_cat(runs, c)) for c in MAP_COLUMNS},
             }
         )
     return rows
+
+
+def _survival_mcnemar(runs: Sequence[LevelResult], clean: dict) -> float | None:
+    """Exact McNemar p of survival (no collision) clean vs this level, over the paired
+    episodes of every training seed; None for the clean level itself."""
+    if runs[0].perturbation == "gaussian" and runs[0].level == 0.0:
+        return None
+    b = c = 0
+    for r in runs:
+        base = ~clean[(r.model, r.train_seed)].collided
+        now = ~r.collided
+        b += int(np.sum(base & ~now))
+        c += int(np.sum(~base & now))
+    return stats.mcnemar_exact(b, c)
+
+
+def _forward_share(runs: Sequence[LevelResult]) -> float | None:
+    """Share of scored steps spent on action 0 (forward), mean over training seeds."""
+    if runs[0].action_counts is None:
+        return None
+    return float(np.mean([r.action_counts[:, 0].sum() / max(int(r.length.sum()), 1)
+                          for r in runs]))
+
+
+def _forward_clone_rate(runs: Sequence[LevelResult]) -> float | None:
+    """Share of episodes that took only action 0: with deterministic dynamics their trajectory
+    is the always-forward one from the same start. Mean over training seeds."""
+    if runs[0].action_counts is None:
+        return None
+    return float(np.mean([np.mean(r.action_counts[:, 0] == r.length) for r in runs]))
 
 
 def _cat(runs: Sequence[LevelResult], name: str) -> np.ndarray | None:
@@ -171,7 +211,8 @@ def compare_models(results: Sequence[LevelResult], alpha: float = ALPHA) -> list
     out = []
     for (model, pert, level), bayes in groups.items():
         det = groups.get(("det", pert, level))
-        if model != "bayes" or det is None or (pert == "gaussian" and level == 0.0):
+        if (model != "bayes" or det is None or (pert == "gaussian" and level == 0.0)
+                or pert == "dither"):  # the dither rows are a control, not a comparison
             continue
         b_drops = [_paired_drop(r, clean[("bayes", r.train_seed)]) for r in bayes]
         d_drops = [_paired_drop(r, clean[("det", r.train_seed)]) for r in det]
@@ -248,13 +289,62 @@ def fmt_p(p: float) -> str:
     return "nan" if math.isnan(p) else f"{p:.2g}" if p >= 1e-4 else "< 1e-4"
 
 
+GATE_TITLES = {
+    "uses its eyes": "changes its greedy action when a state's image is swapped for another "
+                     "state's (image_swap_change >= eval.gate_min_swap_change)",
+    "not a straight-line driver": "drives other than straight ahead (forward_clone_rate <= "
+                                  "eval.gate_max_forward_clone)",
+    "not collapsed": "gives no more than eval.gate_max_action_share of its steps to one action",
+}
+
+
+def gate_thresholds(settings) -> dict:
+    """The gate's thresholds from the eval settings (eval.gate_* keys)."""
+    return {"min_swap_change": settings.gate_min_swap_change,
+            "max_forward_clone": settings.gate_max_forward_clone,
+            "max_action_share": settings.gate_max_action_share,
+            "min_seed_share": settings.gate_min_seed_share}
+
+
+def gate_checks(gate_rows: Sequence[dict], thresholds: dict) -> list[Check]:
+    """The competence gate's parts 2-4 per model, from its per-seed rows (``bac.eval.gate``):
+    a part passes when at least ``min_seed_share`` of the training seeds meet it; the text gives
+    every seed's value and names the seeds that fail. thresholds: min_swap_change,
+    max_forward_clone, max_action_share, min_seed_share."""
+    tests = (("uses its eyes", "image_swap_change",
+              lambda v: v >= thresholds["min_swap_change"], "≥", "min_swap_change"),
+             ("not a straight-line driver", "forward_clone_rate",
+              lambda v: v <= thresholds["max_forward_clone"], "≤", "max_forward_clone"),
+             ("not collapsed", "max_action_share",
+              lambda v: v <= thresholds["max_action_share"], "≤", "max_action_share"))
+    checks = []
+    for m in MODELS:
+        rows = [r for r in gate_rows if r["model"] == m]
+        if not rows:
+            continue
+        for name, col, ok, sym, key in tests:
+            good = [bool(ok(r[col])) for r in rows]
+            need = math.ceil(thresholds["min_seed_share"] * len(rows) - 1e-9)
+            failing = [f"seed {r['train_seed']}" for r, g in zip(rows, good, strict=True)
+                       if not g]
+            values = ", ".join(f"{r[col]:.2f}" for r in rows)
+            text = (f"{col} per seed {values} (need {sym} {thresholds[key]:g} on {need} of "
+                    f"{len(rows)} seeds)" + (f"; failing: {', '.join(failing)}"
+                                             if failing else ""))
+            checks.append(Check(name, m, sum(good) >= need, text))
+    return checks
+
+
 def checks_text(checks: Sequence[Check]) -> tuple[bool, str]:
-    """(all passed, the two check sentences in order)."""
+    """(all passed, the check sentences in order)."""
     parts = []
-    for i, (name, title) in enumerate(
-            (("beats constant", "beats the best constant action"),
-             ("uses its input", f"changes its greedy action at the largest Gaussian level at "
-                                f"more than {MIN_ACTION_CHANGE:.0%} of steps")), 1):
+    titled = (("beats constant", "beats the best constant action"),
+              ("uses its input", f"changes its greedy action at the largest Gaussian level at "
+                                 f"more than {MIN_ACTION_CHANGE:.0%} of steps"),
+              *GATE_TITLES.items())
+    names = {c.name for c in checks}
+    titled = [t for i, t in enumerate(titled) if i < 2 or t[0] in names]
+    for i, (name, title) in enumerate(titled, 1):
         mine = [c for c in checks if c.name == name]
         verdicts = "; ".join(f"{c.model} {'passes' if c.passed else 'FAILS'} ({c.text})"
                              for c in mine) or "no agent evaluated"
