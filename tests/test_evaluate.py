@@ -265,8 +265,10 @@ def test_map_metrics_at_end_of_first_episode(tmp_path):
     assert float(rows[0]["map_accuracy"]) == pytest.approx(np.mean(1 - steps / 20))
     for e in episodes:
         assert 0 <= float(e["explored_fraction"]) <= 1 and 0 <= float(e["map_accuracy"]) <= 1
-    (line,) = [ln for ln in md.splitlines() if ln.startswith("| bayes |")]
-    assert "| explored_fraction | map_accuracy |" in md and "—" not in line
+    full = md.split("## Full table")[1]  # the summary table above has rows for bayes too
+    (line,) = [ln for ln in full.splitlines() if ln.startswith("| bayes |")]
+    assert "| explored_fraction | map_accuracy |" in md
+    assert "—" not in "".join(line.split("|")[-3:-1])  # the map cells (last two) are filled
     (msg,) = _metrics_messages(tmp_path / "out")
     assert msg["explored_fraction"] == pytest.approx(float(rows[0]["explored_fraction"]))
 
@@ -277,7 +279,8 @@ def test_map_metrics_empty_without_map(toy_results, tmp_path):
     rows, episodes, md = _write_all(toy_results, tmp_path / "out")
     for row in rows + episodes:
         assert row["explored_fraction"] == "" and row["map_accuracy"] == ""
-    table = [ln for ln in md.splitlines() if ln.startswith("| bayes |")]
+    table = [ln for ln in md.split("## Full table")[1].splitlines()
+             if ln.startswith("| bayes |")]
     assert table and all(ln.endswith("| — | — |") for ln in table)
     msgs = _metrics_messages(tmp_path / "out")
     assert len(msgs) == len(rows) and not any("explored_fraction" in m for m in msgs)

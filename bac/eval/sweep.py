@@ -140,14 +140,15 @@ def make_policy_step(
             clean_action, obs, level
         )
         action, overridden, pm, pc = select(params, sel_key, observed)
-        dithered = dither(noise_key, clean_action, pm.shape[-1], level)
-        action = jnp.where(kind == is_dither_kind, dithered, action)
         # An unperturbed batch (sigma = 0, eps = 0) is the clean batch: reuse its outputs so
         # the two forward passes' float rounding (fused differently by XLA) cannot differ.
         same = jnp.all(observed == obs)
         action, overridden, pm, pc = jax.tree.map(
             lambda p, c: jnp.where(same, c, p), (action, overridden, pm, pc),
             (clean_action, clean_overridden, clean_pm, clean_pc))
+        # the dither control: the clean image's outputs, its action replaced at rate `level`
+        dithered = dither(noise_key, clean_action, pm.shape[-1], level)
+        action = jnp.where(kind == is_dither_kind, dithered, action)
         changed = jnp.where(kind == is_dither_kind, action != clean_action,
                             jnp.argmax(pm, -1) != jnp.argmax(clean_pm, -1))
         shift = 0.5 * jnp.sum(jnp.abs(pm - clean_pm), -1)
