@@ -206,11 +206,15 @@ def write_markdown(
                   f"rejected by Holm's correction across all {len(comparisons)} levels at "
                   f"family-wise {ALPHA}:", "",
                   "| perturbation | level | level_space | diff | ci95 | p_value | test | "
-                  "significant |", "|---|---|---|---|---|---|---|---|"]
+                  "significant | survival_drop_diff | survival p (Welch over seeds) |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
         lines += [f"| {c['perturbation']} | {fmt_level(c['level'])} | "
                   f"{settings.level_space(c['perturbation'])} | {fmt(c['diff'])} | "
                   f"{fmt(c['ci95'])} | {fmt_p(c['p_value'])} | {c['test']} | "
-                  f"{'yes' if c['significant'] else 'no'} |" for c in comparisons]
+                  f"{'yes' if c['significant'] else 'no'} | "
+                  f"{_md_cell(c.get('survival_drop_diff'))} | "
+                  f"{'—' if c.get('survival_p_value') is None else fmt_p(c['survival_p_value'])}"
+                  " |" for c in comparisons]
     seeds = ", ".join(str(s) for s in settings.seeds)
     n_train = max((r["train_seeds"] for r in rows if r["model"] in MODELS), default=1)
     if n_train > 1:
@@ -245,6 +249,17 @@ def write_markdown(
         f"pass); PGD: {settings.pgd_steps} steps of {settings.pgd_step_size}·ε"
         f"{', random start' if settings.pgd_random_start else ''}. Batch-norm statistics: "
         f"{settings.batch_stats}. Action: greedy{override}.",
+        "",
+        "survival_rate: share of episodes with no collision within the step cap (an "
+        "episode either crashes or survives, so a reward drop is mostly a survival change). "
+        "survival_mcnemar_p: two-sided exact McNemar test of the paired crash/survive "
+        "outcomes, clean vs this level, over the same episodes of every training seed. "
+        "Bayes vs DET: reward drops by the test named in the comparison table (Welch t over "
+        "training seeds when each model has several), survival drops by Welch t over seeds. "
+        "Each level draws its own noise (same episodes and starts, independent draws), so the "
+        "levels are separate events. forward_share / forward_clone_rate: share of steps on "
+        "action 0 / of episodes that only drove forward (their trajectory is the "
+        "always-forward one).",
         "",
         "action_change_rate: fraction of scored steps whose greedy action (argmax of the mean "
         "probabilities) on the perturbed image differs from that on the clean image of the "

@@ -158,6 +158,11 @@ def summarise(results: Sequence[LevelResult]) -> list[dict]:
     return rows
 
 
+def _survival_drop(noisy: LevelResult, clean: LevelResult) -> float:
+    """Clean minus perturbed survival rate (no collision) of one run."""
+    return float(np.mean(~clean.collided) - np.mean(~noisy.collided))
+
+
 def _survival_mcnemar(runs: Sequence[LevelResult], clean: dict) -> float | None:
     """Exact McNemar p of survival (no collision) clean vs this level, over the paired
     episodes of every training seed; None for the clean level itself."""
@@ -222,8 +227,14 @@ def compare_models(results: Sequence[LevelResult], alpha: float = ALPHA) -> list
         else:
             diff, ci, p = stats.paired_normal(np.mean(b_drops, 0) - np.mean(d_drops, 0))
             test = "paired normal over episodes"
+        s_diff = s_p = None
+        if len(bayes) >= 2 and len(det) >= 2:  # survival drops, the seed as the unit
+            s_diff, _, s_p = stats.welch(
+                [_survival_drop(r, clean[("bayes", r.train_seed)]) for r in bayes],
+                [_survival_drop(r, clean[("det", r.train_seed)]) for r in det])
         out.append({"perturbation": pert, "level": level, "diff": diff, "ci95": ci,
-                    "p_value": p, "test": test})
+                    "p_value": p, "test": test, "survival_drop_diff": s_diff,
+                    "survival_p_value": s_p})
     for c, rejected in zip(out, stats.holm([c["p_value"] for c in out], alpha), strict=True):
         c["significant"] = rejected
     return out
