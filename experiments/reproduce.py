@@ -5,9 +5,10 @@
 Stages, in order (``all`` runs each unfinished one in turn; ``status`` only prints):
   train-bayes          paper loss, authors' actor layout, circuit 2, S seeds vmapped in one program
   train-bayes-authors  the same with the authors' loss (``agent.loss = "authors"``)
-  train-det            the deterministic A2C baseline
-  train-all            the three training stages side by side, one process each (one GPU)
-  eval                 eval-noise on every seed: Bayes vs DET, then Bayes (authors' loss) alone
+  train-det            the deterministic A2C baseline (the same stabilisers as Bayes)
+  train-det-literal    the authors' literal DET (no entropy bonus, raw advantages)
+  train-all            the training stages side by side, one process each (one GPU)
+  eval                 eval-noise on every seed: Bayes vs DET, then the extra arms alone
   report               results/, learning curves, the card and the wall times, in OUTDIR/report
 
 Every stage is idempotent and resumable: a training stage continues its run with the project's
@@ -33,37 +34,39 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-TRAIN_STAGES = ("train-bayes", "train-bayes-authors", "train-det")
+TRAIN_STAGES = ("train-bayes", "train-bayes-authors", "train-det", "train-det-literal")
 STAGES = (*TRAIN_STAGES, "eval", "report")
 
-# Measured throughput on one H100 (2026-12-15, experiments/gpu_benchmarks.sh, paper configs,
-# 4096 envs): Bayes 178k and DET 250k env-steps/s, compile 67 s and 24 s. The GPU budget below
-# gives every arm the same env-steps per seed and keeps all stages within 20 GPU minutes:
-# 5 seeds x 512 envs x 6.0M steps = 30M env-steps per arm, about 3 min for a Bayes arm and 2 min
-# for DET at those rates, plus compilation; eval about 5 min.
+# The GPU scales train the recipe that passes the competence gate on the CPU
+# (experiments/default.toml: entropy bonus annealed to 0, standardised advantages; see
+# experiments/results/recipe-search/) with the paper's networks and env, both arms alike, plus the
+# authors' literal DET (no entropy bonus, raw advantages) as a named extra arm. The posterior and
+# the policy need updates, not only samples (issue 23), so a seed gets many updates of few envs:
+# 5 seeds x 64 envs x 3000 updates of 16 steps (3.1M env-steps per seed). Sized for one 10-minute
+# call of four arms side by side; the first call's measured rates (progress.json) say more.
+STABILISERS = ["agent.entropy_coef=0.05", "agent.entropy_anneal=\"linear\"",
+               "agent.normalize_advantages=true"]
+# The paper's sweep, stated once (both GPU scales use it; the CPU default's levels differ).
+PAPER_EVAL_LEVELS = ['eval.noise_space="metres"',
+                     "eval.gaussian_sigmas=[0.0,1e-4,1e-3,0.1,0.3,0.5,1.0,2.0,4.0]",
+                     "eval.fgsm_epsilons=[1e-4,1e-3,0.01,0.05,0.1,0.2]",
+                     "eval.pgd_epsilons=[0.01,0.05,0.1,0.2]", "eval.pgd_steps=5"]
 SCALES = {
     "gpu": {
-        "seeds": 5, "num_envs": 512, "steps_per_seed": 6_029_312,  # 736 updates of 512 x 16
-        "checkpoint_every_updates": 46, "log_every_updates": 23, "budget_s": 480,
+        "seeds": 5, "num_envs": 64, "steps_per_seed": 3_072_000,  # 3000 updates of 64 x 16
+        "checkpoint_every_updates": 250, "log_every_updates": 50, "budget_s": 480,
         "train_sets": ["agent.actor_microbatches=1"],
-        # the paper's sweep, stated here so that the CPU default's levels can differ
-        "eval_sets": ["eval.episodes=200", "eval.max_steps=1000", "eval.seeds=1",
-                      'eval.noise_space="metres"',
-                      "eval.gaussian_sigmas=[0.0,1e-4,1e-3,0.1,0.2,0.3,0.4,0.5]",
-                      "eval.fgsm_epsilons=[1e-4,1e-3,0.01,0.05,0.1,0.2]",
-                      "eval.pgd_epsilons=[0.01,0.05,0.1,0.2]", "eval.pgd_steps=5"],
+        "eval_sets": ["eval.episodes=100", "eval.max_steps=1000", "eval.seeds=5",
+                      *PAPER_EVAL_LEVELS],
     },
     # What fits one 10-minute device call when the lease is short: 3 seeds, a third of the
-    # steps, 50 episodes per level (the same eval levels as "gpu").
+    # updates, 50 episodes per level (the same eval levels as "gpu").
     "gpu-short": {
-        "seeds": 3, "num_envs": 512, "steps_per_seed": 2_015_232,  # 246 updates of 512 x 16
-        "checkpoint_every_updates": 46, "log_every_updates": 23, "budget_s": 300,
+        "seeds": 3, "num_envs": 64, "steps_per_seed": 1_024_000,  # 1000 updates of 64 x 16
+        "checkpoint_every_updates": 250, "log_every_updates": 50, "budget_s": 300,
         "train_sets": ["agent.actor_microbatches=1"],
-        "eval_sets": ["eval.episodes=50", "eval.max_steps=1000", "eval.seeds=1",
-                      'eval.noise_space="metres"',
-                      "eval.gaussian_sigmas=[0.0,1e-4,1e-3,0.1,0.2,0.3,0.4,0.5]",
-                      "eval.fgsm_epsilons=[1e-4,1e-3,0.01,0.05,0.1,0.2]",
-                      "eval.pgd_epsilons=[0.01,0.05,0.1,0.2]", "eval.pgd_steps=5"],
+        "eval_sets": ["eval.episodes=50", "eval.max_steps=1000", "eval.seeds=5",
+                      *PAPER_EVAL_LEVELS],
     },
     # CPU: the same stages at toy size, to prove the stages, the resume and the report.
     "cpu": {
@@ -78,14 +81,17 @@ SCALES = {
 }
 
 ARMS = {  # stage -> (config file, extra --set keys)
-    "train-bayes": ("experiments/paper_bayes.toml", []),
-    "train-bayes-authors": ("experiments/paper_bayes.toml", ['agent.loss="authors"']),
-    "train-det": ("experiments/paper_det.toml", []),
+    "train-bayes": ("experiments/paper_bayes.toml", STABILISERS),
+    "train-bayes-authors": ("experiments/paper_bayes.toml",
+                            [*STABILISERS, 'agent.loss="authors"']),
+    "train-det": ("experiments/paper_det.toml", STABILISERS),
+    "train-det-literal": ("experiments/paper_det_literal.toml", []),
 }
 
 EVALS = {  # eval sub-run -> the eval-noise flags (run stages; "--set": extra eval keys)
     "eval-main": {"--bayes": "train-bayes", "--det": "train-det"},
     "eval-authors": {"--bayes": "train-bayes-authors"},
+    "eval-literal": {"--det": "train-det-literal"},  # the authors' literal DET alone
     # the same agents with the authors' test-time override (the default follows the paper:
     # argmax only); Gaussian levels only, to keep the stage short
     "eval-override": {"--bayes": "train-bayes", "--det": "train-det",

@@ -30,13 +30,13 @@ while [ $((SECONDS - t0)) -lt "$poll" ] && [ ! -f "$out/pipeline.done" ]; do
   sleep 20
   printf '%s ' "$((SECONDS - t0))s"; nvidia-smi --query-gpu=utilization.gpu,memory.used \
     --format=csv,noheader 2>/dev/null | tr '\n' ' '
-  for s in train-bayes train-bayes-authors train-det; do
+  for s in train-bayes train-bayes-authors train-det train-det-literal; do
     tail -n 1 "$out/$s/metrics.csv" 2>/dev/null | cut -d, -f1,4 | tr '\n' ' '
   done; echo
 done
 tail -n 5 "$out"/*.log 2>/dev/null | grep -v -i warp
 if [ -n "${OUT:-}" ]; then
-  for s in train-bayes train-bayes-authors train-det eval report; do
+  for s in train-bayes train-bayes-authors train-det train-det-literal eval report; do
     python3 -c "
 import sys; from pathlib import Path; sys.path.insert(0, 'experiments')
 import reproduce; reproduce.pack(Path('$out').resolve(), '$s', Path('$OUT'))" 2>&1 | tail -1

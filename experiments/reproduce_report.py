@@ -51,7 +51,7 @@ def learning_curves(arm_curves: dict[str, dict], path: Path) -> bool:
     plt = figures._pyplot()
     fig, ax = plt.subplots(figsize=(7.0, 4.2))
     colours = {"train-bayes": "tab:green", "train-bayes-authors": "tab:blue",
-               "train-det": "tab:red"}
+               "train-det": "tab:red", "train-det-literal": "tab:orange"}
     for arm, curves in arm_curves.items():
         c = colours.get(arm, None)
         for steps, y in curves.values():
