@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +27,13 @@ class Agent:
     (action [B] int32, probs_mean [B, 3], probs_cov [B, 3, 3]); one unbatched observation
     [32, 32, 1] (what ``env.reset`` / ``env.step`` give) returns (action int32 scalar,
     probs_mean [3], probs_cov [3, 3]). Action selection follows ``config.agent``
-    (action_mode, uncertainty_override, override_threshold) unless overridden.
+    (action_mode, uncertainty_override, override_threshold) unless overridden: the training
+    rule, ``agent.action_mode = "sample"`` by default (a draw from the mean probabilities).
+    ``act(key, obs, mode="greedy")`` is the evaluation's rule (argmax of the mean
+    probabilities, as ``eval-noise`` and ``bac render`` act).
+
+    Observations must be floating point, finite, and [32, 32, 1] or [B, 32, 32, 1]; anything
+    else is a ValueError naming the shape or dtype as given.
 
     An unbatched observation is a batch of one; with batch norm on (``actor_batch_norm``) the
     statistics are then those of that single image, as they are for a batch at training time.
@@ -37,6 +44,7 @@ class Agent:
     actor_params: Any
     step: int
     run_dir: Path
+    skipped: tuple[str, ...] = ()  # why newer checkpoints were passed over (unreadable files)
 
     @functools.cached_property
     def _apply(self):
@@ -44,13 +52,26 @@ class Agent:
         return jax.jit(self.actor.apply)
 
     def _batched(self, obs):
-        """(obs as [B, 32, 32, 1], whether it was one unbatched observation)."""
+        """(obs as [B, 32, 32, 1], whether it was one unbatched observation).
+
+        ValueError for a wrong shape (reported as given), a non-float dtype (e.g. uint8 depth
+        images: divide by the range first) or non-finite values (checked where the values are
+        known, i.e. not under jit)."""
+        shape = tuple(getattr(self.actor.config, "obs_shape", (32, 32, 1)))
+        given = tuple(jnp.shape(obs))
+        dims = "[" + ", ".join(map(str, shape)) + "]"
+        if given[-3:] != shape or len(given) not in (3, 4):
+            raise ValueError(f"obs: expected {dims} or [B, {dims[1:]}, got shape {given}")
+        dtype = jnp.result_type(obs)
+        if not jnp.issubdtype(dtype, jnp.floating):
+            raise ValueError(f"obs: expected floating point values in [0, 1] (the env's "
+                             f"normalised depth), got dtype {dtype}")
         obs = jnp.asarray(obs)
+        if not isinstance(obs, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(obs))):
+            raise ValueError(f"obs: {int(jnp.sum(~jnp.isfinite(obs)))} non-finite value(s) "
+                             "(NaN or inf) in the observation")
         if obs.ndim == 3:
             return obs[None], True
-        if obs.ndim != 4:
-            raise ValueError(f"obs: expected [32, 32, 1] or [B, 32, 32, 1], got shape "
-                             f"{tuple(obs.shape)}")
         return obs, False
 
     def moments(self, obs):
@@ -62,7 +83,13 @@ class Agent:
 
     def act(self, key, obs, *, mode: str | None = None, uncertainty_override: bool | None = None,
             threshold: float | None = None):
-        """(action, probs_mean, probs_cov) for obs [B, 32, 32, 1] or one obs [32, 32, 1]."""
+        """(action, probs_mean, probs_cov) for obs [B, 32, 32, 1] or one obs [32, 32, 1].
+
+        ``mode``: "sample" (draw from the mean probabilities, with ``key``) or "greedy"
+        (argmax of the mean probabilities: what the evaluation does); default the run's
+        ``agent.action_mode`` ("sample" unless the config says otherwise).
+        ``uncertainty_override`` / ``threshold``: the authors' least-uncertain-action rule;
+        default the run's ``agent.uncertainty_override`` / ``agent.override_threshold``."""
         a = self.config.agent
         batch, single = self._batched(obs)
         probs, cov = self._apply(self.actor_params, batch)
@@ -80,8 +107,12 @@ class Agent:
         return build_env(self.config)
 
 
-def load(run_dir: str | Path, step: int | None = None) -> Agent:
-    """Load the actor of a run directory (latest checkpoint unless ``step`` is given)."""
+def load(run_dir: str | Path, step: int | None = None, *, quiet: bool = False) -> Agent:
+    """Load the actor of a run directory: the newest intact checkpoint unless ``step`` is given.
+
+    As ``train --resume`` does, a newest checkpoint that cannot be read (truncated, corrupt)
+    is skipped, with a line on stderr (unless ``quiet``) and its reason in ``Agent.skipped``;
+    CorruptCheckpoint only when none is readable, or when the given ``step`` is not."""
     d = Path(run_dir)
     if not d.is_dir():
         raise UserError(f"{d}: no such run directory")
@@ -94,5 +125,23 @@ def load(run_dir: str | Path, step: int | None = None) -> Agent:
                         f"({subs})")
     actor, _ = build_networks(cfg)
     template = actor.init(jax.random.PRNGKey(0))
-    params, step = checkpoint.load_field(d / "checkpoints", template, "actor_params", step)
-    return Agent(config=cfg, actor=actor, actor_params=params, step=step, run_dir=d)
+    if step is not None:
+        params, step = checkpoint.load_field(d / "checkpoints", template, "actor_params", step)
+        return Agent(config=cfg, actor=actor, actor_params=params, step=step, run_dir=d)
+    skipped: list[str] = []
+    steps = checkpoint.list_steps(d / "checkpoints") or [None]  # None: the "no checkpoint" error
+    for s in reversed(steps):
+        try:
+            params, got = checkpoint.load_field(d / "checkpoints", template, "actor_params", s)
+        except checkpoint.CorruptCheckpoint as e:
+            skipped.append(str(e))
+            continue
+        if skipped and not quiet:
+            for reason in skipped:
+                print(f"bac: skipping unreadable checkpoint: {reason}", file=sys.stderr)
+            print(f"bac: loaded the newest intact checkpoint of {d}, update {got}",
+                  file=sys.stderr)
+        return Agent(config=cfg, actor=actor, actor_params=params, step=got, run_dir=d,
+                     skipped=tuple(skipped))
+    raise checkpoint.CorruptCheckpoint(f"{d}: no intact checkpoint ({len(skipped)} unreadable; "
+                                       f"newest: {skipped[0]})")

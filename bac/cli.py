@@ -112,7 +112,9 @@ def _train_config(args):
         raise UserError("--out: not allowed with --resume (the run continues in its own "
                         "directory)")
     if args.config is not None:
-        given = config_mod.load(args.config)
+        from bac.runner import as_run
+
+        given = as_run(config_mod.load(args.config))  # the values a run records
         if config_mod.config_hash(given) != config_mod.config_hash(
                 rundir.resume_config(Path(args.resume))):
             raise UserError(f"--config {args.config}: differs from {args.resume}/config.toml; "
@@ -131,8 +133,21 @@ def run_train(args) -> int:
 
 
 def stopped_status(e) -> int:
-    """Print a stopped run's one line; its exit status is 128 + the signal (130, 143)."""
-    print(f"{PROG}: {e}; continue with --resume {e.run_dir}", file=sys.stderr)
+    """Print a stopped run's one line; its exit status is 128 + the signal (130, 143).
+
+    Stopped while compiling: the compile is still running in a thread XLA will not let go of,
+    so the process ends here at once (``os._exit``, after flushing) instead of waiting for it.
+    """
+    from bac.runner import StoppedCompiling
+
+    compiling = isinstance(e, StoppedCompiling)
+    again = (f"continue with --resume {e.run_dir}" if not compiling or e.resume
+             else "nothing to resume")
+    print(f"{PROG}: {e}; {again}", file=sys.stderr)
+    if compiling:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(128 + int(e.signum))
     return 128 + int(e.signum)
 
 

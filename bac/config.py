@@ -97,7 +97,9 @@ class AgentConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     num_envs: int = _spec(16, lo=1, hi=1 << 20, doc="parallel environments")
-    total_env_steps: int = _spec(200_000, lo=1, doc="env steps of the run (all envs together)")
+    total_env_steps: int = _spec(200_000, lo=1, doc="env steps of the run (all envs together); at "
+                                 "least one update (num_envs x rollout_steps), rounded up to "
+                                 "whole updates, and config.toml records the rounded value")
     seed: int = _spec(0, lo=0, hi=2**31 - 1, doc="PRNG seed (first seed when seeds > 1)")
     seeds: int = _spec(1, lo=1, hi=1024, doc="seeds trained together by jax.vmap")
     checkpoint_every_updates: int = _spec(200, lo=1, doc="periodic checkpoint interval (updates)")
@@ -113,8 +115,9 @@ class TrainConfig:
 @dataclass(frozen=True)
 class LogConfig:
     every_updates: int = _spec(10, lo=1, doc="updates per host chunk: MCAP frames, progress, "
-                               "CSV (at most: the largest divisor of the run's updates, so one "
-                               "chunk program compiles)")
+                               "CSV (at most: the largest divisor of the run's remaining "
+                               "updates, so one chunk program compiles; config.toml records "
+                               "the value used)")
     mcap: bool = _spec(True, doc="write MCAP logs")
     image_every_updates: int = _spec(1, lo=1, doc="env-0 depth frame + trajectory every K updates")
     segment_updates: int = _spec(2000, lo=1, doc="updates per MCAP segment file")
@@ -240,6 +243,11 @@ def from_dict(data: dict) -> Config:
         # Parts are whole rollout steps, so batch norm sees the same N envs as when acting.
         raise UserError(f"agent.actor_microbatches: must divide agent.rollout_steps "
                         f"({cfg.agent.rollout_steps}), got {cfg.agent.actor_microbatches}")
+    if cfg.train.total_env_steps < cfg.steps_per_update:
+        # one update is the smallest run; rounding 5 up to 256 silently surprised users
+        raise UserError(f"train.total_env_steps: {cfg.train.total_env_steps} is less than one "
+                        f"update; the minimum is {cfg.steps_per_update} (train.num_envs "
+                        f"{cfg.train.num_envs} x agent.rollout_steps {cfg.agent.rollout_steps})")
     if cfg.log.segment_updates < cfg.log.every_updates:
         raise UserError("log.segment_updates: must be >= log.every_updates "
                         f"({cfg.log.every_updates}), got {cfg.log.segment_updates}")

@@ -1,8 +1,10 @@
 """`python -m bac render RUN --out video.mp4`: one evaluation episode of a trained agent as a video.
 
 The agent of RUN (its latest checkpoint) drives one episode in the env it was trained on, from
-an evaluation start (bac.eval.sweep.make_eval_reset, seeded by --seed), acting as the agent
-does by default (its config's agent.action_mode / uncertainty_override). Every step is drawn by
+an evaluation start (bac.eval.sweep.make_eval_reset, seeded by --seed). ``--action greedy``
+(the default) acts as the evaluation does (argmax of the mean probabilities, the paper's rule,
+eval.uncertainty_override = false); ``--action sample`` draws from them, as training does.
+The command says which rule and which checkpoint it used. Every step is drawn by
 MuJoCo's renderer (envs.Env.render: top-down or chase camera, headless through EGL/OSMesa) with
 the depth image the policy saw inset in the top-right corner (colour-mapped: violet = 0 m,
 yellow = max_depth), and written with imageio's ffmpeg plugin (the optional extra 'render':
@@ -17,10 +19,18 @@ from pathlib import Path
 
 import numpy as np
 
+ACTION_RULES = ("greedy", "sample")
+RULE_TEXT = {"greedy": "greedy (argmax of the mean probabilities, as eval-noise)",
+             "sample": "sample (a draw from the mean probabilities, as in training)"}
+
 EPILOG = """\
 examples:
   python -m bac render runs/bayes --out bayes.mp4
   python -m bac render runs/bayes --out chase.mp4 --camera chase --max-steps 300 --seed 3
+  python -m bac render runs/bayes --out sampled.mp4 --action sample   # training's rule
+
+--action greedy (default) is the evaluation's rule: the argmax of the mean action
+probabilities; --action sample draws from them, as training does.
 
 Needs the 'render' extra (pip install -e '.[render]') and a headless OpenGL library (libEGL, or
 libOSMesa with MUJOCO_GL=osmesa).
@@ -42,6 +52,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=int, default=None, metavar="N",
                    help="stop after N steps (default: the env's max_steps)")
     p.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
+    p.add_argument("--action", choices=ACTION_RULES, default="greedy",
+                   help="how actions are chosen: greedy = argmax of the mean probabilities, as "
+                        "eval-noise does (default); sample = a draw from them, as in training")
     p.add_argument("--size", type=int, nargs=2, default=(480, 368), metavar=("W", "H"),
                    help="frame size in pixels (default 480 368; multiples of 16 suit mp4)")
     p.add_argument("--quiet", action="store_true", help="no summary line")
@@ -70,16 +83,19 @@ def inset_depth(frame: np.ndarray, obs: np.ndarray, scale: int | None = None,
     return out
 
 
-def episode_frames(agent, env, camera: str, max_steps: int, seed: int, size):
-    """(frames [T, H, W, 3] uint8, episode return, steps, collided) of one greedy episode."""
+def episode_frames(agent, env, camera: str, max_steps: int, seed: int, size,
+                   action: str = "greedy"):
+    """(frames [T, H, W, 3] uint8, episode return, steps, collided) of one episode, actions
+    chosen by ``action``: "greedy" (argmax of the mean probabilities, no uncertainty override:
+    the evaluation's default rule) or "sample" (a draw from them)."""
     import jax
 
     from bac.eval.settings import EVAL_SALT
     from bac.eval.sweep import make_eval_reset
 
     @jax.jit
-    def act(key, obs):  # the agent's own action selection (config.agent)
-        return agent.act(key, obs[None])[0][0]
+    def act(key, obs):
+        return agent.act(key, obs[None], mode=action, uncertainty_override=False)[0][0]
 
     step = jax.jit(env.step)
     key = jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_SALT)
@@ -139,12 +155,16 @@ def run(args) -> int:
         run_dir = Path(args.run)
         if not run_dir.is_dir():
             raise UserError(f"RUN {run_dir}: no such run directory")
-        agent = bac.load(run_dir)
+        agent = bac.load(run_dir, quiet=args.quiet)
         env = agent.make_env()
+        if not args.quiet:
+            print(f"bac render: {run_dir}, checkpoint at update {agent.step}; actions: "
+                  f"{RULE_TEXT[args.action]}", file=sys.stderr)
         max_steps = args.max_steps or int(env.config.max_steps)
         try:
             frames, ret, steps, collided = episode_frames(agent, env, args.camera, max_steps,
-                                                          args.seed, tuple(args.size))
+                                                          args.seed, tuple(args.size),
+                                                          args.action)
         except RuntimeError as e:  # the renderer's one-line backend error
             raise UserError(str(e)) from None
     except UserError as e:

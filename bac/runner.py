@@ -55,6 +55,45 @@ class Stopped(Exception):  # noqa: N818 - it is an outcome, not a failure
         self.signum, self.run_dir, self.update = signum, run_dir, update
 
 
+class StoppedCompiling(Stopped):
+    """SIGINT/SIGTERM while the first chunk compiled: the run stopped at once, before any
+    update; a fresh run's directory is removed again (a resumed run keeps its files).
+
+    The compile itself cannot be interrupted (it runs in XLA); it is left running in a daemon
+    thread, so the CLI ends the process with ``os._exit`` after printing its line.
+    """
+
+    def __init__(self, signum: int, run_dir: Path, update: int, resume: bool):
+        Exception.__init__(self, f"stopped by signal {signum} while compiling, before update "
+                           f"{update + 1}; " + (f"{run_dir} is as it was" if resume else
+                                                f"nothing written ({run_dir} removed)"))
+        self.signum, self.run_dir, self.update, self.resume = signum, run_dir, update, resume
+
+
+def _compile_interruptibly(chunks, n: int, ts, stop, out: Path, done: int, resume: bool):
+    """``chunks.compile(n, ts)`` in a thread, so the main thread keeps handling signals: a
+    SIGINT/SIGTERM meanwhile raises StoppedCompiling at once (XLA does not return until a
+    compile ends, which takes minutes on a loaded CPU)."""
+    import threading
+
+    errors: list[BaseException] = []
+
+    def target():
+        try:
+            chunks.compile(n, ts)
+        except BaseException as e:  # re-raised in the main thread
+            errors.append(e)
+
+    thread = threading.Thread(target=target, name="bac-compile", daemon=True)
+    thread.start()
+    while thread.is_alive():
+        thread.join(0.1)
+        if stop.signum is not None:
+            raise StoppedCompiling(stop.signum, out, done, resume)
+    if errors:
+        raise errors[0]
+
+
 class _StopFlag:
     """SIGINT/SIGTERM set a flag; the loop stops cleanly after the current chunk."""
 
@@ -122,6 +161,8 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
         found = rundir.newest_intact(cfg, rundir.seed_dirs(cfg, out))
     else:
         rundir.check_fresh_out(out)
+    done_before = found[0] if found is not None else 0
+    cfg = as_run(cfg, done_before, say=_say)
     t = cfg.train
     # before anything asks JAX which process this is (that would start the backend)
     parallel.initialize_distributed(t.coordinator_address, t.num_processes, t.process_id)
@@ -135,6 +176,7 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
             _say(f"skipping unreadable checkpoint: {reason}")
         if found[3]:
             _say(f"resuming from the newest intact checkpoint, update {found[0]}")
+    missing = [p for p in (out, *out.parents) if not p.exists()]  # what a fresh run creates
     mesh = parallel.make_mesh(t.devices, t.num_envs)
     comp = components or build(cfg)  # validates env overrides before anything is written
     dirs = rundir.seed_dirs(cfg, out)
@@ -154,9 +196,52 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
     elif parallel.is_main_process():
         _write_configs(cfg, out, dirs)
     runner = Chunks(trainer, shardings, parallel.replicated(mesh))
-    _run_loop(cfg, comp, runner, ts, dirs, meta, quiet, resume, stop_after_updates, out,
-              t_start)
+    try:
+        _run_loop(cfg, comp, runner, ts, dirs, meta, quiet, resume, stop_after_updates, out,
+                  t_start)
+    except StoppedCompiling:
+        if not resume and parallel.is_main_process():
+            _remove_fresh(out, missing)
+        raise
     return out
+
+
+def as_run(cfg: Config, done: int = 0, say=None) -> Config:
+    """``cfg`` with the values the run will actually use, so config.toml records them:
+    ``train.total_env_steps`` rounded up to whole updates, and ``log.every_updates`` lowered
+    to the largest divisor of the ``num_updates - done`` remaining updates (``chunk_updates``).
+    ``say(line)`` is told of each change."""
+    total = cfg.num_updates * cfg.steps_per_update
+    if total != cfg.train.total_env_steps:
+        if say is not None:
+            say(f"train.total_env_steps = {cfg.train.total_env_steps} runs as {total} "
+                f"({cfg.num_updates} whole updates of {cfg.steps_per_update} env steps); "
+                "config.toml records that")
+        cfg = replace_train(cfg, total_env_steps=total)
+    remaining = max(1, cfg.num_updates - done)
+    chunk = chunk_updates(remaining, cfg.log.every_updates)
+    if chunk != cfg.log.every_updates:
+        if say is not None:
+            say(f"log.every_updates = {cfg.log.every_updates} runs as {chunk}: the largest "
+                f"divisor of the {remaining} remaining updates not above it (equal chunks "
+                "compile once; config.toml records that)")
+        cfg = dataclasses.replace(cfg, log=dataclasses.replace(cfg.log, every_updates=chunk))
+    return cfg
+
+
+def _remove_fresh(out: Path, missing: list[Path]) -> None:
+    """Undo a fresh run stopped while compiling: remove what it wrote in ``out`` (new or empty
+    when the run started, so everything in it is the run's) and the folders it created."""
+    import shutil
+
+    if out.is_dir():
+        for p in out.iterdir():
+            shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+    for p in missing:  # deepest first; only empty folders go
+        try:
+            p.rmdir()
+        except OSError:
+            break
 
 
 def _say(line: str) -> None:
@@ -237,18 +322,14 @@ def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after, out,
     counts = ts.stats.get("nonfinite_updates") if isinstance(ts.stats, dict) else None
     nonfinite = ([0] * n_seeds if counts is None
                  else [int(c) for c in np.asarray(parallel.to_host(counts))])
-    chunk = chunk_updates(total - done, cfg.log.every_updates)
-    if 2 * chunk < min(cfg.log.every_updates, total - done):
-        _say(f"chunks of {chunk} updates: the largest divisor of the {total - done} remaining "
-             f"updates up to log.every_updates = {cfg.log.every_updates} (a train."
-             "total_env_steps with a divisor nearer to it gives fewer, longer chunks)")
+    chunk = chunk_updates(total - done, cfg.log.every_updates)  # as_run made them equal
     reward = float("nan")
     try:
         with _StopFlag() as stop:
             logs = [None] * len(dirs) if main else []  # opened once metric names are known
             if done < end:
                 with progress.compiling(chunk):
-                    chunks.compile(chunk, ts)
+                    _compile_interruptibly(chunks, chunk, ts, stop, out, done, resume)
             while done < end and stop.signum is None:
                 n = min(chunk, end - done)  # shorter only with stop_after_updates (tests)
                 t = time.perf_counter()
@@ -291,6 +372,9 @@ def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after, out,
         for lg in logs:
             if lg is not None:
                 lg.close()
+    if done >= total and stop.signum is not None:
+        progress.write(f"signal {stop.signum} arrived during the last chunk; the run finished "
+                       "anyway (nothing to resume)")
     if done >= total:
         progress.write(summary_line(cfg, done, time.perf_counter() - t_start, reward, out))
     return ts

@@ -70,6 +70,8 @@ def test_cli_writes_a_video_of_one_episode(tmp_path):
     if proc.returncode == 2 and "MUJOCO_GL" in proc.stderr:
         pytest.skip(proc.stderr.strip())
     assert proc.returncode == 0, proc.stderr[-2000:]
+    # it says which rule (the evaluation's greedy one by default) and which checkpoint it used
+    assert "actions: greedy" in proc.stderr and "checkpoint at update 0" in proc.stderr
     reader = ffmpeg.read_frames(str(out))  # decoded by ffmpeg itself
     meta = next(reader)
     frames = [np.frombuffer(f, np.uint8).reshape(128, 160, 3) for f in reader]

@@ -1,0 +1,123 @@
+"""Training's answers to a new user (issue 25): a too-small run refused, rounded values recorded
+in config.toml, Ctrl-C while compiling honoured at once, a signal in the last chunk reported."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+import pytest
+from test_train import CoinEnv, LinearNet
+
+from bac import build, cli, config, runner
+from bac.errors import UserError
+
+REPO = Path(__file__).resolve().parents[1]
+TOY = ["agent.kind=det", "train.num_envs=4", "agent.rollout_steps=5",  # 20 env steps / update
+       "train.checkpoint_every_updates=5", "log.every_updates=5", "log.segment_updates=10",
+       "log.mcap=false"]
+
+
+def _comp():
+    return build.Components(CoinEnv(), LinearNet(3), LinearNet(1))
+
+
+def test_too_small_total_env_steps_is_refused_naming_the_minimum(tmp_path, capsys):
+    with pytest.raises(UserError, match="the minimum is 20 ") as e:
+        config.load(None, [*TOY, "train.total_env_steps=5"])
+    assert "\n" not in str(e.value)
+    config.load(None, [*TOY, "train.total_env_steps=20"])  # one update is allowed
+    out = tmp_path / "r"
+    code = cli.main(["train", "--config", str(REPO / "experiments" / "default.toml"), "--out",
+                     str(out), "--set", "train.total_env_steps=5"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "minimum is 256" in err[0], err  # 16 envs x 16 steps
+    assert not out.exists()
+
+
+def test_rounded_values_are_what_config_toml_records(tmp_path, capsys):
+    cfg = config.load(None, [*TOY, "train.total_env_steps=50"])  # 2.5 updates: 3 run
+    run = runner.train(cfg, tmp_path / "r", components=_comp(), quiet=True)
+    err = capsys.readouterr().err
+    rec = tomllib.loads((run / "config.toml").read_text())
+    assert rec["train"]["total_env_steps"] == 60 and "runs as 60" in err
+    # 5 updates per chunk do not divide 3 updates: chunks of 3 ran, and that is recorded
+    assert rec["log"]["every_updates"] == 3 and "runs as 3" in err
+    rows = (run / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 3  # header + one row per update: 3 updates ran, as recorded
+    # resuming with the same --config is not refused: it is compared as it would run
+    capsys.readouterr()
+    toml = tmp_path / "given.toml"
+    toml.write_text(config.to_toml(cfg))
+    assert cli.main(["train", "--resume", str(run), "--config", str(toml)]) == 0
+    assert "finished" in capsys.readouterr().err
+
+
+def _slow_compile(monkeypatch, seconds=60.0):
+    monkeypatch.setattr(runner.Chunks, "compile", lambda self, n, ts: time.sleep(seconds))
+    pid = os.getpid()
+    threading.Timer(1.0, lambda: os.kill(pid, signal.SIGINT)).start()
+
+
+def test_sigint_while_compiling_stops_at_once_and_removes_a_fresh_run(tmp_path, monkeypatch):
+    cfg = config.load(None, [*TOY, "train.total_env_steps=100"])
+    out = tmp_path / "new" / "run"
+    _slow_compile(monkeypatch)
+    t = time.monotonic()
+    with pytest.raises(runner.StoppedCompiling) as e:
+        runner.train(cfg, out, components=_comp(), quiet=True)
+    assert time.monotonic() - t < 20  # not the 60 s the "compile" takes
+    assert e.value.signum == signal.SIGINT and not e.value.resume
+    assert not (tmp_path / "new").exists()  # nothing left: not the run, not its parent
+
+
+def test_sigint_while_compiling_a_resume_keeps_the_run(tmp_path, monkeypatch):
+    cfg = config.load(None, [*TOY, "train.total_env_steps=200"])  # 10 updates
+    out = runner.train(cfg, tmp_path / "run", components=_comp(), quiet=True,
+                       stop_after_updates=5)
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    _slow_compile(monkeypatch)
+    with pytest.raises(runner.StoppedCompiling) as e:
+        runner.train(None, out, resume=True, components=_comp(), quiet=True)
+    assert e.value.resume and sorted(p.relative_to(out) for p in out.rglob("*")) == before
+
+
+def test_cli_exits_130_at_once_when_stopped_while_compiling(tmp_path, capsys, monkeypatch):
+    def stopped(cfg, out, **kw):
+        raise runner.StoppedCompiling(signal.SIGINT, Path(out), 0, resume=False)
+
+    def exit_now(code):  # os._exit would end pytest too
+        raise SystemExit(code)
+
+    monkeypatch.setattr(runner, "train", stopped)
+    monkeypatch.setattr(cli.os, "_exit", exit_now)
+    with pytest.raises(SystemExit) as e:
+        cli.main(["train", "--config", str(REPO / "experiments" / "default.toml"),
+                  "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 130 and len(err) == 1 and "while compiling" in err[0], err
+    assert "nothing to resume" in err[0]
+
+
+def test_signal_during_the_last_chunk_says_the_run_finished(tmp_path, monkeypatch, capsys):
+    cfg = config.load(None, [*TOY, "train.total_env_steps=100"])  # 5 updates: one chunk
+    real = runner.Chunks.__call__
+
+    def signalled(self, n):
+        program = real(self, n)
+
+        def run(ts):
+            os.kill(os.getpid(), signal.SIGINT)  # arrives while the chunk runs
+            return program(ts)
+
+        return run
+
+    monkeypatch.setattr(runner.Chunks, "__call__", signalled)
+    out = runner.train(cfg, tmp_path / "run", components=_comp(), quiet=True)
+    err = capsys.readouterr().err
+    assert "during the last chunk; the run finished anyway" in err
+    assert "done: 5 updates" in err and (out / "checkpoints" / "ckpt-00000005.json").is_file()
