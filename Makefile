@@ -38,7 +38,7 @@ bench-train: $(STAMP)
 	$(PY) experiments/bench_train.py
 
 train: $(STAMP)
-	$(PY) -m bac train --config $(CONFIG) $(if $(OUT),--out $(OUT),)
+	$(PY) -m bac train --config $(CONFIG) $(if $(OUT),--out $(OUT),) $(foreach s,$(SET),--set $(s))
 
 eval-noise: $(STAMP)
 	$(PY) -m bac eval-noise $(if $(OUT),--out $(OUT),) $(if $(BAYES),--bayes $(BAYES),) \

@@ -3,14 +3,14 @@
 __version__ = "0.1.0"
 
 
-def load(run_dir, step=None):
+def load(run_dir, step=None, *, quiet=False):
     """Load a trained agent from a run directory: ``bac.load(d).act(key, obs)``.
 
     Returns a ``bac.agent.Agent`` (see there); raises ``bac.errors.UserError`` on a bad dir.
     """
     from bac.agent import load as _load
 
-    return _load(run_dir, step)
+    return _load(run_dir, step, quiet=quiet)
 
 
 def train(config=None, out_dir=None, *, resume=False, quiet=True, overrides=()):

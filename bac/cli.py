@@ -31,17 +31,27 @@ examples:
 
 A run directory holds config.toml (resolved), checkpoints/, metrics.csv and train-NNN.mcap
 (open in Foxglove with experiments/foxglove_layout.json). SIGINT/SIGTERM stop after the
-current chunk, save a checkpoint, finish the MCAP files and exit with status 130 / 143.
+current chunk, save a checkpoint, finish the MCAP files and exit with status 130 / 143;
+while the first chunk compiles they stop at once (a fresh run's directory is removed again).
 --resume continues from the newest intact checkpoint (a truncated one is skipped, with a
 message); with --resume only train.total_env_steps and log.* keys may be --set.
 Exit status: 0 done, 2 bad input (one line on stderr, nothing on disk changed), 130/143
 stopped by SIGINT/SIGTERM.
 
-config keys (section.key = default  [allowed values]  meaning), settable in the TOML file
-or with --set:
+Where the defaults come from: every key a --config file leaves out takes the built-in
+default listed below (bac/config.py). --config default names the packaged copy of
+experiments/default.toml (the CPU-friendly Bayes run, from any directory), which sets:
+{changes}
+
+config keys (section.key = built-in default  [allowed values]  meaning), settable in the
+TOML file or with --set:
 """
 
 QUIET_HELP = "plain log lines instead of a progress bar (for logs and CI)"
+VERBOSE_HELP = ("also show XLA's own log lines (e.g. its \"Very slow compile?\" alarm blocks), "
+                "hidden by default")
+# The packaged configs a --config may name instead of a file.
+PACKAGED = {"default": "default.toml"}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -58,10 +68,11 @@ def _add_train(sub) -> None:
         "train", help="train a Bayesian or deterministic A2C agent",
         description="Train an A2C agent (Bayesian moment-propagating or deterministic) on an "
                     "MJX robot environment; N envs and S seeds run in one jit-compiled program.",
-        epilog=TRAIN_EPILOG + describe_fields(),
+        epilog=TRAIN_EPILOG.format(changes=_default_toml_changes()) + describe_fields(),
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", metavar="FILE", help="TOML config (see experiments/*.toml); "
-                   "required unless --resume is given")
+    p.add_argument("--config", metavar="FILE", help="TOML config (see experiments/*.toml), or "
+                   "'default' for the packaged experiments/default.toml; required unless "
+                   "--resume is given")
     p.add_argument("--out", metavar="DIR", help="run directory to create (must not exist or be "
                    "empty; default runs/<kind>-<env>-<timestamp>)")
     p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
@@ -71,7 +82,34 @@ def _add_train(sub) -> None:
                    "intact checkpoint (its own config.toml is used; --set may only change "
                    "train.total_env_steps and log.*)")
     p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
+    p.add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
     p.set_defaults(func=run_train)
+
+
+def _default_toml_changes() -> str:
+    """The keys the packaged default.toml sets to other values than the built-in defaults,
+    as indented ``key = value`` lines (for train --help)."""
+    from bac import config as config_mod
+
+    def flat(cfg):
+        out = {}
+        for section, table in config_mod.to_dict(cfg).items():
+            for k, v in table.items():
+                out[f"{section}.{k}"] = v
+        return out
+
+    builtin, packaged = flat(config_mod.Config()), flat(config_mod.load(
+        packaged_config("default.toml")))
+    keys = [k for k in packaged if builtin.get(k) != packaged[k]]
+    items = [f"{k} = {config_mod._toml_value(packaged[k])}" for k in keys]
+    lines, line = [], " "
+    for item in items:  # wrapped at 95 columns
+        if len(line) + len(item) + 2 > 95:
+            lines.append(line.rstrip(","))
+            line = " "
+        line += f" {item},"
+    lines.append(line.rstrip(","))
+    return "\n".join(lines)
 
 
 def _add_eval(sub) -> None:
@@ -88,6 +126,7 @@ def make_parser() -> argparse.ArgumentParser:
     sub.required = True
     _add_train(sub)
     _add_eval(sub)
+    sub.choices["eval-noise"].add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
     from bac import render  # `render RUN --out video.mp4`
 
     render.add_parser(sub)
@@ -106,15 +145,16 @@ def _train_config(args):
 
     if args.resume is None:
         if args.config is None:
-            raise UserError("train: --config FILE is required (or --resume DIR)")
-        return config_mod.load(args.config, args.overrides), args.out, False
+            raise UserError("train: --config FILE is required (or --resume DIR; --config "
+                            "default names the packaged experiments/default.toml)")
+        return config_mod.load(config_path(args.config), args.overrides), args.out, False
     if args.out is not None and Path(args.out).resolve() != Path(args.resume).resolve():
         raise UserError("--out: not allowed with --resume (the run continues in its own "
                         "directory)")
     if args.config is not None:
         from bac.runner import as_run
 
-        given = as_run(config_mod.load(args.config))  # the values a run records
+        given = as_run(config_mod.load(config_path(args.config)))  # the values a run records
         if config_mod.config_hash(given) != config_mod.config_hash(
                 rundir.resume_config(Path(args.resume))):
             raise UserError(f"--config {args.config}: differs from {args.resume}/config.toml; "
@@ -153,6 +193,22 @@ def stopped_status(e) -> int:
 
 # --------------------------------------------------------------------------------------------
 # helpers shared by the subcommands (eval-noise's lives in bac.eval.cli)
+
+
+def config_path(text: str) -> Path:
+    """A --config argument: a TOML file, or the name of a packaged config ('default')."""
+    if text in PACKAGED and not Path(text).exists():
+        return packaged_config(PACKAGED[text])
+    return Path(text)
+
+
+def quiet_xla(argv) -> None:
+    """Keep XLA's C++ log lines (the "Very slow compile?" alarm blocks of a loaded CPU, ...)
+    out of the terminal unless --verbose: TF_CPP_MIN_LOG_LEVEL=3 keeps only fatal ones. Set
+    before the backend starts (it is read once); a value the user set is kept. Errors still
+    reach the user as Python exceptions."""
+    if "--verbose" not in argv:
+        os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
 
 
 def packaged_config(name: str) -> Path:
@@ -199,6 +255,7 @@ def write_eval_record(out: Path, cfg, agents: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    quiet_xla(sys.argv[1:] if argv is None else argv)
     parser = make_parser()
     args = parser.parse_args(argv)
     from bac.runner import Stopped

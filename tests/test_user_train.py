@@ -121,3 +121,55 @@ def test_signal_during_the_last_chunk_says_the_run_finished(tmp_path, monkeypatc
     err = capsys.readouterr().err
     assert "during the last chunk; the run finished anyway" in err
     assert "done: 5 updates" in err and (out / "checkpoints" / "ckpt-00000005.json").is_file()
+
+
+def test_config_default_names_the_packaged_default_and_help_says_so(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # outside the repository: no experiments/ here
+    assert cli.config_path("default") == cli.packaged_config("default.toml")
+    assert cli.config_path("x.toml") == Path("x.toml")
+    on_disk = tomllib.loads((REPO / "experiments" / "default.toml").read_text())
+    assert config.load(cli.config_path("default")).env.name == on_disk["env"]["name"]
+    help_text = cli.make_parser()._subparsers._group_actions[0].choices["train"].format_help()
+    assert "built-in default listed below (bac/config.py)" in help_text
+    assert f'env.name = "{on_disk["env"]["name"]}"' in help_text  # the packaged file's value
+    assert 'env.name = "empty"' in help_text  # and the built-in one, in the key list
+
+
+def test_make_train_passes_set(tmp_path):
+    import subprocess
+
+    proc = subprocess.run(["make", "-n", "-o", ".venv/.installed", "train",
+                           "SET=train.num_envs=4 agent.kind=det"], cwd=REPO,
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert "--set train.num_envs=4 --set agent.kind=det" in proc.stdout
+
+
+def test_xla_log_lines_are_hidden_unless_verbose(monkeypatch):
+    monkeypatch.delenv("TF_CPP_MIN_LOG_LEVEL", raising=False)
+    cli.quiet_xla(["train", "--verbose"])
+    assert "TF_CPP_MIN_LOG_LEVEL" not in os.environ
+    cli.quiet_xla(["train", "--config", "default"])
+    assert os.environ["TF_CPP_MIN_LOG_LEVEL"] == "3"
+    monkeypatch.setenv("TF_CPP_MIN_LOG_LEVEL", "1")  # the user's own choice is kept
+    cli.quiet_xla(["train"])
+    assert os.environ["TF_CPP_MIN_LOG_LEVEL"] == "1"
+    args = cli.make_parser().parse_args(["eval-noise", "--verbose"])
+    assert args.verbose
+
+
+def test_ticker_prints_the_elapsed_time_until_stopped():
+    import io
+
+    from bac.io.progress import start_ticker
+
+    out, stop = io.StringIO(), threading.Event()
+    start_ticker("compiling…", stop, every_s=0.05, stream=out)
+    time.sleep(0.4)
+    stop.set()
+    time.sleep(0.2)
+    lines = out.getvalue().splitlines()
+    n = len(lines)
+    time.sleep(0.2)
+    assert lines[0] == "compiling…" and n >= 3 and lines[1].startswith("compiling… (")
+    assert len(out.getvalue().splitlines()) == n  # nothing after stop

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import functools
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -263,10 +264,22 @@ def run(args) -> int:
     timing = {"backend": jax.default_backend(), "device": str(jax.devices()[0])}
     t_all = time.perf_counter()
 
+    from bac.io.progress import start_ticker
+
+    compiled = threading.Event()  # set when every model has said "compiled in"
+    left = [len(loaded)]
+
+    def say_compiled(msg: str) -> None:
+        say(msg)
+        if " compiled in " in msg:
+            left[0] -= 1
+            if left[0] <= 0:
+                compiled.set()
+
     def sweep(name, runs):
         t0 = time.perf_counter()
         timing[name] = {}
-        out = evaluate_model(env, runs[0][0], settings, progress=say, timing=timing[name],
+        out = evaluate_model(env, runs[0][0], settings, progress=say_compiled, timing=timing[name],
                              seed_params=[m.params for m, _ in runs])
         timing[name]["total_s"] = time.perf_counter() - t0
         say(f"{name}: {timing[name]['total_s']:.1f}s ({len(runs)} training seed(s))")
@@ -279,6 +292,7 @@ def run(args) -> int:
         return out
 
     jobs = [functools.partial(sweep, name, runs) for name, runs in loaded.items()]
+    start_ticker("eval-noise: compiling the sweeps (one program per model)…", compiled)
     try:
         # on a CPU the sweeps run side by side in threads (1.25x less wall time for the two
         # agents and the constant baseline on 2 cores, same numbers); a GPU takes them in turn
@@ -288,6 +302,8 @@ def run(args) -> int:
     except UserError as e:
         print(f"bac: error: {e}", file=sys.stderr)
         return 2
+    finally:
+        compiled.set()  # stops the ticker
     results = [r for rs in swept for r in rs]
     best_action = int(np.argmax([np.mean(r.episode_return) for r in fixed]))
     timing["total_s"] = time.perf_counter() - t_all

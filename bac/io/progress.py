@@ -127,3 +127,18 @@ class Progress:
         if self.bar is not None:
             self.bar.close()
             self.bar = None
+
+
+def start_ticker(what: str, stop: threading.Event, every_s: float = 10.0, stream=None) -> None:
+    """Print ``what`` now and ``what (Ns)`` every ``every_s`` seconds, from a daemon thread,
+    until ``stop`` is set (for a compile whose end is reported elsewhere, e.g. eval-noise's
+    per-model "compiled in" lines). Plain lines, so other progress lines can interleave."""
+    stream = stream or sys.stderr
+    t0 = time.monotonic()
+    print(what, file=stream, flush=True)
+
+    def show():
+        while not stop.wait(every_s):
+            print(f"{what} ({time.monotonic() - t0:.0f}s)", file=stream, flush=True)
+
+    threading.Thread(target=show, daemon=True, name="bac-ticker").start()
