@@ -115,6 +115,9 @@ def fig3(
     models = [m for m in COLOURS if any(k[0] == m for k in runs)]
     if not models:
         models = sorted({k[0] for k in runs})
+    # a window longer than the episodes shown would average over episodes that are not there
+    shown = min((len(a) for series in runs.values() for a in series), default=window)
+    window = max(1, min(window, shown))
     for path, transform, ylabel in (
         (path_ma, lambda r: stats.moving_average(r, window),
          f"moving-average episode reward (window {window})"),
@@ -154,6 +157,7 @@ def fig3(
                         label=label)
             ax.set_title(LABELS.get(model, model))
             ax.set_xlabel("evaluation episode (per run)")
+            ax.xaxis.set_major_locator(plt.MaxNLocator(integer=True))  # episodes are whole
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8)
         axes[0, 0].set_ylabel(ylabel)
@@ -273,6 +277,7 @@ def per_level(
                     float(r.get("train_seeds", 1) or 1) <= 1 for r in sel) else "95% CI")
                 ax.errorbar(xd, y, yerr=err, color=colour, lw=WIDTHS[model],
                             marker=MARKERS[model], ms=4, capsize=3,
+                            clip_on="rate" not in opts,  # a rate of 0 or 1 stays whole
                             label=LABELS[model] + (f" (± {ci_name})" if err is not None else "")
                             + zero)
                 clean = [r for r in rows if (r["model"], r["perturbation"], float(r["level"]))
@@ -283,7 +288,7 @@ def per_level(
             if levels.size == 1:  # one level: centred, with room for the dodged points
                 ax.set_xlim(levels[0] - 0.5 * span, levels[0] + 0.5 * span)
             if "rate" in opts:
-                ax.set_ylim(-0.03, min(1.03, max(ax.get_ylim()[1], 0.05)))
+                ax.set_ylim(0.0, min(1.0, max(ax.get_ylim()[1], 0.05)))  # a rate is in [0, 1]
             if "variance" in opts and any(m in NO_VARIANCE for m in COLOURS):
                 ax.plot([], [], " ", label="DET: no predictive variance (not drawn)")
             ax.set_ylabel(ylabel)
