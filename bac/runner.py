@@ -161,11 +161,11 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
         found = rundir.newest_intact(cfg, rundir.seed_dirs(cfg, out))
     else:
         rundir.check_fresh_out(out)
-    done_before = found[0] if found is not None else 0
-    cfg = as_run(cfg, done_before, say=_say)
     t = cfg.train
     # before anything asks JAX which process this is (that would start the backend)
     parallel.initialize_distributed(t.coordinator_address, t.num_processes, t.process_id)
+    if found is None or found[0] < cfg.num_updates:  # what runs is what config.toml records
+        cfg = as_run(cfg, found[0] if found is not None else 0, say=_say)
     if found is not None:
         if found[0] >= cfg.num_updates:
             _say(f"{out}: run is finished ({found[0]} of {cfg.num_updates} updates, "

@@ -58,9 +58,12 @@ def test_rounded_values_are_what_config_toml_records(tmp_path, capsys):
 
 
 def _slow_compile(monkeypatch, seconds=60.0):
-    monkeypatch.setattr(runner.Chunks, "compile", lambda self, n, ts: time.sleep(seconds))
-    pid = os.getpid()
-    threading.Timer(1.0, lambda: os.kill(pid, signal.SIGINT)).start()
+    """The compile takes ``seconds``, and Ctrl-C arrives once it has started."""
+    def compile_(self, n, ts):
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(seconds)
+
+    monkeypatch.setattr(runner.Chunks, "compile", compile_)
 
 
 def test_sigint_while_compiling_stops_at_once_and_removes_a_fresh_run(tmp_path, monkeypatch):
