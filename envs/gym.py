@@ -68,7 +68,7 @@ def _spaces(env: Env) -> tuple[spaces.Box, spaces.Discrete]:
 def _keys(rng: np.random.Generator, n: int) -> jax.Array:
     """n raw JAX PRNG keys [n, 2] drawn from a NumPy generator (deterministic given its seed)."""
     seeds = rng.integers(0, 2**31 - 1, size=n)
-    return jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
+    return jax.vmap(jax.random.PRNGKey)(jnp.asarray(seeds, jnp.int32))
 
 
 def _check_actions(actions, n: int, num_actions: int) -> np.ndarray:

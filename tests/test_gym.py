@@ -92,7 +92,7 @@ def test_same_step_mode_matches_the_functional_env():
     # reference: the functional env vmapped by hand, from the keys the adapter draws
     ref_env = env.functional
     keys = egym._keys(gymnasium.utils.seeding.np_random(seed)[0], n)
-    state, ref_obs = jax.vmap(ref_env.reset)(keys)
+    state, ref_obs = jax.jit(jax.vmap(ref_env.reset))(keys)
     np.testing.assert_array_equal(obs, np.asarray(ref_obs))
     step = jax.jit(jax.vmap(ref_env.step))
     rng = np.random.default_rng(0)

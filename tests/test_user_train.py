@@ -133,6 +133,7 @@ def test_config_default_names_the_packaged_default_and_help_says_so(tmp_path, mo
     on_disk = tomllib.loads((REPO / "experiments" / "default.toml").read_text())
     assert config.load(cli.config_path("default")).env.name == on_disk["env"]["name"]
     help_text = cli.make_parser()._subparsers._group_actions[0].choices["train"].format_help()
+    help_text = " ".join(help_text.split())  # the epilog's line breaks fall anywhere
     assert "built-in default listed below (bac/config.py)" in help_text
     assert f'env.name = "{on_disk["env"]["name"]}"' in help_text  # the packaged file's value
     assert 'env.name = "empty"' in help_text  # and the built-in one, in the key list
