@@ -168,7 +168,7 @@ def test_ticker_prints_the_elapsed_time_until_stopped():
     from bac.io.progress import start_ticker
 
     out, stop = io.StringIO(), threading.Event()
-    start_ticker("compiling…", stop, every_s=0.05, stream=out)
+    start_ticker("compiling…", stop, every_s=0.05, stream=out, first_s=0.05)
     time.sleep(0.4)
     stop.set()
     time.sleep(0.2)
@@ -177,3 +177,8 @@ def test_ticker_prints_the_elapsed_time_until_stopped():
     time.sleep(0.2)
     assert lines[0] == "compiling…" and n >= 3 and lines[1].startswith("compiling… (")
     assert len(out.getvalue().splitlines()) == n  # nothing after stop
+    quick, stop = io.StringIO(), threading.Event()
+    start_ticker("compiling…", stop, stream=quick, first_s=0.3)
+    stop.set()  # e.g. a bad input found at once: its error stays the only line
+    time.sleep(0.5)
+    assert quick.getvalue() == ""

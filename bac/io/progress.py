@@ -129,15 +129,19 @@ class Progress:
             self.bar = None
 
 
-def start_ticker(what: str, stop: threading.Event, every_s: float = 10.0, stream=None) -> None:
-    """Print ``what`` now and ``what (Ns)`` every ``every_s`` seconds, from a daemon thread,
-    until ``stop`` is set (for a compile whose end is reported elsewhere, e.g. eval-noise's
-    per-model "compiled in" lines). Plain lines, so other progress lines can interleave."""
+def start_ticker(what: str, stop: threading.Event, every_s: float = 10.0, stream=None,
+                 first_s: float = 1.0) -> None:
+    """Print ``what`` after ``first_s`` seconds and ``what (Ns)`` every ``every_s`` seconds,
+    from a daemon thread, until ``stop`` is set (for a compile whose end is reported elsewhere,
+    e.g. eval-noise's per-model "compiled in" lines). Plain lines, so other progress lines can
+    interleave. The short first delay keeps a bad input found at once a one-line error."""
     stream = stream or sys.stderr
     t0 = time.monotonic()
-    print(what, file=stream, flush=True)
 
     def show():
+        if stop.wait(first_s):
+            return
+        print(what, file=stream, flush=True)
         while not stop.wait(every_s):
             print(f"{what} ({time.monotonic() - t0:.0f}s)", file=stream, flush=True)
 
