@@ -8,6 +8,7 @@ Each is compiled and warmed up first; times are best-of-``--repeats``.
 
     python experiments/bench_gym.py                  # CPU-sized defaults
     python experiments/bench_gym.py --batches 1,64,1024 --steps 200
+    python experiments/bench_gym.py --no-mapping     # a cheaper env step: overhead shows more
 """
 
 from __future__ import annotations
@@ -74,13 +75,16 @@ def main() -> None:
     p.add_argument("--batches", default="1,16")
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--no-mapping", action="store_true",
+                   help="env mapping=False (a cheaper step: the adapter's overhead shows more)")
     args = p.parse_args()
-    print(f"{args.env}, {args.steps} steps, best of {args.repeats}, backend "
+    overrides = {"mapping": False} if args.no_mapping else {}
+    print(f"{args.env} {overrides or ''}, {args.steps} steps, best of {args.repeats}, backend "
           f"{jax.default_backend()}: env-steps/s")
     print(f"{'N':>6} {'functional scan':>16} {'functional loop':>16} {'gym adapter':>12} "
           f"{'adapter/loop':>13}")
     for n in (int(b) for b in args.batches.split(",")):
-        r = bench(args.env, n, args.steps, args.repeats, {})
+        r = bench(args.env, n, args.steps, args.repeats, overrides)
         print(f"{n:>6} {r['scan']:>16.0f} {r['loop']:>16.0f} {r['adapter']:>12.0f} "
               f"{r['adapter'] / r['loop']:>13.2f}")
 
