@@ -66,7 +66,8 @@ def _slow_compile(monkeypatch, seconds=60.0):
     monkeypatch.setattr(runner.Chunks, "compile", compile_)
 
 
-def test_sigint_while_compiling_stops_at_once_and_removes_a_fresh_run(tmp_path, monkeypatch):
+def test_sigint_while_compiling_stops_at_once_and_removes_a_fresh_run(tmp_path, monkeypatch,
+                                                                       capsys):
     cfg = config.load(None, [*TOY, "train.total_env_steps=100"])
     out = tmp_path / "new" / "run"
     _slow_compile(monkeypatch)
@@ -76,6 +77,8 @@ def test_sigint_while_compiling_stops_at_once_and_removes_a_fresh_run(tmp_path, 
     assert time.monotonic() - t < 20  # not the 60 s the "compile" takes
     assert e.value.signum == signal.SIGINT and not e.value.resume
     assert not (tmp_path / "new").exists()  # nothing left: not the run, not its parent
+    err = capsys.readouterr().err
+    assert "compile stopped after" in err and "compiled in" not in err
 
 
 def test_sigint_while_compiling_a_resume_keeps_the_run(tmp_path, monkeypatch):

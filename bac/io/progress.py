@@ -71,12 +71,15 @@ class Progress:
             print(what, file=self.stream, flush=True)
         thread = threading.Thread(target=show, daemon=True)
         thread.start()
+        ended = False
         try:
             yield
+            ended = True
         finally:
             stop.set()
             thread.join()
-            line = f"compiled in {time.monotonic() - t0:.1f}s"
+            line = (f"compiled in {time.monotonic() - t0:.1f}s" if ended else
+                    f"compile stopped after {time.monotonic() - t0:.1f}s")
             if live:
                 self.stream.write("\r\x1b[2K" + line + "\n")
                 self.stream.flush()
