@@ -71,12 +71,15 @@ class Progress:
             print(what, file=self.stream, flush=True)
         thread = threading.Thread(target=show, daemon=True)
         thread.start()
+        ended = False
         try:
             yield
+            ended = True
         finally:
             stop.set()
             thread.join()
-            line = f"compiled in {time.monotonic() - t0:.1f}s"
+            line = (f"compiled in {time.monotonic() - t0:.1f}s" if ended else
+                    f"compile stopped after {time.monotonic() - t0:.1f}s")
             if live:
                 self.stream.write("\r\x1b[2K" + line + "\n")
                 self.stream.flush()
@@ -127,3 +130,22 @@ class Progress:
         if self.bar is not None:
             self.bar.close()
             self.bar = None
+
+
+def start_ticker(what: str, stop: threading.Event, every_s: float = 10.0, stream=None,
+                 first_s: float = 1.0) -> None:
+    """Print ``what`` after ``first_s`` seconds and ``what (Ns)`` every ``every_s`` seconds,
+    from a daemon thread, until ``stop`` is set (for a compile whose end is reported elsewhere,
+    e.g. eval-noise's per-model "compiled in" lines). Plain lines, so other progress lines can
+    interleave. The short first delay keeps a bad input found at once a one-line error."""
+    stream = stream or sys.stderr
+    t0 = time.monotonic()
+
+    def show():
+        if stop.wait(first_s):
+            return
+        print(what, file=stream, flush=True)
+        while not stop.wait(every_s):
+            print(f"{what} ({time.monotonic() - t0:.0f}s)", file=stream, flush=True)
+
+    threading.Thread(target=show, daemon=True, name="bac-ticker").start()
