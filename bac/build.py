@@ -51,7 +51,8 @@ def build_env(cfg: Config):
 def build_networks(cfg: Config):
     """(actor, critic) networks for ``cfg.agent``."""
     a = cfg.agent
-    speed = {"compute_dtype": a.compute_dtype, "fuse": a.conv_fusion}  # bound here, once
+    speed = {"compute_dtype": a.compute_dtype, "fuse": a.conv_fusion,  # bound here, once
+             "conv_impl": a.conv_impl}
     opts = {"batch_norm": a.actor_batch_norm, "mean_std": a.actor_init_std,
             "rho_init": a.actor_rho_init, "softmax": a.softmax_moments, **speed}
     if a.actor_channels:

@@ -186,6 +186,9 @@ def write_eval_record(out: Path, cfg, agents: dict) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = make_parser()
     args = parser.parse_args(argv)
+    from bac import cache
+
+    cache.enable()  # before anything compiles; children inherit BAC_CACHE_DIR (bac.cache)
     from bac.runner import Stopped
 
     try:

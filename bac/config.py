@@ -70,6 +70,10 @@ class AgentConfig:
     conv_fusion: str = _spec("none", choices=("none", "grouped", "block"),
                              doc="Bayes convs: mean and variance as two convs, one grouped "
                              "conv, or one conv with a block-diagonal kernel (same sums)")
+    conv_impl: str = _spec("lax", choices=("lax", "im2col"),
+                           doc="how every actor and critic conv is computed: XLA's "
+                           "convolution, or window patches @ kernel as one matrix product "
+                           "(the same sums; faster on CPU for few-channel convs)")
     softmax_moments: str = _spec("taylor", choices=("taylor", "mean_field"),
                                  doc="Bayes actor softmax moments: first-order (paper) or "
                                  "mean-field (variances bounded by p(1-p))")

@@ -127,7 +127,7 @@ def box_sum(s, kernel_hw, strides, padding: Padding):
 
 
 def conv2d(x_mean, x_var, w_mean, w_var=None, stride=1, padding: Padding = "SAME", fuse="none",
-           compute_dtype=None):
+           compute_dtype=None, impl="lax"):
     """2-D convolution (cross-correlation), diagonal in -> diagonal out.
 
     Per output position i and kernel k with input patch g:
@@ -149,11 +149,12 @@ def conv2d(x_mean, x_var, w_mean, w_var=None, stride=1, padding: Padding = "SAME
         measures them (XLA:CPU's grouped-conv gradient is ~3× slower than two plain convs).
         True / False mean "grouped" / "none".
       compute_dtype: operand dtype of the convolutions (module docstring); None = inputs'.
+      impl: "lax" (XLA's convolution) or "im2col" (patches @ kernel; ``linear.conv``).
     Returns:
       (mean, var), each [B, H', W', O].
     """
     linear.fuse_mode(fuse)  # checked even where it does not apply
-    conv = functools.partial(linear.conv, compute_dtype=compute_dtype)
+    conv = functools.partial(linear.conv, compute_dtype=compute_dtype, impl=impl)
     kh, kw = w_mean.shape[:2]
     strides = _as_tuple2(stride)
     pads = _pads(x_mean.shape[1:3], (kh, kw), strides, padding)
@@ -175,7 +176,7 @@ def conv2d(x_mean, x_var, w_mean, w_var=None, stride=1, padding: Padding = "SAME
     if x_var is None:
         return conv(x_mean, w_mean, strides, pads), sigma2 * box
     mean, var_w = linear.mean_and_var_conv(x_mean, x_var, w_mean, strides, pads, fuse,
-                                           compute_dtype)
+                                           compute_dtype, impl)
     return mean, var_w + sigma2 * box
 
 

@@ -21,6 +21,7 @@ from jax import lax
 
 DIMS = ("NHWC", "HWIO", "NHWC")
 FUSE_MODES = ("none", "grouped", "block")
+CONV_IMPLS = ("lax", "im2col")
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 3))
@@ -72,14 +73,54 @@ def _conv_op(x, w, strides, pads, groups, preferred_element_type=None):
         preferred_element_type=preferred_element_type)
 
 
-def conv(x, w, strides, pads, groups=1, compute_dtype=None):
+def patches(x, kernel_hw, strides, pads):
+    """The conv windows of x [B, H, W, C] as rows: [B, H', W', kh·kw·C], feature index
+    (i·kw + j)·C + c for window offset (i, j) and channel c (so HWIO kernels reshape to
+    [kh·kw·C, O] to match). Zero padding; strided slices and one concatenation, no gathers."""
+    (kh, kw), (sh, sw) = kernel_hw, strides
+    x = lax.pad(x, jnp.zeros((), x.dtype), [(0, 0, 0), (*pads[0], 0), (*pads[1], 0), (0, 0, 0)])
+    oh, ow = (x.shape[1] - kh) // sh + 1, (x.shape[2] - kw) // sw + 1
+    if kh == kw == 1:
+        return x[:, : (oh - 1) * sh + 1 : sh, : (ow - 1) * sw + 1 : sw, :]
+    views = [lax.slice(x, (0, i, j, 0), (x.shape[0], i + sh * (oh - 1) + 1,
+                                         j + sw * (ow - 1) + 1, x.shape[3]), (1, sh, sw, 1))
+             for i in range(kh) for j in range(kw)]
+    return jnp.concatenate(views, axis=-1)
+
+
+def _im2col_op(x, w, strides, pads, groups, preferred_element_type=None):
+    """The convolution of ``_conv_op`` as patches @ kernel: for the few-channel convs of a
+    narrow network (C, O <= 8), one [B·H'·W', kh·kw·C] x [kh·kw·C, O] matrix product (and its
+    transposes in the backward pass) costs XLA:CPU far less than its generic convolution."""
+    kh, kw, c_in, n_out = w.shape
+    cols = patches(x, (kh, kw), strides, pads)  # [B, H', W', kh·kw·C·groups]
+    if groups == 1:
+        return jnp.matmul(cols, w.reshape(kh * kw * c_in, n_out),
+                          preferred_element_type=preferred_element_type)
+    # group g reads channels g·C .. (g+1)·C of every window offset, writes outputs g·O/groups..
+    cols = cols.reshape(cols.shape[:3] + (kh * kw, groups, c_in))
+    wg = w.reshape(kh, kw, c_in, groups, n_out // groups)
+    out = jnp.einsum("bhwkgc,kgco->bhwgo", cols,
+                     wg.reshape(kh * kw, c_in, groups, -1).transpose(0, 2, 1, 3),
+                     preferred_element_type=preferred_element_type)
+    return out.reshape(out.shape[:3] + (n_out,))
+
+
+_CONV_OPS = {"lax": _conv_op, "im2col": _im2col_op}
+
+
+def conv(x, w, strides, pads, groups=1, compute_dtype=None, impl="lax"):
     """x [B, H, W, C] * w [kh, kw, C/groups, O] -> [B, H', W', O] (explicit (lo, hi) pads);
-    with ``compute_dtype``: its operands, float32 result."""
+    with ``compute_dtype``: its operands, float32 result. ``impl``: "lax" (XLA's convolution)
+    or "im2col" (window patches @ kernel, the same sums in another order)."""
     strides = tuple(int(s) for s in strides)
     pads = tuple((int(lo), int(hi)) for lo, hi in pads)
+    if impl not in _CONV_OPS:
+        raise ValueError(f"conv_impl: must be one of {CONV_IMPLS}, got {impl!r}")
+    conv_op = _CONV_OPS[impl]
     if compute_dtype is None:
-        return _conv_op(x, w, strides, pads, groups)
-    op = functools.partial(_conv_op, strides=strides, pads=pads, groups=groups)
+        return conv_op(x, w, strides, pads, groups)
+    op = functools.partial(conv_op, strides=strides, pads=pads, groups=groups)
     return _lowp(op, x, w, jnp.dtype(compute_dtype))
 
 
@@ -92,7 +133,8 @@ def fuse_mode(fuse) -> str:
     return fuse
 
 
-def mean_and_var_conv(x_mean, x_var, w_mean, strides, pads, fuse="none", compute_dtype=None):
+def mean_and_var_conv(x_mean, x_var, w_mean, strides, pads, fuse="none", compute_dtype=None,
+                      impl="lax"):
     """(x̄ * M, v * M²), each [B, H', W', O]: the two convolutions of a Bayesian conv layer.
 
     fuse: "none" two convs; "grouped" one grouped conv (2 groups) of [x̄ | v] with [M | M²];
@@ -102,17 +144,17 @@ def mean_and_var_conv(x_mean, x_var, w_mean, strides, pads, fuse="none", compute
     """
     mode = fuse_mode(fuse)
     w_sq = w_mean * w_mean
+    conv_ = functools.partial(conv, compute_dtype=compute_dtype, impl=impl)
     if mode == "none":
-        return (conv(x_mean, w_mean, strides, pads, compute_dtype=compute_dtype),
-                conv(x_var, w_sq, strides, pads, compute_dtype=compute_dtype))
+        return conv_(x_mean, w_mean, strides, pads), conv_(x_var, w_sq, strides, pads)
     n_out = w_mean.shape[-1]
     x = jnp.concatenate([x_mean, x_var], axis=-1)
     if mode == "grouped":
         w = jnp.concatenate([w_mean, w_sq], axis=-1)
-        both = conv(x, w, strides, pads, groups=2, compute_dtype=compute_dtype)
+        both = conv_(x, w, strides, pads, groups=2)
     else:
         zero = jnp.zeros_like(w_mean)
         w = jnp.concatenate([jnp.concatenate([w_mean, zero], axis=-1),
                              jnp.concatenate([zero, w_sq], axis=-1)], axis=2)
-        both = conv(x, w, strides, pads, compute_dtype=compute_dtype)
+        both = conv_(x, w, strides, pads)
     return both[..., :n_out], both[..., n_out:]

@@ -23,7 +23,9 @@ Speed options (``agent.compute_dtype``, ``agent.conv_fusion``; both configs): ``
 "bfloat16" gives every conv and dense product of either network bfloat16 operands with float32
 accumulation (``bac.core.linear``); the activations, variances, batch norm and softmax moments
 between them stay float32, and so do the parameters (cast at use). ``fuse`` picks how a Bayesian
-conv computes its mean and variance convs ("none" | "grouped" | "block", the same sums).
+conv computes its mean and variance convs ("none" | "grouped" | "block", the same sums), and
+``conv_impl`` how every conv is computed: "lax" (XLA's convolution) or "im2col" (window patches
+@ kernel as one matrix product: far cheaper on CPU for the few-channel convs of narrow networks).
 
 Parameters: Bayesian layers are ``{"mean", "rho"}`` (see ``bac.core.variational``), deterministic
 layers ``{"w"}`` (critic: also ``"b"``); ``variational.sample(key, bayes_params)`` gives valid
@@ -71,6 +73,7 @@ class ActorConfig:
     mean_std: float = 0.05
     rho_init: float = -6.9
     fuse: str = "none"  # mean and W̄² variance convs: "none" | "grouped" | "block" (linear.py)
+    conv_impl: str = "lax"  # "lax" | "im2col" (linear.conv; the same sums)
     softmax: str = "taylor"  # moments of the softmax: a key of gaussian.SOFTMAX_MOMENTS
     compute_dtype: str = "float32"  # conv / dense operands: "float32" | "bfloat16"
     obs_shape: tuple[int, int, int] = OBS_SHAPE
@@ -88,6 +91,7 @@ class CriticConfig:
     mean_std: float = 0.05
     rho_init: float = -6.9
     fuse: str = "none"
+    conv_impl: str = "lax"
     compute_dtype: str = "float32"
     obs_shape: tuple[int, int, int] = OBS_SHAPE
 
@@ -138,6 +142,8 @@ def _replace(cfg, opts: dict, what: str):
     if cfg.compute_dtype not in COMPUTE_DTYPES:
         raise ValueError(f"compute_dtype: must be one of {tuple(COMPUTE_DTYPES)}, "
                          f"got {cfg.compute_dtype!r}")
+    if cfg.conv_impl not in linear.CONV_IMPLS:
+        raise ValueError(f"conv_impl: must be one of {linear.CONV_IMPLS}, got {cfg.conv_impl!r}")
     return dataclasses.replace(cfg, fuse=linear.fuse_mode(cfg.fuse))
 
 
@@ -221,7 +227,7 @@ def actor_forward(cfg: ActorConfig, params, obs, *, key=None, train=False, bn_st
     for i, s in enumerate(cfg.convs):
         w_mean, w_var = _weights(params[f"conv{i + 1}"])
         m, v = gaussian.conv2d(m, v, w_mean, w_var, s.stride, s.padding, fuse=cfg.fuse,
-                               compute_dtype=cd)
+                               compute_dtype=cd, impl=cfg.conv_impl)
         m, v = gaussian.activation(cfg.activation, m, v)
         if cfg.batch_norm:
             stats = gaussian.batch_stats(m) if bn_stats is None else bn_stats[i]
@@ -320,7 +326,7 @@ def critic_forward(cfg: CriticConfig, params, obs):
     for i, s in enumerate(cfg.convs):
         lay = params[f"conv{i + 1}"]
         m, v = gaussian.conv2d(m, v, *_weights(lay), s.stride, s.padding, fuse=cfg.fuse,
-                               compute_dtype=cd)
+                               compute_dtype=cd, impl=cfg.conv_impl)
         m, v = gaussian.activation(cfg.activation, m + lay["b"], v)
     if cfg.pool:
         m, v = gaussian.max_pool(m, v, cfg.pool, cfg.pool, "VALID")
