@@ -77,23 +77,24 @@ def parts(cfg: config.Config, repeats: int) -> dict:
     critic_loss = a2c.make_critic_loss(cfg, comp.critic)
     actor_grads = a2c.make_actor_grads(cfg, comp.actor)
 
+    # The rollout's arrays are arguments, not closed-over constants: XLA would constant-fold
+    # the first layers over them (minutes of compilation, and a program that is not the
+    # trainer's).
     @jax.jit
-    def critic_grad(params):
+    def critic_grad(params, flat_obs, targets):
         return jax.value_and_grad(lambda p: critic_loss(p, flat_obs, targets, jnp.float32(0.0)),
                                   has_aux=True)(params)
 
     @jax.jit
-    def actor_grad(params, key):
-        del key
-        return actor_grads(params, traj.obs, traj.action, adv,
-                           (jnp.float32(0.0), jnp.float32(0.0)))
+    def actor_grad(params, obs, action, adv):
+        return actor_grads(params, obs, action, adv, (jnp.float32(0.0), jnp.float32(0.0)))
 
     update = jax.jit(trainer.update)
     for name, fn, args in (
         ("env_step_x_T", env_only, (ts.env_state, ts.key)),
         ("actor_forward_x_T", actor_fwd, (ts.actor_params, traj.obs)),
-        ("critic_value_and_grad", critic_grad, (ts.critic_params,)),
-        ("actor_value_and_grad", actor_grad, (ts.actor_params, ts.key)),
+        ("critic_value_and_grad", critic_grad, (ts.critic_params, flat_obs, targets)),
+        ("actor_value_and_grad", actor_grad, (ts.actor_params, traj.obs, traj.action, adv)),
         ("update", update, (ts,)),
     ):
         first, med = _time(fn, *args, repeats=repeats)
