@@ -6,7 +6,7 @@ __version__ = "0.1.0"
 def load(run_dir, step=None, *, quiet=False):
     """Load a trained agent from a run directory: ``bac.load(d).act(key, obs)``.
 
-    Returns a ``bac.agent.Agent`` (see there); raises ``bac.errors.UserError`` on a bad dir.
+    Returns a ``bac.agent.Agent`` (see there); raises ``bac.base.errors.UserError`` on a bad dir.
     """
     from bac.agent import load as _load
 
@@ -20,7 +20,7 @@ def train(config=None, out_dir=None, *, resume=False, quiet=True, overrides=()):
     then set only train.total_env_steps and log.*). Raises ``bac.runner.Stopped`` when SIGINT
     or SIGTERM ended the run early (its checkpoint is saved).
     """
-    from bac import config as _config
+    from bac.base import config as _config
     from bac.io.rundir import resume_config
     from bac.runner import train as _train
 

@@ -11,10 +11,10 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from bac import config as config_mod
+from bac.base import config as config_mod
+from bac.base.config import Config
+from bac.base.errors import UserError
 from bac.build import build_env, build_networks
-from bac.config import Config
-from bac.errors import UserError
 from bac.io import checkpoint
 from bac.rl import policy
 

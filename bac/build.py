@@ -9,9 +9,9 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
-from bac import config as config_mod
-from bac.config import Config
-from bac.errors import UserError
+from bac.base import config as config_mod
+from bac.base.config import Config
+from bac.base.errors import UserError
 from bac.rl import networks
 
 

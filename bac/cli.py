@@ -16,7 +16,7 @@ import os
 import sys
 from pathlib import Path
 
-from bac.errors import UserError
+from bac.base.errors import UserError
 
 PROG = "bac"
 
@@ -39,7 +39,7 @@ Exit status: 0 done, 2 bad input (one line on stderr, nothing on disk changed), 
 stopped by SIGINT/SIGTERM.
 
 Where the defaults come from: every key a --config file leaves out takes the built-in
-default listed below (bac/config.py). --config default names the packaged copy of
+default listed below (bac/base/config.py). --config default names the packaged copy of
 experiments/default.toml (the CPU-friendly Bayes run, from any directory), which sets:
 {changes}
 
@@ -62,7 +62,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _add_train(sub) -> None:
-    from bac.config import describe_fields
+    from bac.base.config import describe_fields
 
     p = sub.add_parser(
         "train", help="train a Bayesian or deterministic A2C agent",
@@ -89,7 +89,7 @@ def _add_train(sub) -> None:
 def _default_toml_changes() -> str:
     """The keys the packaged default.toml sets to other values than the built-in defaults,
     as indented ``key = value`` lines (for train --help)."""
-    from bac import config as config_mod
+    from bac.base import config as config_mod
 
     def flat(cfg):
         out = {}
@@ -140,7 +140,7 @@ def _version() -> str:
 
 
 def _train_config(args):
-    from bac import config as config_mod
+    from bac.base import config as config_mod
     from bac.io import rundir
 
     if args.resume is None:
@@ -239,7 +239,7 @@ def write_eval_record(out: Path, cfg, agents: dict) -> None:
     and ``run-<model>.toml`` each evaluated run's own resolved config, headed by its directory,
     checkpoint step and config hash. ``agents``: {model: agent or [agent per training seed]};
     several runs of one model are ``run-<model>-<i>.toml`` in the given order."""
-    from bac import config as config_mod
+    from bac.base import config as config_mod
 
     (out / "config.toml").write_text(
         "# eval-noise settings; each evaluated run's own config is in run-<model>*.toml\n"

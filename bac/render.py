@@ -132,7 +132,7 @@ def write_video(path: Path, frames: np.ndarray, fps: float) -> None:
 
 def run(args) -> int:
     """render entry point; returns the exit status (2 with a one-line error on bad input)."""
-    from bac.errors import UserError
+    from bac.base.errors import UserError
 
     try:
         out = Path(args.out)

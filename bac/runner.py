@@ -19,11 +19,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bac import config as config_mod
-from bac import parallel
+from bac.base import config as config_mod
+from bac.base import parallel
+from bac.base.config import Config
+from bac.base.errors import UserError
 from bac.build import Components, build
-from bac.config import Config
-from bac.errors import UserError
 from bac.io import rundir
 from bac.io.progress import Progress
 from bac.io.runlog import RunLog, truncate_csv

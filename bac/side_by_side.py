@@ -21,8 +21,8 @@ import tempfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
-from bac import config as config_mod
-from bac.config import Config
+from bac.base import config as config_mod
+from bac.base.config import Config
 
 
 class RunsStopped(Exception):  # noqa: N818 - an outcome with an exit status, not a crash

@@ -2,7 +2,7 @@
 
 Each field's rule (range, choices, the worlds it applies to, a one-line doc) is its dataclass
 metadata, read by ``resolve_config`` for the errors and by ``describe_overrides`` for ``--help``:
-the same field-spec style as ``bac.config``'s ``_spec`` (envs knows nothing of bac). Errors are
+the same field-spec style as ``bac.base.config``'s ``_spec`` (envs knows nothing of bac). Errors are
 ``ValueError``s naming the override.
 """
 

@@ -30,7 +30,8 @@ def make_run(root: Path, kind: str, quick: bool) -> Path:
     """A run directory (config.toml + step-0 checkpoint) with a random-init actor."""
     import jax
 
-    from bac import build, config
+    from bac import build
+    from bac.base import config
     from bac.io import checkpoint
 
     sets = [f"agent.kind={kind}", "train.seeds=1"]

@@ -44,7 +44,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from _repo_path import REPO  # noqa: E402  (repo root on sys.path)
 
-from bac import build, config, parallel, runner  # noqa: E402
+from bac import build, runner  # noqa: E402
+from bac.base import config, parallel  # noqa: E402
 from bac.rl import a2c  # noqa: E402
 
 

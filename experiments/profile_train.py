@@ -27,7 +27,8 @@ import jax.numpy as jnp
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from bac import build, config  # noqa: E402
+from bac import build  # noqa: E402
+from bac.base import config  # noqa: E402
 from bac.rl import a2c  # noqa: E402
 from bac.rl import rollout as rollout_mod  # noqa: E402
 

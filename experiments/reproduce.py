@@ -156,7 +156,7 @@ def train_command(stage: str, run: Path, scale: dict) -> list[str]:
 
 def train_progress(run: Path) -> dict:
     """Updates done (common checkpoint of every seed) and in total, from the run directory."""
-    from bac import config as config_mod
+    from bac.base import config as config_mod
     from bac.io import checkpoint, rundir
 
     if not (run / "config.toml").is_file():

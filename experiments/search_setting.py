@@ -60,7 +60,7 @@ def constant_baselines(name: str, envs_n: int = 64, seed: int = 123) -> dict:
     import jax.numpy as jnp
 
     from bac import build
-    from bac import config as config_mod
+    from bac.base import config as config_mod
 
     cfg = config_mod.load(REPO / "experiments/search_base.toml", CANDIDATES[name])
     env = build.build_env(cfg)

@@ -22,7 +22,7 @@ TINY_SWEEP = [
 
 def make_run(root: Path, kind: str, channels: str = TINY_CHANNELS, ckpt_channels=None) -> Path:
     """A run directory with config.toml and a random-init actor checkpoint (no training)."""
-    from bac import config
+    from bac.base import config
     from bac.build import build_networks
     from bac.io import checkpoint
 

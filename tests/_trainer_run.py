@@ -7,7 +7,10 @@ import functools
 import tempfile
 from pathlib import Path
 
-from bac import config, runner
+from bac import runner
+
+# Bayes agent, tiny actor, a big empty room and short episodes: collisions are rare, so the
+from bac.base import config
 
 # Bayes agent, tiny actor, a big empty room and short episodes: collisions are rare, so the
 # lesson "go forward" (+1 per step, turns -0.1) is learnable in a few dozen updates on CPU.

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bac.errors import UserError
+from bac.base.errors import UserError
 from bac.io import checkpoint
 
 REPO = Path(__file__).resolve().parents[1]

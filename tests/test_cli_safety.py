@@ -24,8 +24,9 @@ import numpy as np
 import pytest
 from test_train import CoinEnv, LinearNet
 
-from bac import build, cli, config, runner
-from bac.errors import UserError
+from bac import build, cli, runner
+from bac.base import config
+from bac.base.errors import UserError
 from bac.io import checkpoint, rundir
 from bac.io.progress import Progress
 

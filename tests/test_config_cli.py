@@ -7,8 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from bac import cli, config
-from bac.errors import UserError
+from bac import cli
+from bac.base import config
+from bac.base.errors import UserError
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -4,7 +4,8 @@ import jax
 import numpy as np
 import pytest
 
-from bac import build, config
+from bac import build
+from bac.base import config
 from bac.rl import networks
 
 

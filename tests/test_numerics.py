@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bac import build, config, runner
+from bac import build, runner
+from bac.base import config
 from bac.core import variational
 from bac.rl import a2c, losses, networks
 from bac.rl import rollout as rollout_mod

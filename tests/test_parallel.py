@@ -1,4 +1,5 @@
-"""Data-parallel training (bac.parallel): D simulated CPU devices give the single-device result.
+"""Data-parallel training (bac.base.parallel): D simulated CPU devices give the single-device
+result.
 
 The equivalence run happens in a subprocess, because the host-platform device count is fixed
 when JAX starts (``XLA_FLAGS=--xla_force_host_platform_device_count=4``).
@@ -16,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bac import config, parallel
-from bac.errors import UserError
+from bac.base import config, parallel
+from bac.base.errors import UserError
 
 # A tiny Bayes run: empty room, no map, narrow actor, 3 updates of 8 envs x 8 steps.
 TINY = [
@@ -30,8 +31,9 @@ TINY = [
 SCRIPT = textwrap.dedent("""
     import json, sys
     import jax
-    from bac import config, parallel, runner
-    from bac.errors import UserError
+    from bac import runner
+    from bac.base import config, parallel
+    from bac.base.errors import UserError
     overrides, out = json.loads(sys.argv[1]), sys.argv[2]
     report = {"device_count": jax.device_count(), "mesh_all": parallel.make_mesh(0).size}
     try:

@@ -53,7 +53,7 @@ def test_eval_selection_follows_eval_uncertainty_override():
     """eval.uncertainty_override picks the evaluator's rule: the authors' override, or argmax."""
     from types import SimpleNamespace
 
-    from bac import config
+    from bac.base import config
     from bac.eval import cli as eval_cli
     from bac.eval.settings import settings_from
 

@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 from jax import lax
 
-from bac import build, config
+from bac import build
+from bac.base import config
+from bac.base.errors import UserError
 from bac.core import gaussian, linear
-from bac.errors import UserError
 from bac.rl import networks
 
 BF16 = jnp.bfloat16

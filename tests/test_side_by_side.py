@@ -18,7 +18,8 @@ import numpy as np
 import pytest
 
 import bac
-from bac import config, side_by_side
+from bac import side_by_side
+from bac.base import config
 
 TINY = ["env.name=empty", "env.lidar_beams=16", "env.max_steps=30",
         "agent.actor_channels=[4,4,4,4,4,4,4,4,4,4]", "agent.critic_channels=[4,4,4]",

@@ -11,7 +11,7 @@ import pytest
 from _trainer_run import short_run
 
 import bac
-from bac import config
+from bac.base import config
 from bac.rl import a2c
 from envs.contract import EnvContract
 

@@ -13,8 +13,9 @@ from pathlib import Path
 import pytest
 from test_train import CoinEnv, LinearNet
 
-from bac import build, cli, config, runner
-from bac.errors import UserError
+from bac import build, cli, runner
+from bac.base import config
+from bac.base.errors import UserError
 
 REPO = Path(__file__).resolve().parents[1]
 TOY = ["agent.kind=det", "train.num_envs=4", "agent.rollout_steps=5",  # 20 env steps / update
@@ -137,7 +138,7 @@ def test_config_default_names_the_packaged_default_and_help_says_so(tmp_path, mo
     assert config.load(cli.config_path("default")).env.name == on_disk["env"]["name"]
     help_text = cli.make_parser()._subparsers._group_actions[0].choices["train"].format_help()
     help_text = " ".join(help_text.split())  # the epilog's line breaks fall anywhere
-    assert "built-in default listed below (bac/config.py)" in help_text
+    assert "built-in default listed below (bac/base/config.py)" in help_text
     assert f'env.name = "{on_disk["env"]["name"]}"' in help_text  # the packaged file's value
     assert 'env.name = "empty"' in help_text  # and the built-in one, in the key list
 

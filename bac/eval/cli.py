@@ -19,15 +19,15 @@ import jax
 import numpy as np
 
 from bac import side_by_side
+from bac.base.config import describe_fields
+from bac.base.config import load as config_load
+from bac.base.errors import UserError
 from bac.cli import (
     QUIET_HELP,
     packaged_config,
     removed_if_left_empty,
     write_eval_record,
 )
-from bac.config import describe_fields
-from bac.config import load as config_load
-from bac.errors import UserError
 from bac.eval import gate
 from bac.eval.levels import evaluate_constant, evaluate_model
 from bac.eval.report import (
@@ -119,7 +119,7 @@ def _log() -> Callable[[str], None]:
 
 
 def _load_config(args):
-    from bac import config as config_mod
+    from bac.base import config as config_mod
 
     path = DEFAULT_CONFIG if args.config is None else args.config
     return config_mod.load(path, list(args.overrides))
@@ -130,7 +130,7 @@ def _train_both(args, out: Path, say) -> dict[str, Path]:
     configured); returns their run dirs (the parent of the seed-<s>/ dirs when seeds > 1)."""
     import bac
     from bac import build
-    from bac import config as config_mod
+    from bac.base import config as config_mod
 
     path = DEFAULT_TRAIN_CONFIG if args.train_config is None else args.train_config
     sets = [s for s in args.overrides if not s.strip().startswith("eval.")]

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bac.errors import UserError
+from bac.base.errors import UserError
 from bac.eval.settings import EVAL_SALT, PERTURBATIONS, EvalSettings
 from bac.eval.sweep import EpisodeStats, Model, make_evaluator
 

@@ -1,6 +1,6 @@
 """Settings of the noise-robustness evaluation, from one source: the ``[eval]`` config section.
 
-``EvalSettings`` is ``bac.config.EvalConfig`` (same fields, defaults and rules, checked by the
+``EvalSettings`` is ``bac.base.config.EvalConfig`` (same fields, defaults and rules, checked by the
 same field specs) with ``seeds`` resolved from a count to the seeds themselves; ``settings_from``
 builds it from a loaded config. Also the sweep's fixed names (perturbations, models, salts).
 """
@@ -10,8 +10,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from bac.config import EvalConfig, check_value
-from bac.errors import UserError
+from bac.base.config import EvalConfig, check_value
+from bac.base.errors import UserError
 from bac.rl import perturb
 
 # "dither" is the random-dither control: clean images, and with probability q the greedy action
@@ -35,7 +35,7 @@ MAP_COLUMNS = ("explored_fraction", "map_accuracy")
 @dataclasses.dataclass(frozen=True)
 class EvalSettings(EvalConfig):
     """Static settings of the sweep (Python scalars / tuples only): the ``[eval]`` config
-    section's fields, defaults and rules (``bac.config.EvalConfig``), with ``seeds`` resolved
+    section's fields, defaults and rules (``bac.base.config.EvalConfig``), with ``seeds`` resolved
     from a count to the evaluation seeds themselves.
 
     pgd_step_size is a fraction of epsilon (alpha = pgd_step_size * eps).

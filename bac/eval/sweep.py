@@ -34,7 +34,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from bac.errors import UserError
+from bac.base.errors import UserError
 from bac.eval.settings import EVAL_SPAWN_SALT, MAP_COLUMNS, PERTURBATIONS, EvalSettings
 from bac.rl import perturb
 from bac.rl.policy import chosen_variance

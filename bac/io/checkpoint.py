@@ -19,7 +19,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from bac.errors import UserError
+from bac.base.errors import UserError
 
 _NAME = re.compile(r"^ckpt-(\d{8})\.json$")
 # What reading a truncated or overwritten .npz / .json raises (JSONDecodeError is a ValueError).

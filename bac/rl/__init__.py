@@ -1,5 +1,5 @@
 """The learning layer: networks, losses, policy, returns, rollout, the A2C step, perturbations.
 
-Built on ``bac.core``; reads a ``bac.config.Config`` only when functions are built, never inside
-traced code.
+Built on ``bac.core``; reads a ``bac.base.config.Config`` only when functions are built, never
+inside traced code.
 """

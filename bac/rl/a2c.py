@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from bac.config import Config
+from bac.base.config import Config
 from bac.core import variational
 from bac.rl import losses, returns, rollout
 

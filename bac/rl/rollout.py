@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bac.config import Config
+from bac.base.config import Config
 from bac.rl import policy
 
 

@@ -23,7 +23,7 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from bac.errors import UserError
+from bac.base.errors import UserError
 
 AXIS = "envs"
 # Fields of the train state whose leaves are laid out [S, N, ...].

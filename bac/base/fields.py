@@ -3,7 +3,7 @@
 ``spec(default, lo=..., hi=..., choices=..., doc=...)`` is a dataclass field whose metadata is
 its rule; ``check_field`` applies the rule (a one-line ``UserError`` naming the key) and
 ``allowed`` renders it for ``--help``, so errors and help come from the same source. Every
-config section (``bac.config``) and the evaluation settings use it; the env's overrides follow
+config section (``bac.base.config``) and the evaluation settings use it; the env's overrides follow
 the same metadata shape in ``envs.config`` (envs knows nothing of bac).
 """
 
@@ -14,7 +14,7 @@ import difflib
 import math
 from dataclasses import field
 
-from bac.errors import UserError
+from bac.base.errors import UserError
 
 
 def spec(default, *, lo=None, hi=None, lo_open=False, choices=None, ints=False, doc=""):

@@ -4,7 +4,8 @@ A config file has the sections ``[env]``, ``[agent]``, ``[train]``, ``[log]`` an
 key is optional and falls back to the defaults below. ``[env]`` holds ``name`` plus any override
 accepted by ``envs.make(name, **overrides)`` (those are checked by the env itself when it is built).
 Overrides from the command line (``--set agent.learning_rate=3e-4``) are parsed as TOML values.
-Any unknown key, wrong type or out-of-range value raises ``bac.errors.UserError`` naming the key.
+Any unknown key, wrong type or out-of-range value raises ``bac.base.errors.UserError`` naming
+the key.
 """
 
 from __future__ import annotations
@@ -17,9 +18,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from bac.errors import UserError
-from bac.fields import allowed, check_field, suggest
-from bac.fields import spec as _spec  # the name every section's fields use
+from bac.base.errors import UserError
+from bac.base.fields import allowed, check_field, suggest
+from bac.base.fields import spec as _spec  # the name every section's fields use
 
 SECTIONS = ("env", "agent", "train", "log", "eval")
 
@@ -104,7 +105,7 @@ class TrainConfig:
     seeds: int = _spec(1, lo=1, hi=1024, doc="seeds trained together by jax.vmap")
     checkpoint_every_updates: int = _spec(200, lo=1, doc="periodic checkpoint interval (updates)")
     keep_checkpoints: int = _spec(3, lo=1, doc="periodic checkpoints kept (the final one always)")
-    # Placement (bac.parallel): where the run executes, not what it computes, so these stay out
+    # Placement (bac.base.parallel): where the run executes, not what it computes, so these stay out
     # of the config hash and a run may resume on another device count.
     devices: int = _spec(0, lo=0, doc="devices the envs are sharded over; 0 = every device")
     coordinator_address: str = _spec("", doc="multi-host: host:port of process 0 ('' = one host)")
