@@ -10,13 +10,12 @@ subcommand.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import importlib.resources
 import os
 import sys
 from pathlib import Path
 
 from bac.base.errors import UserError
+from bac.io.progress import QUIET_HELP
 
 PROG = "bac"
 
@@ -47,7 +46,6 @@ config keys (section.key = built-in default  [allowed values]  meaning), settabl
 TOML file or with --set:
 """
 
-QUIET_HELP = "plain log lines instead of a progress bar (for logs and CI)"
 VERBOSE_HELP = ("also show XLA's own log lines (e.g. its \"Very slow compile?\" alarm blocks), "
                 "hidden by default")
 # The packaged configs a --config may name instead of a file.
@@ -90,6 +88,7 @@ def _default_toml_changes() -> str:
     """The keys the packaged default.toml sets to other values than the built-in defaults,
     as indented ``key = value`` lines (for train --help)."""
     from bac.base import config as config_mod
+    from bac.io.rundir import packaged_config
 
     def flat(cfg):
         out = {}
@@ -113,7 +112,7 @@ def _default_toml_changes() -> str:
 
 
 def _add_eval(sub) -> None:
-    from bac.eval.cli import add_parser  # lazy: the eval CLI imports this module's helpers
+    from bac.eval.cli import add_parser  # lazy: only when the parser is made
 
     add_parser(sub)
 
@@ -198,6 +197,8 @@ def stopped_status(e) -> int:
 def config_path(text: str) -> Path:
     """A --config argument: a TOML file, or the name of a packaged config ('default')."""
     if text in PACKAGED and not Path(text).exists():
+        from bac.io.rundir import packaged_config  # lazy: keeps jax out of --help's start
+
         return packaged_config(PACKAGED[text])
     return Path(text)
 
@@ -209,49 +210,6 @@ def quiet_xla(argv) -> None:
     reach the user as Python exceptions."""
     if "--verbose" not in argv:
         os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
-
-
-def packaged_config(name: str) -> Path:
-    """A config shipped inside the package (``bac/configs/<name>``, the same files as
-    ``experiments/<name>``), found from any working directory."""
-    return Path(os.fspath(importlib.resources.files("bac") / "configs" / name))
-
-
-@contextlib.contextmanager
-def removed_if_left_empty(out: Path):
-    """Create nothing, but on an error inside the block remove ``out`` and the parents the
-    block created if they are still empty (a failed command leaves no empty folder behind)."""
-    out = Path(out)
-    missing = [p for p in (out, *out.parents) if not p.exists()]
-    try:
-        yield out
-    except BaseException:
-        for p in missing:  # deepest first
-            try:
-                p.rmdir()  # only succeeds when empty
-            except OSError:
-                break
-        raise
-
-
-def write_eval_record(out: Path, cfg, agents: dict) -> None:
-    """What an evaluation ran with: ``config.toml`` holds the sweep's ``[eval]`` section only,
-    and ``run-<model>.toml`` each evaluated run's own resolved config, headed by its directory,
-    checkpoint step and config hash. ``agents``: {model: agent or [agent per training seed]};
-    several runs of one model are ``run-<model>-<i>.toml`` in the given order."""
-    from bac.base import config as config_mod
-
-    (out / "config.toml").write_text(
-        "# eval-noise settings; each evaluated run's own config is in run-<model>*.toml\n"
-        + config_mod.to_toml(cfg, sections=("eval",)))
-    for name, runs in agents.items():
-        runs = list(runs) if isinstance(runs, list | tuple) else [runs]
-        for i, agent in enumerate(runs):
-            header = (f"# evaluated as {name}: run directory {Path(agent.run_dir).resolve()}, "
-                      f"checkpoint step {agent.step}, config_hash "
-                      f"{config_mod.config_hash(agent.config)}\n")
-            stem = f"run-{name}" if len(runs) == 1 else f"run-{name}-{i}"
-            (out / f"{stem}.toml").write_text(header + config_mod.to_toml(agent.config))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -150,12 +150,12 @@ def run(args) -> int:
         except ImportError as e:
             raise UserError(f"render needs the 'render' extra (pip install -e '.[render]'): "
                             f"{e}") from None
-        import bac
+        from bac.agent import load
 
         run_dir = Path(args.run)
         if not run_dir.is_dir():
             raise UserError(f"RUN {run_dir}: no such run directory")
-        agent = bac.load(run_dir, quiet=args.quiet)
+        agent = load(run_dir, quiet=args.quiet)
         env = agent.make_env()
         if not args.quiet:
             print(f"bac render: {run_dir}, checkpoint at update {agent.step}; actions: "

@@ -71,9 +71,7 @@ def train_all(cfgs: dict[str, Config], dirs: dict[str, Path],
     are saved), or (status 2, the child's own error line; 1 for any other failure) when one
     failed; the others are let finish first, so nothing half-written is left behind.
     """
-    import bac
-
-    package_root = str(Path(bac.__file__).resolve().parents[1])
+    package_root = str(Path(__file__).resolve().parents[1])
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(
         p for p in (package_root, os.environ.get("PYTHONPATH", "")) if p)}
     procs: dict[str, subprocess.Popen] = {}

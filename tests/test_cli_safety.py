@@ -28,7 +28,7 @@ from bac import build, cli, runner
 from bac.base import config
 from bac.base.errors import UserError
 from bac.io import checkpoint, rundir
-from bac.io.progress import Progress
+from bac.io.progress import QUIET_HELP, Progress
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_ACTOR = ["agent.actor_channels=[2,2,2,2,2,2,2,2,2,2]", "agent.actor_batch_norm=false",
@@ -156,7 +156,9 @@ def test_eval_record_holds_each_runs_own_config(tmp_path):
     seed1 = config.with_seed(own["det"], 1)
     agents["det"] = [agents["det"], SimpleNamespace(config=seed1, run_dir=tmp_path / "d1",
                                                     step=40)]
-    cli.write_eval_record(tmp_path, cfg, agents)
+    from bac.eval.report import write_eval_record
+
+    write_eval_record(tmp_path, cfg, agents)
     sweep = tomllib.loads((tmp_path / "config.toml").read_text())
     assert set(sweep) == {"eval"} and sweep["eval"]["episodes"] == 7
     for stem, c, d in (("run-bayes", own["bayes"], "bayes"), ("run-det-0", own["det"], "det"),
@@ -174,7 +176,7 @@ def test_eval_default_config_is_found_from_any_folder(tmp_path, monkeypatch):
     args = SimpleNamespace(config=None, overrides=[])
     assert evaluate._load_config(args) == config.load(REPO / "experiments" / "eval_noise.toml")
     for name in ("eval_noise.toml", "default.toml"):
-        assert cli.packaged_config(name).read_bytes() == \
+        assert rundir.packaged_config(name).read_bytes() == \
             (REPO / "experiments" / name).read_bytes()
 
 
@@ -372,8 +374,8 @@ def test_eval_help_lists_eval_keys_and_quiet_means_the_same(capsys):
     assert shipped.gaussian_sigmas[0] == 0.0 != config.EvalConfig().gaussian_sigmas[0]
     assert "eval.gaussian_sigmas = [0.0, " in text  # the values the command uses
     train_text = _help(["train", "--help"], capsys)
-    assert cli.QUIET_HELP.split(" (")[0] in " ".join(text.split())
-    assert cli.QUIET_HELP.split(" (")[0] in " ".join(train_text.split())
+    assert QUIET_HELP.split(" (")[0] in " ".join(text.split())
+    assert QUIET_HELP.split(" (")[0] in " ".join(train_text.split())
 
 
 # ------------------------------------------------------------------------- env API

@@ -54,16 +54,18 @@ def test_eval_selection_follows_eval_uncertainty_override():
     from types import SimpleNamespace
 
     from bac.base import config
-    from bac.eval import cli as eval_cli
     from bac.eval.settings import settings_from
+    from bac.eval.sweep import Model
 
     p = jnp.array([[0.6, 0.3, 0.1], [0.2, 0.7, 0.1]])
     cov = _cov([[0.5, 0.1, 0.2], [0.1, 0.2, 0.2]])  # row 0: the override fires (0.5 > 0.4)
-    agent = SimpleNamespace(config=SimpleNamespace(agent=SimpleNamespace(override_threshold=0.4)))
+    agent = SimpleNamespace(config=SimpleNamespace(agent=SimpleNamespace(override_threshold=0.4)),
+                            actor=None, actor_params=None)
     off = settings_from(config.load(None).eval)  # the paper's default: argmax only
     on = settings_from(config.load(None, ["eval.uncertainty_override=true"]).eval)
-    a_on, over_on = eval_cli._eval_select(agent, on.uncertainty_override)(None, p, cov)
-    a_off, over_off = eval_cli._eval_select(agent, off.uncertainty_override)(None, p, cov)
+    a_on, over_on = Model.from_agent("bayes", agent, on.uncertainty_override).select(None, p, cov)
+    a_off, over_off = Model.from_agent("bayes", agent, off.uncertainty_override).select(
+        None, p, cov)
     np.testing.assert_array_equal(a_on, [1, 1])
     np.testing.assert_array_equal(over_on, [True, False])
     np.testing.assert_array_equal(a_off, [0, 1])

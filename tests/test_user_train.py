@@ -132,7 +132,9 @@ def test_signal_during_the_last_chunk_says_the_run_finished(tmp_path, monkeypatc
 
 def test_config_default_names_the_packaged_default_and_help_says_so(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # outside the repository: no experiments/ here
-    assert cli.config_path("default") == cli.packaged_config("default.toml")
+    from bac.io.rundir import packaged_config
+
+    assert cli.config_path("default") == packaged_config("default.toml")
     assert cli.config_path("x.toml") == Path("x.toml")
     on_disk = tomllib.loads((REPO / "experiments" / "default.toml").read_text())
     assert config.load(cli.config_path("default")).env.name == on_disk["env"]["name"]

@@ -22,17 +22,12 @@ from bac import side_by_side
 from bac.base.config import describe_fields
 from bac.base.config import load as config_load
 from bac.base.errors import UserError
-from bac.cli import (
-    QUIET_HELP,
-    packaged_config,
-    removed_if_left_empty,
-    write_eval_record,
-)
 from bac.eval import gate
 from bac.eval.levels import evaluate_constant, evaluate_model
 from bac.eval.report import (
     write_csv,
     write_episodes_csv,
+    write_eval_record,
     write_figures,
     write_gate_csv,
     write_markdown,
@@ -48,6 +43,8 @@ from bac.eval.verdict import (
     sanity_checks,
     summarise,
 )
+from bac.io.progress import QUIET_HELP
+from bac.io.rundir import packaged_config, removed_if_left_empty
 
 # Shipped in the package (bac/configs/, the same files as experiments/): found from any folder.
 DEFAULT_CONFIG = packaged_config("eval_noise.toml")
@@ -128,9 +125,9 @@ def _load_config(args):
 def _train_both(args, out: Path, say) -> dict[str, Path]:
     """Train bayes and det with the default training config (train.seeds seeds each, as
     configured); returns their run dirs (the parent of the seed-<s>/ dirs when seeds > 1)."""
-    import bac
     from bac import build
     from bac.base import config as config_mod
+    from bac.runner import train
 
     path = DEFAULT_TRAIN_CONFIG if args.train_config is None else args.train_config
     sets = [s for s in args.overrides if not s.strip().startswith("eval.")]
@@ -148,7 +145,7 @@ def _train_both(args, out: Path, say) -> dict[str, Path]:
     runs = {}
     for kind, cfg in cfgs.items():
         say(f"no run directories given: training {kind} ({cfg.train.total_env_steps} env steps)")
-        runs[kind] = Path(bac.train(cfg, out / f"train-{kind}", quiet=args.quiet))
+        runs[kind] = Path(train(cfg, out / f"train-{kind}", quiet=args.quiet))
     return runs
 
 
@@ -195,43 +192,16 @@ def expand_run_dirs(flag: str, paths: Sequence[str] | str) -> list[Path]:
 def load_model(flag: str, run_dir: Path, override: bool = False) -> tuple[Model, Any]:
     """(Model, agent) from a run directory; the actor must be of kind `flag` (bayes / det).
     override: eval.uncertainty_override (the authors' least-uncertain-action rule)."""
-    import bac
+    from bac.agent import load
 
     try:
-        agent = bac.load(run_dir)
+        agent = load(run_dir)
     except UserError as e:
         raise UserError(f"--{flag} {run_dir}: {e}") from None
     kind = agent.config.agent.kind
     if kind != flag:
         raise UserError(f"--{flag} {run_dir}: holds a {kind!r} actor, expected {flag!r}")
-    select = _eval_select(agent, override)
-    return Model(flag, _eval_apply(agent.actor), agent.actor_params, select), agent
-
-
-def _eval_apply(actor) -> Callable:
-    def apply(params, obs):
-        return actor.apply(params, obs, train=False)
-
-    return apply
-
-
-# Test-time action selection: argmax, plus the authors' least-uncertain override when
-# eval.uncertainty_override (the threshold is each agent's own agent.override_threshold).
-EVAL_ACTION_MODE = "greedy"
-
-
-def _eval_select(agent, override: bool) -> Callable:
-    """select(key, probs_mean, probs_cov) -> (action, overridden) by the evaluation rule."""
-    from bac.rl import policy
-
-    threshold = agent.config.agent.override_threshold
-
-    def select(key, probs_mean, probs_cov):
-        return policy.select_action(key, probs_mean, probs_cov, mode=EVAL_ACTION_MODE,
-                                    uncertainty_override=override,
-                                    threshold=threshold)
-
-    return select
+    return Model.from_agent(flag, agent, override), agent
 
 
 def _same_env(cfgs) -> bool:

@@ -450,3 +450,23 @@ def write_figures(
         if draw(rows, out_dir / name, seed_rows):
             paths.append(out_dir / name)
     return paths
+
+
+def write_eval_record(out: Path, cfg, agents: dict) -> None:
+    """What an evaluation ran with: ``config.toml`` holds the sweep's ``[eval]`` section only,
+    and ``run-<model>.toml`` each evaluated run's own resolved config, headed by its directory,
+    checkpoint step and config hash. ``agents``: {model: agent or [agent per training seed]};
+    several runs of one model are ``run-<model>-<i>.toml`` in the given order."""
+    from bac.base import config as config_mod
+
+    (out / "config.toml").write_text(
+        "# eval-noise settings; each evaluated run's own config is in run-<model>*.toml\n"
+        + config_mod.to_toml(cfg, sections=("eval",)))
+    for name, runs in agents.items():
+        runs = list(runs) if isinstance(runs, list | tuple) else [runs]
+        for i, agent in enumerate(runs):
+            header = (f"# evaluated as {name}: run directory {Path(agent.run_dir).resolve()}, "
+                      f"checkpoint step {agent.step}, config_hash "
+                      f"{config_mod.config_hash(agent.config)}\n")
+            stem = f"run-{name}" if len(runs) == 1 else f"run-{name}-{i}"
+            (out / f"{stem}.toml").write_text(header + config_mod.to_toml(agent.config))

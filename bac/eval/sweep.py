@@ -36,8 +36,11 @@ import jax.numpy as jnp
 
 from bac.base.errors import UserError
 from bac.eval.settings import EVAL_SPAWN_SALT, MAP_COLUMNS, PERTURBATIONS, EvalSettings
-from bac.rl import perturb
+from bac.rl import perturb, policy
 from bac.rl.policy import chosen_variance
+
+# Test-time action selection: argmax (the override, when on, picks the least-uncertain action).
+EVAL_ACTION_MODE = "greedy"
 
 
 class Model(NamedTuple):
@@ -51,6 +54,23 @@ class Model(NamedTuple):
     apply: Callable
     params: Any
     select: Callable
+
+    @classmethod
+    def from_agent(cls, name: str, agent, override: bool = False) -> Model:
+        """The Model of a loaded ``bac.agent.Agent``: its actor in eval mode, and the test-time
+        action rule (argmax, plus the authors' least-uncertain override when ``override``,
+        i.e. eval.uncertainty_override, at the agent's own agent.override_threshold)."""
+        actor = agent.actor
+        threshold = agent.config.agent.override_threshold
+
+        def apply(params, obs):
+            return actor.apply(params, obs, train=False)
+
+        def select(key, probs_mean, probs_cov):
+            return policy.select_action(key, probs_mean, probs_cov, mode=EVAL_ACTION_MODE,
+                                        uncertainty_override=override, threshold=threshold)
+
+        return cls(name, apply, agent.actor_params, select)
 
 
 class StepOut(NamedTuple):

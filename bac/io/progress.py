@@ -13,6 +13,9 @@ import time
 
 from tqdm import tqdm
 
+# the --quiet flag's help, the same for every subcommand
+QUIET_HELP = "plain log lines instead of a progress bar (for logs and CI)"
+
 
 def _fmt_rate(x: float) -> str:
     return f"{x / 1e3:.1f}k" if x >= 1e3 else f"{x:.0f}"

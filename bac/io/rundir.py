@@ -6,7 +6,10 @@ Host-side only; a train state is whatever pytree the trainer stacks over seeds (
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import importlib.resources
+import os
 import time
 from pathlib import Path
 
@@ -172,3 +175,26 @@ def load_all(cfg: Config, dirs: list[Path], template, found=None):
         trees.append(type(template)(**tree))
     ts = jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
     return ts, metas[0]
+
+
+def packaged_config(name: str) -> Path:
+    """A config shipped inside the package (``bac/configs/<name>``, the same files as
+    ``experiments/<name>``), found from any working directory."""
+    return Path(os.fspath(importlib.resources.files("bac") / "configs" / name))
+
+
+@contextlib.contextmanager
+def removed_if_left_empty(out: Path):
+    """Create nothing, but on an error inside the block remove ``out`` and the parents the
+    block created if they are still empty (a failed command leaves no empty folder behind)."""
+    out = Path(out)
+    missing = [p for p in (out, *out.parents) if not p.exists()]
+    try:
+        yield out
+    except BaseException:
+        for p in missing:  # deepest first
+            try:
+                p.rmdir()  # only succeeds when empty
+            except OSError:
+                break
+        raise
