@@ -7,18 +7,21 @@ errors surface as one-line ``UserError``s naming the section.
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from bac.base import config as config_mod
 from bac.base.config import Config
 from bac.base.errors import UserError
 from bac.rl import networks
 
+if TYPE_CHECKING:  # the annotation only: importing envs starts MuJoCo
+    from envs.contract import EnvContract
+
 
 class Components(NamedTuple):
     """The parts of a run: env (``envs.contract.EnvContract``), actor and critic networks."""
 
-    env: Any
+    env: EnvContract
     actor: Any
     critic: Any
 
@@ -38,7 +41,7 @@ def check_env(cfg: Config) -> None:
         raise _env_error(e) from None
 
 
-def build_env(cfg: Config):
+def build_env(cfg: Config) -> EnvContract:
     """The environment a config names (``envs.make(name, **overrides)``)."""
     import envs
 

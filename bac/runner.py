@@ -14,6 +14,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -26,7 +27,7 @@ from bac.base.errors import UserError
 from bac.build import Components, build
 from bac.io import rundir
 from bac.io.progress import Progress
-from bac.io.runlog import RunLog, truncate_csv
+from bac.io.runlog import RunLog
 from bac.rl import a2c
 
 
@@ -150,17 +151,8 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
     if out_dir is None and cfg is None:
         raise UserError("train: a config or a run directory to resume is required")
     out = Path(out_dir) if out_dir is not None else rundir.default_out_dir(cfg)
-    found = None
-    if resume:
-        on_disk = rundir.resume_config(out)
-        if cfg is None:
-            cfg = on_disk
-        elif rundir.resume_hash(cfg) != rundir.resume_hash(on_disk):
-            raise UserError(f"--resume {out}: the config differs from {out / 'config.toml'} in "
-                            f"more than {rundir.RESUME_KEYS}")
-        found = rundir.newest_intact(cfg, rundir.seed_dirs(cfg, out))
-    else:
-        rundir.check_fresh_out(out)
+    prep = rundir.prepare(cfg, out, resume)
+    cfg, found = prep.cfg, prep.found
     t = cfg.train
     # before anything asks JAX which process this is (that would start the backend)
     parallel.initialize_distributed(t.coordinator_address, t.num_processes, t.process_id)
@@ -182,23 +174,20 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
     dirs = rundir.seed_dirs(cfg, out)
     trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
     ts, shardings = init_state(cfg, trainer, mesh)
-    meta = {"t0_ns": time.time_ns(), "config_toml": config_mod.to_toml(cfg),
+    meta = {"t0_ns": time.time_ns(), "config_toml": config_mod.to_toml(cfg),  # the one to_toml
             "devices": mesh.size}
+    step = 0
     if resume:
         ts, old = rundir.load_all(cfg, dirs, ts, found)
         ts = jax.device_put(ts, shardings)
         meta["t0_ns"] = old.get("t0_ns", meta["t0_ns"])
-        if parallel.is_main_process():
-            if config_mod.to_toml(cfg) != (out / "config.toml").read_text():
-                _write_configs(cfg, out, dirs)  # extended or re-logged: the files say so
-            for d in dirs:
-                truncate_csv(d / "metrics.csv", int(old["step"]))
-    elif parallel.is_main_process():
-        _write_configs(cfg, out, dirs)
-    runner = Chunks(trainer, shardings, parallel.replicated(mesh))
+        step = int(old["step"])
+    if parallel.is_main_process():
+        prep.write(cfg, dirs, meta["config_toml"], step)
+    trip = Trip(cfg, comp, Chunks(trainer, shardings, parallel.replicated(mesh)), dirs, meta,
+                quiet, resume, stop_after_updates, out, t_start)
     try:
-        _run_loop(cfg, comp, runner, ts, dirs, meta, quiet, resume, stop_after_updates, out,
-                  t_start)
+        _run_loop(trip, ts)
     except StoppedCompiling:
         if not resume and parallel.is_main_process():
             _remove_fresh(out, missing)
@@ -250,22 +239,6 @@ def _say(line: str) -> None:
         print(f"bac: {line}", file=sys.stderr, flush=True)
 
 
-def _write_text(path: Path, text: str) -> None:
-    """Replace ``path`` atomically (a kill leaves the old file or the new one)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
-def _write_configs(cfg: Config, out: Path, dirs: list[Path]) -> None:
-    out.mkdir(parents=True, exist_ok=True)
-    _write_text(out / "config.toml", config_mod.to_toml(cfg))
-    if cfg.train.seeds > 1:
-        for i, d in enumerate(dirs):
-            d.mkdir(parents=True, exist_ok=True)
-            _write_text(d / "config.toml", config_mod.to_toml(rundir.seed_cfg(cfg, i)))
-
-
 def init_state(cfg: Config, trainer, mesh):
     """Fresh train state of every seed, laid out on ``mesh``; returns (state, shardings)."""
     keys = seed_keys(cfg)
@@ -311,7 +284,25 @@ class Chunks:
         return self.cache[n]
 
 
-def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after, out, t_start):
+class Trip(NamedTuple):
+    """What one training trip's host loop works with (built by ``train``)."""
+
+    cfg: Config  # as run (``as_run``)
+    comp: Components
+    chunks: Chunks
+    dirs: list[Path]  # one run directory per seed
+    meta: dict  # t0_ns, config_toml, devices: saved with every checkpoint
+    quiet: bool
+    resume: bool
+    stop_after: int | None  # end after this many updates in total (tests), else None
+    out: Path
+    t_start: float  # perf_counter() when train() began
+
+
+def _run_loop(trip: Trip, ts):
+    cfg, comp, chunks, dirs, meta = trip.cfg, trip.comp, trip.chunks, trip.dirs, trip.meta
+    quiet, resume, stop_after, out, t_start = (trip.quiet, trip.resume, trip.stop_after,
+                                               trip.out, trip.t_start)
     total = cfg.num_updates
     done = int(np.asarray(jax.device_get(ts.update))[0])
     end = total if stop_after is None else min(total, stop_after)
@@ -337,9 +328,8 @@ def _run_loop(cfg, comp, chunks, ts, dirs, meta, quiet, resume, stop_after, out,
                 metrics, trace = jax.device_get((metrics, trace))
                 rate = n * cfg.steps_per_update * n_seeds / (time.perf_counter() - t)
                 if main and logs[0] is None:
-                    logs = _open_logs(cfg, dirs, metrics, meta, resume, done,
-                                      comp.env.control_dt,
-                                      None if comp.env.mapper is None else comp.env.mapper.geometry)
+                    logs = RunLog.open_all(cfg, dirs, metrics, comp.env, t0_ns=meta["t0_ns"],
+                                           resume=resume, done=done)
                 if "nonfinite_updates" in metrics:
                     nonfinite = _warn_nonfinite(metrics, nonfinite, logs if main else [],
                                                 progress)
@@ -406,20 +396,6 @@ def summary_line(cfg: Config, done: int, wall_s: float, reward: float, out: Path
     avg = " (mean over seeds)" if seeds > 1 else ""
     return (f"done: {done} updates, {steps} in {wall_s:.0f}s; final moving-average reward "
             f"{reward:.3f}{avg}; files in {where} ({files})")
-
-
-def _open_logs(cfg, dirs, metrics, meta, resume, done, dt_s, map_geometry=None) -> list[RunLog]:
-    logs = []
-    for d in dirs:
-        lg = RunLog(d, list(metrics), steps_per_update=cfg.steps_per_update,
-                    rollout_steps=cfg.agent.rollout_steps, t0_ns=meta["t0_ns"], mcap=cfg.log.mcap,
-                    trajectory_points=cfg.log.trajectory_points,
-                    segment_updates=cfg.log.segment_updates, dt_s=dt_s,
-                    map_geometry=map_geometry, image_every=cfg.log.image_every_updates)
-        lg.log(done, ("resumed" if resume else "started") + f" at update {done}: "
-               f"{cfg.agent.kind} on {cfg.env.name}, {cfg.train.num_envs} envs")
-        logs.append(lg)
-    return logs
 
 
 def replace_train(cfg: Config, **kw) -> Config:

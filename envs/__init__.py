@@ -16,8 +16,8 @@ if _sys.platform.startswith("linux") and not _os.environ.get("DISPLAY") \
 # Must run before any module imports mujoco.mjx (it prints notices on first import).
 import envs._quiet_mjx  # noqa: F401, I001
 from envs.config import ACTION_PRESETS, EnvConfig, resolve_config
-from envs.contract import EnvContract
+from envs.contract import EnvContract, SensorGeometry, StepInfo, check
 from envs.env import ACTION_NAMES, Box, Discrete, Env, EnvState, make
 
 __all__ = ["ACTION_NAMES", "ACTION_PRESETS", "Box", "Discrete", "Env", "EnvConfig", "EnvContract",
-           "EnvState", "make", "resolve_config"]
+           "EnvState", "SensorGeometry", "StepInfo", "check", "make", "resolve_config"]

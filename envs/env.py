@@ -32,7 +32,7 @@ from mujoco import mjx
 from envs import mapper as map_hook
 from envs import render, rewards, robot, sensors, worlds
 from envs.config import ACTION_PRESETS, EnvConfig, resolve_config
-from envs.contract import EnvContract
+from envs.contract import EnvContract, SensorGeometry
 
 RESOLUTION = 32
 FOVY_DEG = 60.0
@@ -186,6 +186,22 @@ class Env(EnvContract):
         self._spawns = self._spawn_table()
         self.spawn_table = config.spawn_table if (config.spawn == "random"
                                                   and self.walls is not None) else 0
+
+    @property
+    def max_steps(self) -> int:
+        """The episode step limit (the contract's), ``config.max_steps``."""
+        return self.config.max_steps
+
+    @property
+    def sensor_geometry(self) -> SensorGeometry:
+        """The depth camera and the lidar as logs draw them (this env's own beams and range)."""
+        return SensorGeometry(
+            camera_pixels=(RESOLUTION, RESOLUTION),
+            camera_fovy_deg=float(self.mj_model.camera("depth").fovy[0]),
+            camera_pos=tuple(float(c) for c in robot.CAMERA_POS),
+            lidar_angle_min=float(self.lidar_angles[0]),
+            lidar_angle_max=float(self.lidar_angles[-1]),
+            lidar_max_range=float(self.lidar_max_range))
 
     def _make_mapper(self) -> map_hook.Mapper:
         """The occupancy mapper for this world (ground truth rasterised once if walls are

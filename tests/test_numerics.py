@@ -128,6 +128,7 @@ class NoiseEnv(EnvContract):
     """Every step shows a fresh random image; reward 1 for action 0; episodes of 3 steps."""
 
     num_actions: int = 3
+    observation_shape: tuple = (32, 32, 1)
     walls: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((1, 5), np.float32))
 
     def reset(self, key, pose=None):

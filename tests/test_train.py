@@ -213,15 +213,10 @@ def test_actor_microbatches_average_to_the_full_batch_gradient():
 
 
 @dataclasses.dataclass(frozen=True)
-class _Limit:
-    max_steps: int = 5
-
-
-@dataclasses.dataclass(frozen=True)
 class LimitedCoinEnv(CoinEnv):
-    """CoinEnv that states its step limit (5) the way envs.Env does (``config.max_steps``)."""
+    """CoinEnv that states its step limit (5), the contract's ``max_steps``."""
 
-    config: _Limit = _Limit()
+    max_steps: int = 5
 
 
 def test_bootstrap_values_after_the_scan_equal_every_step():

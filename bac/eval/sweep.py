@@ -29,7 +29,7 @@ zeroed, and the actor's output is constant.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +38,9 @@ from bac.base.errors import UserError
 from bac.eval.settings import EVAL_SPAWN_SALT, MAP_COLUMNS, PERTURBATIONS, EvalSettings
 from bac.rl import perturb, policy
 from bac.rl.policy import chosen_variance
+
+if TYPE_CHECKING:  # the annotation only: importing envs starts MuJoCo
+    from envs.contract import EnvContract
 
 # Test-time action selection: argmax (the override, when on, picks the least-uncertain action).
 EVAL_ACTION_MODE = "greedy"
@@ -285,7 +288,7 @@ def _end_value(acc: jax.Array | None, info: dict, name: str, alive: jax.Array):
     return None if acc is None else jnp.where(alive, info[name], acc)
 
 
-def eval_spawn_poses(env: Any) -> jax.Array | None:
+def eval_spawn_poses(env: EnvContract) -> jax.Array | None:
     """Start poses [N, 3] of the evaluation spawn table, or None when the env draws no table.
 
     Fixed worlds with spawn = "random" start training episodes from a table of spawn_table
@@ -301,7 +304,7 @@ def eval_spawn_poses(env: Any) -> jax.Array | None:
     return jax.jit(jax.vmap(env.spawn))(keys)
 
 
-def make_eval_reset(env: Any) -> Callable:
+def make_eval_reset(env: EnvContract) -> Callable:
     """reset(key) -> (state, obs) of one env for evaluation: the env's reset, started from a
     pose of eval_spawn_poses(env) (chosen by the key) when the env has such a table."""
     poses = eval_spawn_poses(env)
@@ -332,7 +335,7 @@ def level_keys(group_keys: jax.Array, run_keys: jax.Array, kind: jax.Array,
     return groups, runs
 
 
-def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
+def make_evaluator(env: EnvContract, model: Model, settings: EvalSettings) -> Callable:
     """Jitted evaluate(params, kind, levels [G], env_keys [G, M], group_keys [G]) -> EpisodeStats.
 
     G groups of M envs; a group is one (level, seed) pair and, with batch_stats "across_envs",

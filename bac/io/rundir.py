@@ -198,3 +198,57 @@ def removed_if_left_empty(out: Path):
             except OSError:
                 break
         raise
+
+
+@dataclasses.dataclass(frozen=True)
+class Prepared:
+    """A run directory checked for a fresh run or a resume (``prepare``); nothing written yet.
+
+    cfg: the config to run (a resume given none: the run's own config.toml); found: when
+    resuming, ``newest_intact``'s (step, arrays, metas, skipped), else None."""
+
+    out: Path
+    cfg: Config
+    found: tuple | None
+    resume: bool
+
+    def write(self, cfg: Config, dirs: list[Path], toml: str, step: int = 0) -> None:
+        """Write config.toml (``toml``: ``to_toml(cfg)``) and each seed's; a resume rewrites
+        them only when the config changed (extended or re-logged: the files say so) and cuts
+        each metrics.csv back to the checkpoint's ``step``. Process 0 only."""
+        from bac.io.runlog import truncate_csv
+
+        if not self.resume or toml != (self.out / "config.toml").read_text():
+            self.out.mkdir(parents=True, exist_ok=True)
+            _write_text(self.out / "config.toml", toml)
+            if cfg.train.seeds > 1:
+                for i, d in enumerate(dirs):
+                    d.mkdir(parents=True, exist_ok=True)
+                    _write_text(d / "config.toml", config_mod.to_toml(seed_cfg(cfg, i)))
+        if self.resume:
+            for d in dirs:
+                truncate_csv(d / "metrics.csv", step)
+
+
+def prepare(cfg: Config | None, out: Path, resume: bool) -> Prepared:
+    """The resume preamble: a fresh run needs ``out`` new or empty; a resume takes the run's
+    own config (``cfg`` None) or ``cfg`` if it differs from it only in ``RESUME_KEYS``, and
+    finds the newest intact checkpoint. Reads files only (UserError on a bad directory)."""
+    out = Path(out)
+    if not resume:
+        check_fresh_out(out)
+        return Prepared(out, cfg, None, False)
+    on_disk = resume_config(out)
+    if cfg is None:
+        cfg = on_disk
+    elif resume_hash(cfg) != resume_hash(on_disk):
+        raise UserError(f"--resume {out}: the config differs from {out / 'config.toml'} in "
+                        f"more than {RESUME_KEYS}")
+    return Prepared(out, cfg, newest_intact(cfg, seed_dirs(cfg, out)), True)
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Replace ``path`` atomically (a kill leaves the old file or the new one)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)

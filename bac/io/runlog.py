@@ -15,12 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from bac.io import mcap_grid, mcap_log
-from envs import robot, sensors
-
-# The env's depth camera (envs.env: 32 x 32 px, 60 degree vertical field of view).
-CAMERA_PIXELS = 32
-CAMERA_FOVY_DEG = 60.0
-LIDAR_MAX_RANGE = 8.0  # m, drawn range of beams without a return (envs' default)
+from envs.contract import SensorGeometry
 
 FIRST_COLUMNS = ["env_steps", "update", "episode_reward_mean", "moving_average_reward",
                  "cumulative_reward", "actor_loss", "critic_loss", "nll", "kl",
@@ -59,7 +54,8 @@ def truncate_csv(path: Path, max_update: int) -> None:
 class RunLog:
     def __init__(self, run_dir: Path, metric_names, *, steps_per_update: int, rollout_steps: int,
                  t0_ns: int, mcap: bool, trajectory_points: int, segment_updates: int,
-                 dt_s: float = 0.1, map_geometry: dict | None = None, image_every: int = 1):
+                 dt_s: float = 0.1, map_geometry: dict | None = None, image_every: int = 1,
+                 sensor_geometry: SensorGeometry | None = None):
         self.dir = Path(run_dir)
         self.columns = csv_columns(metric_names)
         self.rollout_steps = rollout_steps
@@ -69,6 +65,7 @@ class RunLog:
         self.segment_updates = segment_updates
         self.image_every = image_every
         self.map_geometry = map_geometry  # origin, cell_size, log_odds_step of trace["map_grid"]
+        self.sensors = sensor_geometry  # the env's camera and lidar (None: neither is drawn)
         self.traj = deque(maxlen=trajectory_points)
         self._walls = None
         self._last_tf = None
@@ -88,6 +85,27 @@ class RunLog:
                 on_new_segment=self._resend_static)
         self._segment_of = None
 
+    @classmethod
+    def open_all(cls, cfg, dirs, metric_names, env, *, t0_ns: int, resume: bool,
+                 done: int) -> list[RunLog]:
+        """One RunLog per seed directory, each starting with a "started"/"resumed" line.
+        ``env`` (the contract) gives the clock (control_dt), the map and sensor geometry."""
+        mapper = getattr(env, "mapper", None)
+        logs = []
+        for d in dirs:
+            lg = cls(d, list(metric_names), steps_per_update=cfg.steps_per_update,
+                     rollout_steps=cfg.agent.rollout_steps, t0_ns=t0_ns, mcap=cfg.log.mcap,
+                     trajectory_points=cfg.log.trajectory_points,
+                     segment_updates=cfg.log.segment_updates,
+                     dt_s=getattr(env, "control_dt", 0.1),
+                     map_geometry=None if mapper is None else mapper.geometry,
+                     image_every=cfg.log.image_every_updates,
+                     sensor_geometry=getattr(env, "sensor_geometry", None))
+            lg.log(done, ("resumed" if resume else "started") + f" at update {done}: "
+                   f"{cfg.agent.kind} on {cfg.env.name}, {cfg.train.num_envs} envs")
+            logs.append(lg)
+        return logs
+
     # -- time
     def time_ns(self, update: int, step: int = 0) -> int:
         """Sim time of env 0 after ``update`` updates and ``step`` more env steps."""
@@ -106,9 +124,13 @@ class RunLog:
 
     def _write_camera(self, writer, ns: int) -> None:
         """The camera's mount (base_link -> camera) and its calibration (drawn as a frustum)."""
-        writer.write("/tf", mcap_log.camera_transform_msg(ns, robot.CAMERA_POS), ns)
+        g = self.sensors
+        if g is None:
+            return
+        writer.write("/tf", mcap_log.camera_transform_msg(ns, g.camera_pos), ns)
+        height, width = g.camera_pixels
         writer.write("/robot/camera_info", mcap_log.camera_calibration_msg(
-            ns, CAMERA_PIXELS, CAMERA_PIXELS, CAMERA_FOVY_DEG), ns)
+            ns, width, height, g.camera_fovy_deg), ns)
 
     def log(self, update: int, message: str, level: str = "info") -> None:
         if self.mcap is not None:
@@ -176,11 +198,11 @@ class RunLog:
         self.mcap.write("/policy/action", mcap_log.policy_action_msg(
             update, env_steps, int(trace["action"][i]), trace["probs"][i],
             trace["cov"][i]), ns)
-        if "lidar" in trace:
-            ranges = np.asarray(trace["lidar"][i])
-            angles = sensors.lidar_angles(ranges.shape[0])
+        if "lidar" in trace and self.sensors is not None:
+            g = self.sensors
             self.mcap.write("/robot/lidar", mcap_log.laser_scan_msg(
-                ns, ranges, float(angles[0]), float(angles[-1]), LIDAR_MAX_RANGE), ns)
+                ns, np.asarray(trace["lidar"][i]), g.lidar_angle_min, g.lidar_angle_max,
+                g.lidar_max_range), ns)
         if "map_entropy" in trace and "explored_fraction" in trace:
             self.mcap.write("/map/stats", {
                 "env_steps": float(env_steps),

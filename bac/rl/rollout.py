@@ -7,7 +7,7 @@ is any ``envs.contract.EnvContract``.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +15,9 @@ import numpy as np
 
 from bac.base.config import Config
 from bac.rl import policy
+
+if TYPE_CHECKING:  # the annotation only: importing envs starts MuJoCo
+    from envs.contract import EnvContract
 
 
 def init_stats() -> dict:
@@ -52,9 +55,9 @@ def _critic_mean(critic, params, obs):
 BOOTSTRAP_MODES = ("needed", "every_step")
 
 
-def _step_limit(env) -> int | None:
-    """The env's episode step limit (``envs.Env``: ``config.max_steps``), None if it has none."""
-    limit = getattr(getattr(env, "config", None), "max_steps", None)
+def _step_limit(env: EnvContract) -> int | None:
+    """The env's episode step limit (the contract's ``max_steps``), None if it has none."""
+    limit = getattr(env, "max_steps", None)
     return int(limit) if isinstance(limit, int | np.integer) else None
 
 
@@ -63,7 +66,7 @@ def _per_env(mask, x):
     return mask.reshape(mask.shape + (1,) * (x.ndim - 1))
 
 
-def make_rollout(cfg: Config, env, actor, critic, bootstrap: str = "needed"):
+def make_rollout(cfg: Config, env: EnvContract, actor, critic, bootstrap: str = "needed"):
     """rollout(actor_params, critic_params, env_state, obs, key) -> (env_state, obs, Transition).
 
     ``Transition.next_value`` [T, N] holds V(final_obs) wherever the critic targets read it
@@ -75,7 +78,7 @@ def make_rollout(cfg: Config, env, actor, critic, bootstrap: str = "needed"):
     instead of once per step; the other entries are 0. The targets are the same as with
     ``bootstrap="every_step"`` (the critic on every step's final observations: the reference
     the tests compare with), which is also what the one-step TD target needs and what an env
-    without a known step limit (``env.config.max_steps``), or one shorter than T, gets.
+    without a known step limit (``env.max_steps``), or one shorter than T, gets.
     """
     a = cfg.agent
     if bootstrap not in BOOTSTRAP_MODES:
@@ -156,7 +159,7 @@ def _env0_info(info: dict) -> dict:
     return {k: info[k][0] for k in keys if k in info}
 
 
-def trace(env, traj: Transition, env_state) -> dict:
+def trace(env: EnvContract, traj: Transition, env_state) -> dict:
     """What the host logs of env 0: poses and dones of every step, last frame, lidar, map
     metrics and policy, and its map after the rollout when the env has a mapper."""
     trace = {"pose": traj.pose[:, 0], "done": traj.done[:, 0], "depth": traj.obs[-1, 0],
