@@ -18,8 +18,10 @@ import signal
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import NamedTuple
 
 from bac.base import config as config_mod
 from bac.base.config import Config
@@ -63,6 +65,53 @@ def _last_line(path: Path, prefix: str = "") -> str:
     return lines[-1] if lines else ""
 
 
+class Ran(NamedTuple):
+    """What ``run_all`` saw: each child's exit status and wall time (s), the signals received."""
+
+    status: dict[str, int]
+    wall_s: dict[str, float]
+    signals: list[int]
+
+
+def run_all(cmds: dict[str, list[str]], logs: dict[str, Path], *, env: dict | None = None,
+            deadline_s: float | None = None, cwd: Path | None = None) -> Ran:
+    """Run every command at once, one process each, output appended to ``logs[name]`` after a
+    ``$ command`` line. SIGINT/SIGTERM are forwarded to every child; ``deadline_s`` seconds
+    after the start the children still running get SIGTERM (a `bac train` then saves its
+    checkpoint and exits), and any still running 300 s later is killed. ``env``: variables
+    added to this process's environment (PYTHONPATH always leads with this package's root)."""
+    package_root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, **(env or {})}
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH", "")) if p)
+    procs: dict[str, subprocess.Popen] = {}
+    start, wall = time.monotonic(), {}
+    with _forward_signals(procs) as got:
+        for name, cmd in cmds.items():
+            with open(logs[name], "a") as log:
+                log.write(f"$ {' '.join(cmd)}\n")
+                log.flush()
+                procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                               env=env, cwd=cwd, start_new_session=True)
+        while any(p.poll() is None for p in procs.values()):
+            wall.update({n: time.monotonic() - start for n, p in procs.items()
+                         if n not in wall and p.poll() is not None})
+            if deadline_s is not None and time.monotonic() - start > deadline_s:
+                for p in procs.values():
+                    if p.poll() is None:
+                        p.send_signal(signal.SIGTERM)
+                break
+            time.sleep(0.2)
+        status = {}
+        for name, p in procs.items():
+            try:
+                status[name] = p.wait(timeout=300)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                status[name] = p.wait()
+            wall.setdefault(name, time.monotonic() - start)
+    return Ran(status, wall, list(got))
+
+
 def train_all(cfgs: dict[str, Config], dirs: dict[str, Path],
               say: Callable[[str], None]) -> dict[str, Path]:
     """Train ``cfgs[name]`` into ``dirs[name]`` for every name at once; returns ``dirs``.
@@ -71,20 +120,15 @@ def train_all(cfgs: dict[str, Config], dirs: dict[str, Path],
     are saved), or (status 2, the child's own error line; 1 for any other failure) when one
     failed; the others are let finish first, so nothing half-written is left behind.
     """
-    package_root = str(Path(__file__).resolve().parents[1])
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
-        p for p in (package_root, os.environ.get("PYTHONPATH", "")) if p)}
-    procs: dict[str, subprocess.Popen] = {}
-    with tempfile.TemporaryDirectory() as tmp, _forward_signals(procs) as got:
+    with tempfile.TemporaryDirectory() as tmp:
+        cmds = {}
         for name, cfg in cfgs.items():
             toml = Path(tmp) / f"{name}.toml"
             toml.write_text(config_mod.to_toml(cfg))
-            cmd = [sys.executable, "-m", "bac", "train", "--config", str(toml),
-                   "--out", str(dirs[name]), "--quiet"]
-            with open(log_path(dirs[name]), "w") as log:
-                procs[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
-                                               env=env, start_new_session=True)
-        status = {name: p.wait() for name, p in procs.items()}
+            cmds[name] = [sys.executable, "-m", "bac", "train", "--config", str(toml),
+                          "--out", str(dirs[name]), "--quiet"]
+        ran = run_all(cmds, {name: log_path(d) for name, d in dirs.items()})
+    status, got = ran.status, ran.signals
     for name, rc in status.items():
         if rc == 0:
             say(f"{name}: {_last_line(log_path(dirs[name]), 'done:')}")

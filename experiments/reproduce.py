@@ -219,35 +219,18 @@ def train_stage(stage: str, out: Path, scale: dict, budget_s: float) -> dict:
 
 def train_all(out: Path, scale: dict, budget_s: float) -> list[dict]:
     """The three arms at once, one process each (their compiles overlap the others' GPU work)."""
+    from bac import side_by_side
+
     todo = [s for s in TRAIN_STAGES if not _finished(out / s, scale)]
-    procs = []
-    share = f"{0.9 / max(len(todo), 1):.2f}"
-    for stage in todo:
-        cmd = _start_train(stage, out, scale)
-        env = {**_env(), "XLA_PYTHON_CLIENT_MEM_FRACTION": share}
-        f = open(out / f"{stage}.log", "a")  # noqa: SIM115 - closed below
-        f.write(f"\n$ {' '.join(cmd)}\n")
-        f.flush()
-        procs.append((stage, cmd, f, time.monotonic(),
-                      subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env,
-                                       cwd=REPO)))
-    deadline = time.monotonic() + budget_s
-    while any(p.poll() is None for *_, p in procs) and time.monotonic() < deadline:
-        time.sleep(2)
-    for *_, p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    records = []
-    for stage, cmd, f, t0, p in procs:
-        try:
-            rc = p.wait(timeout=300)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            rc = p.wait()
-        f.close()
-        records.append(_record(out, stage, train_progress(out / stage),
-                               {"cmd": cmd, "rc": rc, "wall_s": time.monotonic() - t0}))
-    return records
+    cmds = {stage: _start_train(stage, out, scale) for stage in todo}
+    share = f"{0.9 / max(len(todo), 1):.2f}"  # of the GPU's memory, each
+    ran = side_by_side.run_all(
+        cmds, {stage: out / f"{stage}.log" for stage in todo},
+        env={"XLA_PYTHON_CLIENT_MEM_FRACTION": share, "PYTHONUNBUFFERED": "1"},
+        deadline_s=budget_s, cwd=REPO)
+    return [_record(out, stage, train_progress(out / stage),
+                    {"cmd": cmds[stage], "rc": ran.status[stage], "wall_s": ran.wall_s[stage]})
+            for stage in todo]
 
 
 # --------------------------------------------------------------------------------------------

@@ -99,3 +99,23 @@ def test_signals_reach_every_child():
             p.kill()
             p.wait()
     assert signal.getsignal(signal.SIGTERM) is not None  # the old handler is back
+
+
+def test_run_all_stops_children_at_the_deadline_and_passes_env(tmp_path):
+    """A child past deadline_s gets SIGTERM (the status says so, long before its 60 s sleep);
+    one that finishes first keeps its own status; each log starts with its command line and
+    sees the added environment variable."""
+    import signal
+    import time
+
+    sleep = [sys.executable, "-c", "import time; time.sleep(60)"]
+    echo = [sys.executable, "-c", "import os; print(os.environ['BAC_T'])"]
+    logs = {"sleep": tmp_path / "sleep.log", "echo": tmp_path / "echo.log"}
+    t0 = time.monotonic()
+    ran = side_by_side.run_all({"sleep": sleep, "echo": echo}, logs, env={"BAC_T": "42"},
+                               deadline_s=1.0)
+    assert time.monotonic() - t0 < 30
+    assert ran.status == {"sleep": -signal.SIGTERM, "echo": 0} and ran.signals == []
+    assert ran.wall_s["echo"] <= ran.wall_s["sleep"]
+    assert logs["echo"].read_text().splitlines() == [f"$ {' '.join(echo)}", "42"]
+    assert logs["sleep"].read_text().startswith("$ ")
