@@ -11,7 +11,7 @@ import pytest
 from _trainer_run import short_run
 
 import bac
-from bac import config
+from bac.base import config
 from bac.rl import a2c
 from envs.contract import EnvContract
 
@@ -213,15 +213,10 @@ def test_actor_microbatches_average_to_the_full_batch_gradient():
 
 
 @dataclasses.dataclass(frozen=True)
-class _Limit:
-    max_steps: int = 5
-
-
-@dataclasses.dataclass(frozen=True)
 class LimitedCoinEnv(CoinEnv):
-    """CoinEnv that states its step limit (5) the way envs.Env does (``config.max_steps``)."""
+    """CoinEnv that states its step limit (5), the contract's ``max_steps``."""
 
-    config: _Limit = _Limit()
+    max_steps: int = 5
 
 
 def test_bootstrap_values_after_the_scan_equal_every_step():

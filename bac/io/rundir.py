@@ -6,7 +6,10 @@ Host-side only; a train state is whatever pytree the trainer stacks over seeds (
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import importlib.resources
+import os
 import time
 from pathlib import Path
 
@@ -14,10 +17,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bac import config as config_mod
-from bac import parallel
-from bac.config import Config
-from bac.errors import UserError
+from bac.base import config as config_mod
+from bac.base import parallel
+from bac.base.config import Config
+from bac.base.errors import UserError
 from bac.io import checkpoint
 
 
@@ -172,3 +175,80 @@ def load_all(cfg: Config, dirs: list[Path], template, found=None):
         trees.append(type(template)(**tree))
     ts = jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
     return ts, metas[0]
+
+
+def packaged_config(name: str) -> Path:
+    """A config shipped inside the package (``bac/configs/<name>``, the same files as
+    ``experiments/<name>``), found from any working directory."""
+    return Path(os.fspath(importlib.resources.files("bac") / "configs" / name))
+
+
+@contextlib.contextmanager
+def removed_if_left_empty(out: Path):
+    """Create nothing, but on an error inside the block remove ``out`` and the parents the
+    block created if they are still empty (a failed command leaves no empty folder behind)."""
+    out = Path(out)
+    missing = [p for p in (out, *out.parents) if not p.exists()]
+    try:
+        yield out
+    except BaseException:
+        for p in missing:  # deepest first
+            try:
+                p.rmdir()  # only succeeds when empty
+            except OSError:
+                break
+        raise
+
+
+@dataclasses.dataclass(frozen=True)
+class Prepared:
+    """A run directory checked for a fresh run or a resume (``prepare``); nothing written yet.
+
+    cfg: the config to run (a resume given none: the run's own config.toml); found: when
+    resuming, ``newest_intact``'s (step, arrays, metas, skipped), else None."""
+
+    out: Path
+    cfg: Config
+    found: tuple | None
+    resume: bool
+
+    def write(self, cfg: Config, dirs: list[Path], toml: str, step: int = 0) -> None:
+        """Write config.toml (``toml``: ``to_toml(cfg)``) and each seed's; a resume rewrites
+        them only when the config changed (extended or re-logged: the files say so) and cuts
+        each metrics.csv back to the checkpoint's ``step``. Process 0 only."""
+        from bac.io.runlog import truncate_csv
+
+        if not self.resume or toml != (self.out / "config.toml").read_text():
+            self.out.mkdir(parents=True, exist_ok=True)
+            _write_text(self.out / "config.toml", toml)
+            if cfg.train.seeds > 1:
+                for i, d in enumerate(dirs):
+                    d.mkdir(parents=True, exist_ok=True)
+                    _write_text(d / "config.toml", config_mod.to_toml(seed_cfg(cfg, i)))
+        if self.resume:
+            for d in dirs:
+                truncate_csv(d / "metrics.csv", step)
+
+
+def prepare(cfg: Config | None, out: Path, resume: bool) -> Prepared:
+    """The resume preamble: a fresh run needs ``out`` new or empty; a resume takes the run's
+    own config (``cfg`` None) or ``cfg`` if it differs from it only in ``RESUME_KEYS``, and
+    finds the newest intact checkpoint. Reads files only (UserError on a bad directory)."""
+    out = Path(out)
+    if not resume:
+        check_fresh_out(out)
+        return Prepared(out, cfg, None, False)
+    on_disk = resume_config(out)
+    if cfg is None:
+        cfg = on_disk
+    elif resume_hash(cfg) != resume_hash(on_disk):
+        raise UserError(f"--resume {out}: the config differs from {out / 'config.toml'} in "
+                        f"more than {RESUME_KEYS}")
+    return Prepared(out, cfg, newest_intact(cfg, seed_dirs(cfg, out)), True)
+
+
+def _write_text(path: Path, text: str) -> None:
+    """Replace ``path`` atomically (a kill leaves the old file or the new one)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
