@@ -216,9 +216,9 @@ def main(argv: list[str] | None = None) -> int:
     quiet_xla(sys.argv[1:] if argv is None else argv)
     parser = make_parser()
     args = parser.parse_args(argv)
-    from bac import cache
+    from bac.base import cache
 
-    cache.enable()  # before anything compiles; children inherit BAC_CACHE_DIR (bac.cache)
+    cache.enable()  # before anything compiles; children inherit BAC_CACHE_DIR (bac.base.cache)
     from bac.runner import Stopped
 
     try:

@@ -2,7 +2,7 @@
 
 im2col convolutions (``agent.conv_impl = "im2col"``) are checked against a direct numpy
 correlation loop (the reference) and against XLA's convolution, forward and backward; the
-compilation cache (``bac.cache``) for its folder rules and for reaching ``bac train``
+compilation cache (``bac.base.cache``) for its folder rules and for reaching ``bac train``
 subprocesses.
 """
 
@@ -15,7 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bac import cache, config, side_by_side
+from bac import side_by_side
+from bac.base import cache, config
 from bac.core import linear
 from bac.rl import networks
 
@@ -88,7 +89,7 @@ def test_actor_with_im2col_convs_matches_lax(kind="bayes"):  # mean and variance
 
 def test_conv_impl_config_key_is_validated_and_bound_at_build():
     from bac import build
-    from bac.errors import UserError
+    from bac.base.errors import UserError
 
     with pytest.raises(UserError, match="agent.conv_impl"):
         config.load(None, ["agent.conv_impl=fft"])
