@@ -10,6 +10,7 @@ import tempfile
 from pathlib import Path
 
 import jax
+from _subproc import clean_env
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_CHANNELS = "[4,4,4,4,8,8,8,8,8,8]"
@@ -43,7 +44,7 @@ def make_run(root: Path, kind: str, channels: str = TINY_CHANNELS, ckpt_channels
 def cli(*args, timeout=900):
     return subprocess.run(
         [sys.executable, "-m", "bac", "eval-noise", *args], cwd=ROOT, capture_output=True,
-        text=True, timeout=timeout, env={"JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"},
+        text=True, timeout=timeout, env=clean_env(),
     )
 
 

@@ -27,6 +27,8 @@ max_steps = 20
 [agent]
 kind = "bayes"
 actor_channels = [4, 4, 4, 4, 4, 4, 4, 4, 4, 4]
+critic_channels = [4, 4, 4]   # narrow: resume is plumbing, and the authors' critic compiles slowly
+critic_hidden = [8]
 rollout_steps = 4
 [train]
 num_envs = 2
@@ -46,12 +48,9 @@ def _cli(args, env, **kw):
 
 
 @pytest.fixture(scope="module")
-def cli_env(tmp_path_factory):
-    """Subprocess environment sharing a persistent XLA cache (the 3 runs compile once)."""
-    cache = tmp_path_factory.mktemp("xla-cache")
-    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache),
-               JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0", JAX_PLATFORMS="cpu")
-    return env
+def cli_env(cache_env):
+    """Subprocess environment with the suite's persistent XLA cache (the 3 runs compile once)."""
+    return dict(cache_env, JAX_PLATFORMS="cpu")
 
 
 def _final_arrays(run: Path) -> dict:

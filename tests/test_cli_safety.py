@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _subproc import clean_env
 from test_train import CoinEnv, LinearNet
 
 from bac import build, cli, config, runner
@@ -315,8 +316,7 @@ def test_missing_warp_notices_are_dropped_and_nothing_else():
     f.flush()
     assert sink.getvalue() == "keep me\nFailed to import warp: CUDA driver too old\npartial"
     proc = subprocess.run([sys.executable, "-c", "import envs, bac.runner"], cwd=REPO,
-                          capture_output=True, text=True, env={"JAX_PLATFORMS": "cpu",
-                                                               "PATH": "/usr/bin:/bin"})
+                          capture_output=True, text=True, env=clean_env())
     assert proc.returncode == 0, proc.stderr
     assert "Failed to import" not in proc.stdout + proc.stderr
 

@@ -558,8 +558,8 @@ TINY_SWEEP = _eval_run.TINY_SWEEP
 
 
 @pytest.mark.slow
-def test_cli_writes_every_output():
-    out, _, proc = _eval_run.tiny_eval()  # shared with test_foxglove's eval-layout check
+def test_cli_writes_every_output(tiny_eval):
+    out, _, proc = tiny_eval  # shared with test_foxglove's eval-layout check
     assert proc.returncode == 0, proc.stderr[-3000:]
     for name in ("results.csv", "episodes.csv", "results.md", "fig3_moving_average.png",
                  "fig3_cumulative.png",

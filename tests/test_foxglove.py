@@ -10,8 +10,6 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from _eval_run import tiny_eval
-from _trainer_run import short_run
 
 REPO = Path(__file__).resolve().parents[1]
 # the checker lives beside the repository; BAC_FOXGLOVE_CHECK points elsewhere (a worktree)
@@ -63,12 +61,12 @@ def _check(mcap: Path, layout: Path, out: Path) -> None:
 
 
 @pytest.mark.slow
-def test_foxglove_studio_shows_every_panel(tmp_path):
-    _check(sorted(short_run().glob("train-*.mcap"))[0], LAYOUT, tmp_path / "fox")
+def test_foxglove_studio_shows_every_panel(tmp_path, short_run):
+    _check(sorted(short_run.glob("train-*.mcap"))[0], LAYOUT, tmp_path / "fox")
 
 
 @pytest.mark.slow
-def test_foxglove_studio_shows_every_eval_panel(tmp_path):
-    out, _, proc = tiny_eval()  # the sweep test_evaluate checks; one MCAP for this layout
+def test_foxglove_studio_shows_every_eval_panel(tmp_path, tiny_eval):
+    out, _, proc = tiny_eval  # the sweep test_evaluate checks; one MCAP for this layout
     assert proc.returncode == 0, proc.stderr[-2000:]
     _check(out / "eval-000.mcap", EVAL_LAYOUT, tmp_path / "fox")

@@ -9,7 +9,6 @@ from pathlib import Path
 import jsonschema
 import numpy as np
 import pytest
-from _trainer_run import short_run
 from mcap.reader import make_reader
 
 from bac.io import mcap_log
@@ -52,8 +51,8 @@ def read_segment(path: Path):
 
 
 @pytest.fixture(scope="module")
-def segments():
-    run = short_run()
+def segments(short_run):
+    run = short_run
     paths = sorted(run.glob("train-*.mcap"))
     return [(p, *read_segment(p)) for p in paths]
 

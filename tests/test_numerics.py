@@ -11,12 +11,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _stand_in import NoiseEnv
 
 from bac import build, config, runner
 from bac.core import variational
 from bac.rl import a2c, losses, networks
 from bac.rl import rollout as rollout_mod
-from envs.contract import EnvContract
 
 EIGHTH = [4, 4, 4, 4, 8, 8, 8, 16, 16, 16]  # the authors' layout at an eighth of the width
 
@@ -120,28 +120,6 @@ def test_kl_term_is_on_the_scale_of_the_nll_at_init():
 
 
 # ------------------------------------------------------------------------------ one policy
-
-
-@dataclasses.dataclass(frozen=True)
-class NoiseEnv(EnvContract):
-    """Every step shows a fresh random image; reward 1 for action 0; episodes of 3 steps."""
-
-    num_actions: int = 3
-    walls: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((1, 5), np.float32))
-
-    def reset(self, key, pose=None):
-        return {"t": jnp.int32(0), "key": key}, jax.random.uniform(key, (32, 32, 1))
-
-    def step(self, state, action):
-        key, k = jax.random.split(state["key"])
-        t = state["t"] + 1
-        obs = jax.random.uniform(k, (32, 32, 1))
-        reward = jnp.where(action == 0, 1.0, 0.0).astype(jnp.float32)
-        truncated = t >= 3
-        info = {"pose": jnp.zeros(3), "collision": jnp.bool_(False), "final_obs": obs,
-                "terminated": jnp.bool_(False), "truncated": truncated,
-                "episode_return": reward, "reward_terms": {"r": reward}}
-        return ({"t": jnp.where(truncated, 0, t), "key": key}, obs, reward, truncated, info)
 
 
 @pytest.fixture(scope="module")

@@ -19,10 +19,12 @@ import pytest
 from bac import config, parallel
 from bac.errors import UserError
 
-# A tiny Bayes run: empty room, no map, narrow actor, 3 updates of 8 envs x 8 steps.
+# A tiny Bayes run: empty room, no map, 16 beams, narrow actor and critic, 3 updates of 8 envs x
+# 8 steps (placement is plumbing: the network size does not matter to it).
 TINY = [
-    "env.name=empty", "env.max_steps=20", "env.mapping=false", "agent.kind=bayes",
-    "agent.actor_channels=[2,2,2,2,2,2,2,4,4,4]", "agent.rollout_steps=8",
+    "env.name=empty", "env.max_steps=20", "env.mapping=false", "env.lidar_beams=16",
+    "agent.kind=bayes", "agent.actor_channels=[2,2,2,2,2,2,2,4,4,4]",
+    "agent.critic_channels=[4,4,4]", "agent.critic_hidden=[8]", "agent.rollout_steps=8",
     "train.num_envs=8", "train.total_env_steps=192", "train.checkpoint_every_updates=3",
     "log.every_updates=3", "log.mcap=false", "train.seed=3",
 ]

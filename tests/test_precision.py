@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _stand_in import NoiseEnv
 from jax import lax
 
 from bac import build, config
@@ -233,27 +234,6 @@ def test_compute_dtype_config_is_validated_and_bound_at_build():
 # ----------------------------------------------------------------------------- training
 
 
-class NoiseEnv:
-    """Fresh random image every step (whatever the action), reward 1 for action 0, episodes of
-    3 steps: both dtypes see the same observations even where they sample different actions."""
-
-    num_actions, observation_shape, walls, mapper = 3, (32, 32, 1), None, None
-
-    def reset(self, key, pose=None):
-        return {"t": jnp.int32(0), "key": key}, jax.random.uniform(key, (32, 32, 1))
-
-    def step(self, state, action):
-        key, k = jax.random.split(state["key"])
-        t = state["t"] + 1
-        obs = jax.random.uniform(k, (32, 32, 1))
-        reward = jnp.where(action == 0, 1.0, 0.0).astype(jnp.float32)
-        truncated = t >= 3
-        info = {"pose": jnp.zeros(3), "collision": jnp.bool_(False), "final_obs": obs,
-                "terminated": jnp.bool_(False), "truncated": truncated,
-                "episode_return": reward, "reward_terms": {"r": reward}}
-        return {"t": jnp.where(truncated, 0, t), "key": key}, obs, reward, truncated, info
-
-
 @pytest.mark.slow  # two trainers with conv nets: minutes of XLA:CPU compile on 2 busy cores
 def test_bf16_training_updates_track_float32():
     """Three updates of the small default actor (Bayes) and a narrow deterministic critic from
@@ -274,7 +254,7 @@ def test_bf16_training_updates_track_float32():
     trainers = {}
     for d in ("float32", "bfloat16"):
         cfg = config.load(None, [*sets, f"agent.compute_dtype={d}"])
-        trainers[d] = a2c.make_train(cfg, NoiseEnv(), *build.build_networks(cfg))
+        trainers[d] = a2c.make_train(cfg, NoiseEnv(walls=None), *build.build_networks(cfg))
 
     @jax.jit
     def both(key):

@@ -11,6 +11,7 @@ import jax
 import numpy as np
 import pytest
 from _eval_run import make_run
+from _subproc import clean_env
 
 import envs
 
@@ -57,7 +58,7 @@ def test_chase_and_depth_cameras_and_bad_input(env_and_state):
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "bac", "render", *args], cwd=ROOT,
                           capture_output=True, text=True, timeout=600,
-                          env={"JAX_PLATFORMS": "cpu", "PATH": "/usr/bin:/bin"})
+                          env=clean_env())
 
 
 @pytest.mark.slow

@@ -27,7 +27,11 @@ def repro(monkeypatch):
     monkeypatch.setattr(mod, "STAGES", ("train-det", "eval", "report"))
     monkeypatch.setattr(mod, "EVALS", {"eval-main": {"--det": "train-det", "--set": [
         "eval.uncertainty_override=true"]}})
-    scale = dict(mod.SCALES["cpu"], steps_per_seed=4 * 16 * 2)  # 2 updates per seed first
+    # 2 updates per seed first; a narrow critic and 16 lidar beams (the stages are plumbing)
+    cpu = mod.SCALES["cpu"]
+    scale = dict(cpu, steps_per_seed=4 * 16 * 2, train_sets=[
+        *cpu["train_sets"], "agent.critic_channels=[4,4,4]", "agent.critic_hidden=[8]",
+        "env.lidar_beams=16"])
     monkeypatch.setitem(mod.SCALES, "cpu", scale)
     return mod
 

@@ -8,7 +8,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _trainer_run import short_run
 
 import bac
 from bac import config
@@ -118,10 +117,10 @@ def _episode_rewards(env, policy, key, num_envs=32, steps=30):
 
 
 @pytest.mark.slow
-def test_trained_policy_beats_random_on_held_out_seeds():
+def test_trained_policy_beats_random_on_held_out_seeds(short_run):
     """Margin: the greedy trained policy earns at least 0.3 reward/step more than a
     uniform-random policy (random ~ +0.27/step: 1/3 forward at +1, 2/3 turns at -0.1)."""
-    run = short_run()
+    run = short_run
     agent = bac.load(run)
     env = agent.make_env()
     steps = 30
@@ -143,8 +142,8 @@ def test_trained_policy_beats_random_on_held_out_seeds():
     assert trained > random_ + 0.3, (trained, random_)
 
 
-def test_run_directory_contents():
-    run = short_run()
+def test_run_directory_contents(short_run):
+    run = short_run
     assert (run / "config.toml").is_file()
     cols = (run / "metrics.csv").read_text().splitlines()[0].split(",")
     for c in ("env_steps", "update", "episode_reward_mean", "moving_average_reward",
