@@ -12,7 +12,7 @@ EVAL_CONFIG  ?=
 SET    ?=
 PYTEST_ARGS ?=
 
-.PHONY: venv test lint bench-env bench-networks bench-train train eval-noise reproduce clean
+.PHONY: venv .venv test check lint bench-env bench-networks bench-train train eval-noise reproduce clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -22,8 +22,16 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# `make .venv` is the same as `make venv` (the folder name is what people type)
+.venv: venv
+
+# the whole suite, slow end-to-end tests included; the 25 slowest tests are listed at the end
 test: $(STAMP)
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q --durations=25 $(PYTEST_ARGS)
+
+# quick: lint, then every test not marked slow
+check: lint
+	$(PY) -m pytest -q -m "not slow" --durations=10 $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check bac envs experiments tests
