@@ -6,8 +6,7 @@ import os
 
 # The compilation cache (set up in conftest.py) is what a subprocess must not lose: without it
 # every launch compiles its programs from scratch.
-CACHE_VARS = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
-              "JAX_COMPILATION_CACHE_MAX_SIZE")
+CACHE_VARS = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
 
 
 def clean_env(**extra: str) -> dict[str, str]:
