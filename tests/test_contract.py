@@ -14,7 +14,7 @@ from envs import contract
 
 # the stand-in envs of the tests (module, class name, what reads them: trainer or evaluator)
 STAND_INS = [("test_train", "CoinEnv", "train"), ("test_train", "LimitedCoinEnv", "train"),
-             ("test_numerics", "NoiseEnv", "train"), ("test_precision", "NoiseEnv", "train"),
+             ("_stand_in", "NoiseEnv", "train"),
              ("test_evaluate", "ToyEnv", "eval"), ("test_evaluate", "ToyMapEnv", "eval"),
              ("test_evaluate", "ToyDepthEnv", "eval"), ("test_evaluate", "ToyActionEnv", "eval"),
              ("test_gate", "LineEnv", "eval")]
