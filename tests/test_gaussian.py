@@ -399,3 +399,29 @@ def test_softmax_mean_field_limits_and_gradients():
         g = jax.grad(lambda mm, cc: jnp.sum(gaussian.softmax_mean_field(mm, cc)[1]) + jnp.sum(
             gaussian.softmax_mean_field(mm, cc)[0] ** 2), argnums=(0, 1))(m, c)
         assert all(np.all(np.isfinite(np.asarray(x))) for x in g)
+
+
+def test_softmax_mean_field_rows_sum_to_zero():
+    """Softmax probabilities sum to 1 in every draw, so each covariance row sums to zero (a
+    hand fact, not the code's output); the mean-field correction keeps the variances (its
+    diagonal equals the variance formula b(1 − 1/√(1 + 2 b s²)) recomputed here for n = 2)."""
+    rng = np.random.default_rng(3)
+    for n in (2, 3, 5):
+        for scale in (0.1, 1.0, 10.0):
+            m = rng.uniform(-3, 3, (4, n))
+            b = rng.standard_normal((4, n, n))
+            s = scale**2 * (0.5 * np.eye(n) + b @ np.swapaxes(b, 1, 2) / n)
+            _, cov = gaussian.softmax_mean_field(jnp.asarray(m, jnp.float32),
+                                                 jnp.asarray(s, jnp.float32))
+            cov = np.asarray(cov, np.float64)
+            scale_v = np.max(np.diagonal(cov, axis1=1, axis2=2), axis=-1, keepdims=True)
+            np.testing.assert_allclose(cov.sum(-1) / scale_v, 0.0, atol=1e-5)
+            np.testing.assert_allclose(cov, np.swapaxes(cov, 1, 2), atol=1e-7)
+            if n == 2:  # logit difference d = z0 − z1 has variance s² = Σ00 + Σ11 − 2Σ01
+                p0 = np.asarray(gaussian.softmax_mean_field(
+                    jnp.asarray(m, jnp.float32), jnp.asarray(s, jnp.float32))[0])[:, 0]
+                s2 = s[:, 0, 0] + s[:, 1, 1] - 2 * s[:, 0, 1]
+                bb = p0 * (1 - p0)
+                want = bb * (1 - 1 / np.sqrt(1 + 2 * bb * s2))
+                np.testing.assert_allclose(cov[:, 0, 0], want, rtol=1e-4, atol=1e-9)
+                np.testing.assert_allclose(cov[:, 0, 1], -want, rtol=1e-4, atol=1e-9)

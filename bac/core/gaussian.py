@@ -360,7 +360,9 @@ def softmax_mean_field(logit_mean, logit_cov):
     b² s_i² as s → 0. In the two-class case it is within ~12 % of Monte Carlo for |μ| ≤ 4 and
     any s (experiments/check_uncertainty.py compares both approximations on the actor).
     Covariance: the first-order covariance K = J̄ Σ J̄ᵀ at p̄ supplies the correlations; it is
-    rescaled to the variances above, cov = D K D with D = diag(√(var_i / K_ii)) (PSD).
+    rescaled to the variances above, D K D with D = diag(√(var_i / K_ii)), and its
+    off-diagonals then corrected by the least change that makes every row sum to zero
+    (``_zero_sum_offdiag``; the variances are kept).
 
     Args:
       logit_mean: [..., n]. logit_cov: [..., n, n], or [..., n] read as a diagonal.
@@ -393,7 +395,33 @@ def softmax_mean_field(logit_mean, logit_cov):
     ratio = jnp.where(usable, var / jnp.where(usable, k_diag, 1.0), 1.0)
     root_ratio = jnp.sqrt(jnp.maximum(ratio, 1e-12))
     cov = k * root_ratio[..., :, None] * root_ratio[..., None, :]
-    return p, cov * (1.0 - eye) + var[..., :, None] * eye
+    return p, _zero_sum_offdiag(cov * (1.0 - eye), var)
+
+
+def _zero_sum_offdiag(off, var):
+    """A covariance with diagonal ``var`` whose rows sum to zero, as any softmax's do.
+
+    The per-class variances come from separate log-odds, so the rescaled first-order
+    off-diagonals ``off`` (zero diagonal) do not exactly cancel them row by row. The smallest
+    (Frobenius) symmetric zero-diagonal correction Δ with (off + Δ)·1 = −var is
+    Δ_ij = a_i + a_j (i ≠ j), a_i = (r_i − S)/(n − 2), S = Σr/(2n − 2), r = −var − off·1
+    (n = 2: Δ_12 = r_1 = r_2). The diagonal (what every metric reads) is unchanged. For n = 3
+    the zero-sum matrix with a given diagonal is unique; it is PSD iff every σ_i ≤ σ_j + σ_k.
+
+    Args: off [..., n, n] (zero diagonal), var [..., n]. Returns cov [..., n, n].
+    """
+    n = var.shape[-1]
+    eye = jnp.eye(n, dtype=var.dtype)
+    r = -var - jnp.sum(off, axis=-1)
+    if n == 1:
+        return var[..., :, None] * eye
+    if n == 2:
+        a = 0.5 * r
+    else:
+        s = jnp.sum(r, axis=-1, keepdims=True) / (2.0 * n - 2.0)
+        a = (r - s) / (n - 2.0)
+    delta = (a[..., :, None] + a[..., None, :]) * (1.0 - eye)
+    return off + delta + var[..., :, None] * eye
 
 
 SOFTMAX_MOMENTS = {"taylor": softmax, "mean_field": softmax_mean_field}
