@@ -580,7 +580,7 @@ def test_cli_writes_every_output():
         for c in ev.CSV_COLUMNS[3:]:
             if c in ev.TEXT_COLUMNS:
                 continue
-            if c == "noise_detection_auroc" and r["model"] != "bayes":
+            if c.startswith("noise_detection_auroc") and r["model"] != "bayes":
                 assert r[c] == ""  # no predictive variance: no detection score
                 continue
             v = float(r[c])  # the map columns too: the empty world maps by default
@@ -741,3 +741,31 @@ def test_figures_render_and_leave_out_empty_panels(toy_results, tmp_path):
     assert not (tmp_path / "v.png").exists()
     # DET has no predictive variance: only Bayes is drawn in the variance panels
     assert figures._panel_models(rows, "gaussian", "action_variance", True) == ["bayes"]
+
+
+def _with_steps(res, noisy, clean, name="var_steps"):
+    """res with per-step scores noisy / clean [E, T] for `name` (and clean_`name`)."""
+    return dataclasses.replace(res, **{name: np.asarray(noisy, float),
+                                       f"clean_{name}": np.asarray(clean, float)})
+
+
+def test_paired_detection_auroc_on_constructed_cases():
+    """Hand cases: a variance that rises on every noisy state gives paired AUROC 1 even when
+    the spread between states swamps the rise (pooled ≈ 0.5); an unchanged one gives 0.5;
+    NaN (unscored) steps are dropped pairwise. The entropy score gives DET a number."""
+    rng = np.random.default_rng(0)
+    clean = rng.lognormal(0.0, 3.0, (8, 50))  # states differ by orders of magnitude
+    clean[:, 40:] = np.nan  # unscored steps
+    base = np.linspace(10, 20, 8)
+    clean_res = _fake("bayes", "gaussian", 0.0, base)
+    rise = _with_steps(_fake("bayes", "gaussian", 0.5, base), clean * 1.05, clean)
+    same = _with_steps(_fake("bayes", "gaussian", 1.0, base), clean, clean)
+    det = _with_steps(_with_steps(_fake("det", "gaussian", 0.5, base), clean, clean),
+                      clean + 1.0, clean, "ent_steps")
+    rows = ev.summarise([clean_res, _fake("det", "gaussian", 0.0, base), rise, same, det])
+    r = _row(rows, "bayes", "gaussian", 0.5)
+    assert r["noise_detection_auroc"] == 1.0
+    assert abs(r["noise_detection_auroc_pooled"] - 0.5) < 0.05
+    assert _row(rows, "bayes", "gaussian", 1.0)["noise_detection_auroc"] == 0.5
+    d = _row(rows, "det", "gaussian", 0.5)
+    assert d["noise_detection_auroc"] is None and d["entropy_detection_auroc"] == 1.0

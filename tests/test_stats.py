@@ -62,3 +62,12 @@ def test_auroc_against_brute_force_pairs():
         assert stats.auroc(pos, neg) == pytest.approx(brute, abs=1e-12)
     assert stats.auroc([1.0, 1.0], [1.0]) == 0.5
     assert stats.auroc([2.0, 3.0], [0.0, 1.0]) == 1.0 and stats.auroc([0.0], [1.0]) == 0.0
+
+
+def test_paired_auroc_counts_each_pair_once():
+    # hand-counted: differences +1, 0, -2, +3 -> (2 + 0.5) / 4; NaN pairs dropped
+    assert stats.paired_auroc([2, 1, 0, 4, np.nan], [1, 1, 2, 1, 0]) == pytest.approx(0.625)
+    assert stats.paired_auroc([1.0, 2.0], [1.0, 2.0]) == 0.5
+    assert math.isnan(stats.paired_auroc([np.nan], [1.0]))
+    with pytest.raises(ValueError, match="not paired"):
+        stats.paired_auroc([1.0, 2.0], [1.0])

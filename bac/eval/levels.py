@@ -63,6 +63,8 @@ class LevelResult:
     prob_shift_sum: np.ndarray | None = None  # [E] summed clean-vs-perturbed TV distance
     var_steps: np.ndarray | None = None  # [E, T] chosen-action variance per step, NaN: unscored
     clean_var_steps: np.ndarray | None = None  # [E, T] the same on the clean images
+    ent_steps: np.ndarray | None = None  # [E, T] entropy of the mean probabilities, NaN: unscored
+    clean_ent_steps: np.ndarray | None = None  # [E, T] the same on the clean images
     train_seed: int = 0  # index of the training run (seed directory) the model came from
     level_space: str = "normalised"  # units of `level`: "metres" or "normalised"
     # env 0 of eval seed 0, its first episode step by step (see Recording): pose [n, 3],
@@ -156,7 +158,7 @@ def _level_result(out: EpisodeStats, i: int, n_seeds: int, model: str, perturbat
         if f in ("first_frame", "recording") or x is None:
             continue
         x = x[sl]
-        per[f] = x.reshape(-1, x.shape[-1]) if f.endswith("var_steps") else x.reshape(-1)
+        per[f] = x.reshape(-1, x.shape[-1]) if f.endswith("_steps") else x.reshape(-1)
     frame = out.first_frame[i * n_seeds, 0, :, :, 0]
     rec = None
     if out.recording is not None:  # eval seed 0's first env: group i * n_seeds

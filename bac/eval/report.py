@@ -42,6 +42,9 @@ CSV_COLUMNS = (
     "action_change_rate",
     "prob_shift",
     "noise_detection_auroc",
+    "noise_detection_auroc_pooled",
+    "entropy_detection_auroc",
+    "entropy_detection_auroc_pooled",
     "explored_fraction",
     "map_accuracy",
 )
@@ -85,7 +88,8 @@ MD_COLUMNS = ("model", "perturbation", "level", "level_space", "mean_reward", "c
               "episode_ci95", "drop", "drop_ci95", "collision_rate", "episode_length",
               "truncated_rate", "snr_db", "action_variance", "action_variance_median",
               "action_variance_p90", "override_rate", "action_change_rate", "prob_shift",
-              "noise_detection_auroc", *MAP_COLUMNS)
+              "noise_detection_auroc", "noise_detection_auroc_pooled", "entropy_detection_auroc",
+              *MAP_COLUMNS)
 
 
 def _md_cell(x: Any) -> str:
@@ -153,10 +157,13 @@ def write_markdown(
         "action_change_rate: fraction of scored steps whose greedy action (argmax of the mean "
         "probabilities) on the perturbed image differs from that on the clean image of the "
         "same state, both computed in the same step. prob_shift: mean total-variation distance "
-        "between the clean and perturbed action probabilities. noise_detection_auroc: AUROC "
-        "(ties count 1/2) of the chosen action's predicted variance separating perturbed from "
-        "clean images of the same states, over all scored steps of a level (mean over "
-        "training seeds; — for DET and constant, which predict no variance). "
+        "between the clean and perturbed action probabilities. noise_detection_auroc: paired "
+        "AUROC of the chosen action's predicted variance, each state against itself: "
+        "P(perturbed > clean) + P(tie)/2 over the scored steps of a level (mean over training "
+        "seeds; — for DET and constant, which predict no variance; 0.5 = no detection). "
+        "noise_detection_auroc_pooled: the unpaired AUROC of all perturbed vs all clean steps "
+        "(the spread between states enters it). entropy_detection_auroc / _pooled: the same "
+        "for the entropy of the mean action probabilities (every model has one). "
         "action_variance_median / _p90: quantiles of the chosen action's per-step variance. "
         "constant: the best single fixed action on clean images in the same episodes. "
         "truncated_rate counts the env's own max_steps truncations and the evaluator's cap. "

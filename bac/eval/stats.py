@@ -182,3 +182,19 @@ def auroc(positive: np.ndarray, negative: np.ndarray) -> float:
     mid_rank = np.cumsum(counts) - 0.5 * (counts - 1)  # 1-based mid-rank of each value
     rank_sum = float(mid_rank[inverse[: pos.size]].sum())
     return (rank_sum - pos.size * (pos.size + 1) / 2.0) / (pos.size * neg.size)
+
+
+def paired_auroc(positive: np.ndarray, negative: np.ndarray) -> float:
+    """Paired AUROC: P(s_pos > s_neg) + P(s_pos = s_neg) / 2 over the matched pairs
+    (positive[i], negative[i]) only, i.e. the AUROC of the differences against 0 (the
+    sign-test statistic). Each state is compared with itself, so the spread between states
+    does not enter. Pairs where either value is NaN are dropped; NaN when none is left."""
+    pos = np.asarray(positive, np.float64).ravel()
+    neg = np.asarray(negative, np.float64).ravel()
+    if pos.shape != neg.shape:
+        raise ValueError(f"paired_auroc: {pos.shape} values vs {neg.shape}: not paired")
+    ok = ~(np.isnan(pos) | np.isnan(neg))
+    if not ok.any():
+        return float("nan")
+    d = pos[ok] - neg[ok]
+    return float(np.mean(d > 0) + 0.5 * np.mean(d == 0))

@@ -64,6 +64,8 @@ class StepOut(NamedTuple):
     clean_var: jax.Array  # [B] the same on the clean image (its own chosen action)
     changed: jax.Array  # [B] bool, greedy action on the perturbed image != on the clean one
     prob_shift: jax.Array  # [B] total-variation distance of the two action distributions
+    entropy: jax.Array  # [B] entropy (nats) of the mean action probabilities, perturbed image
+    clean_entropy: jax.Array  # [B] the same on the clean image
 
 
 def make_policy_step(
@@ -134,9 +136,16 @@ def make_policy_step(
         changed = jnp.argmax(pm, -1) != jnp.argmax(clean_pm, -1)
         shift = 0.5 * jnp.sum(jnp.abs(pm - clean_pm), -1)
         return StepOut(action.astype(jnp.int32), chosen_variance(pc, action), overridden,
-                       observed, noise, chosen_variance(clean_pc, clean_action), changed, shift)
+                       observed, noise, chosen_variance(clean_pc, clean_action), changed, shift,
+                       _entropy(pm), _entropy(clean_pm))
 
     return policy_step
+
+
+def _entropy(probs: jax.Array) -> jax.Array:
+    """Entropy (nats) of each row of probs [B, A] (0 log 0 = 0)."""
+    p = jnp.clip(probs, 0.0, 1.0)
+    return -jnp.sum(jnp.where(p > 0, p * jnp.log(jnp.where(p > 0, p, 1.0)), 0.0), axis=-1)
 
 
 def _group_policy(policy_step: Callable, batch_stats: str) -> Callable:
@@ -181,6 +190,8 @@ class EpisodeStats(NamedTuple):
     prob_shift_sum: jax.Array  # sum over its steps of the clean-vs-perturbed TV distance
     var_steps: jax.Array  # [G, M, max_steps] chosen-action variance per step (NaN: unscored)
     clean_var_steps: jax.Array  # [G, M, max_steps] the same on the clean image
+    ent_steps: jax.Array  # [G, M, max_steps] entropy of the mean probabilities per step (NaN)
+    clean_ent_steps: jax.Array  # [G, M, max_steps] the same on the clean image
     explored_fraction: jax.Array | None = None
     map_accuracy: jax.Array | None = None
     recording: Any = None  # a Recording of env 0 of each group ([G, ...]), None: no poses
@@ -303,7 +314,8 @@ def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
         zm = zf if _has_map(env_step, state, shape) else None
         trace = jnp.full((*shape, settings.max_steps), jnp.nan, jnp.float32)
         acc0 = EpisodeStats(zf, zi, zb, zb, zf, zi, zf, zf, jnp.zeros_like(obs), zi, zf,
-                            trace, trace, zm, zm, _recording0(state, obs, settings.max_steps))
+                            trace, trace, trace, trace, zm, zm,
+                            _recording0(state, obs, settings.max_steps))
         init = (jnp.int32(0), state, obs, jnp.ones(shape, bool), acc0)
 
         def cond(carry):
@@ -340,6 +352,8 @@ def make_evaluator(env: Any, model: Model, settings: EvalSettings) -> Callable:
                 acc.prob_shift_sum + live * out.prob_shift,
                 acc.var_steps.at[:, :, t].set(jnp.where(alive, out.action_var, nan)),
                 acc.clean_var_steps.at[:, :, t].set(jnp.where(alive, out.clean_var, nan)),
+                acc.ent_steps.at[:, :, t].set(jnp.where(alive, out.entropy, nan)),
+                acc.clean_ent_steps.at[:, :, t].set(jnp.where(alive, out.clean_entropy, nan)),
                 # info at a done step describes the step just ended (before auto-reset)
                 _end_value(acc.explored_fraction, info, "explored_fraction", alive),
                 _end_value(acc.map_accuracy, info, "map_accuracy", alive),

@@ -62,14 +62,30 @@ def _per_step(runs: Sequence[LevelResult], name: str) -> np.ndarray:
     return x[~np.isnan(x)]
 
 
-def _detection_auroc(runs: Sequence[LevelResult]) -> float | None:
-    """Mean over training seeds of the AUROC of the chosen action's variance, perturbed
-    (positive) vs clean (negative) images of the same states; None for a model without a
-    predictive variance (det, constant) or without per-step data."""
-    if runs[0].model in ("det", "constant") or runs[0].var_steps is None:
+def _paired_steps(runs: Sequence[LevelResult], name: str) -> tuple[np.ndarray, np.ndarray]:
+    """(perturbed, clean) per-step values [n] of `name` / `clean_name` over runs, kept where
+    both are scored (the same states, step by step)."""
+    a = np.concatenate([getattr(r, name).reshape(-1) for r in runs]).astype(np.float64)
+    b = np.concatenate([getattr(r, f"clean_{name}").reshape(-1) for r in runs]).astype(
+        np.float64)
+    ok = ~(np.isnan(a) | np.isnan(b))
+    return a[ok], b[ok]
+
+
+def _detection_auroc(runs: Sequence[LevelResult], name: str = "var_steps",
+                     paired: bool = True) -> float | None:
+    """Mean over training seeds of the AUROC of a per-step score (`name`: "var_steps", the
+    chosen action's variance, or "ent_steps", the entropy of the mean probabilities) telling
+    perturbed from clean images of the same states. paired (the default): every state is
+    compared with itself, P(perturbed > clean) + P(tie)/2 (``stats.paired_auroc``); else the
+    pooled AUROC over all perturbed vs all clean steps. None where the model has no such score
+    (variance: det and constant predict none) or no per-step data."""
+    if name == "var_steps" and runs[0].model in ("det", "constant"):
         return None
-    vals = [stats.auroc(_per_step([r], "var_steps"), _per_step([r], "clean_var_steps"))
-            for r in runs]
+    if getattr(runs[0], name) is None or getattr(runs[0], f"clean_{name}") is None:
+        return None
+    score = stats.paired_auroc if paired else stats.auroc
+    vals = [score(*_paired_steps([r], name)) for r in runs]
     vals = [v for v in vals if not math.isnan(v)]
     return float(np.mean(vals)) if vals else None
 
@@ -93,8 +109,9 @@ def summarise(results: Sequence[LevelResult]) -> list[dict]:
     snr_db from the summed squares of the clean observations and of the applied perturbation
     over all scored steps (normalised units). action_variance, override_rate,
     action_change_rate and prob_shift are per-step means; action_variance_median / _p90 the
-    quantiles of the chosen action's per-step variance; noise_detection_auroc see
-    _detection_auroc. explored_fraction / map_accuracy: means over episodes; None without a map.
+    quantiles of the chosen action's per-step variance; noise_detection_auroc (paired) /
+    _pooled and entropy_detection_auroc / _pooled see _detection_auroc. explored_fraction /
+    map_accuracy: means over episodes; None without a map.
     """
     clean = _clean_of(results)
     rows = []
@@ -142,6 +159,10 @@ def summarise(results: Sequence[LevelResult]) -> list[dict]:
                 "action_change_rate": _rate(runs, "change_count"),
                 "prob_shift": _rate(runs, "prob_shift_sum"),
                 "noise_detection_auroc": _detection_auroc(runs),
+                "noise_detection_auroc_pooled": _detection_auroc(runs, paired=False),
+                "entropy_detection_auroc": _detection_auroc(runs, "ent_steps"),
+                "entropy_detection_auroc_pooled": _detection_auroc(runs, "ent_steps",
+                                                                   paired=False),
                 **{c: _mean_or_none(_cat(runs, c)) for c in MAP_COLUMNS},
             }
         )
