@@ -53,7 +53,8 @@ def build_networks(cfg: Config):
     a = cfg.agent
     speed = {"compute_dtype": a.compute_dtype, "fuse": a.conv_fusion}  # bound here, once
     opts = {"batch_norm": a.actor_batch_norm, "mean_std": a.actor_init_std,
-            "rho_init": a.actor_rho_init, "softmax": a.softmax_moments, **speed}
+            "rho_init": a.actor_rho_init, "softmax": a.softmax_moments,
+            "input_noise_var": a.input_noise_var, **speed}
     if a.actor_channels:
         opts["channels"] = a.actor_channels
     try:

@@ -88,6 +88,9 @@ class AgentConfig:
     rho_learning_rate: float = _spec(0.0, lo=0.0, hi=1.0,
                                      doc="Adam step size of the Bayes actor's rho (posterior "
                                      "variances); 0 = agent.learning_rate")
+    input_noise_var: float = _spec(0.0, lo=0.0, doc="known variance of every actor input "
+                                   "pixel (normalised units²), propagated from the first conv "
+                                   "on (its output variance gains Σ w²·var); 0 = exact image")
     action_mode: str = _spec("sample", choices=("sample", "greedy"),
                              doc="action selection during training")
     uncertainty_override: bool = _spec(False, doc="authors' least-uncertain-action override")
@@ -154,6 +157,17 @@ class EvalConfig:
         "probabilities; true (the authors' code): greedy, and where the greedy action's variance "
         "exceeds the agent's agent.override_threshold while the least-uncertain action's is "
         "below it, that action instead")
+    uncertainty_moments: str = _spec(
+        "mean_field", choices=("mean_field", "mc", "taylor"),
+        doc="moments behind every uncertainty number of the evaluation (action_variance*, the "
+        "detection AUROCs, the override): mean_field (bounded, gaussian.softmax_mean_field), "
+        "mc (eval.mc_samples weight samples, batch norm frozen at the mean pass) or taylor (the "
+        "paper's first order, unbounded); acting uses the actor's own mean probabilities")
+    mc_samples: int = _spec(32, lo=2, hi=4096, doc="weight samples per step, "
+                            "uncertainty_moments = mc")
+    propagate_noise: bool = _spec(False, doc="Gaussian levels: give the actor the level's "
+                                  "noise variance (sigma / max_depth)² as a known input "
+                                  "variance (agent.input_noise_var's path)")
     levels_per_batch: int = _spec(0, lo=0, doc="noise levels per vmapped batch; 0 = all")
     ma_window: int = _spec(20, lo=1, doc="moving-average window (episodes) for Fig. 3")
     fig3_sigma: float = _spec(0.5, lo=0.0, doc="noise sigma of the noisy Fig. 3 curve")

@@ -151,6 +151,9 @@ def test_run_directory_contents():
               "cumulative_reward", "actor_loss", "critic_loss", "nll", "kl", "action_variance",
               "steps_per_second", "reward_forward"):
         assert c in cols or (c == "reward_forward" and any(x.startswith("reward_") for x in cols))
+    if config.load(run / "config.toml").agent.kind == "bayes":  # the posterior's movement
+        assert {"sigma2_conv1_median", "sigma2_fc_p10", "sigma2_fc_p90",
+                "rho_step_abs_mean"} <= set(cols)
     rows = (run / "metrics.csv").read_text().splitlines()[1:]
     assert len(rows) == config.load(run / "config.toml").num_updates
     agent = bac.load(run)

@@ -176,9 +176,12 @@ def expand_run_dirs(flag: str, paths: Sequence[str] | str) -> list[Path]:
     return out
 
 
-def load_model(flag: str, run_dir: Path, override: bool = False) -> tuple[Model, Any]:
+def load_model(flag: str, run_dir: Path, override: bool = False, moments: str = "mean_field",
+               mc_samples: int = 32) -> tuple[Model, Any]:
     """(Model, agent) from a run directory; the actor must be of kind `flag` (bayes / det).
-    override: eval.uncertainty_override (the authors' least-uncertain-action rule)."""
+    override: eval.uncertainty_override (the authors' least-uncertain-action rule); moments,
+    mc_samples: eval.uncertainty_moments / eval.mc_samples (``bac.eval.moments``): the
+    covariance every uncertainty number reads. Attacks differentiate the actor's own moments."""
     import bac
 
     try:
@@ -189,7 +192,10 @@ def load_model(flag: str, run_dir: Path, override: bool = False) -> tuple[Model,
     if kind != flag:
         raise UserError(f"--{flag} {run_dir}: holds a {kind!r} actor, expected {flag!r}")
     select = _eval_select(agent, override)
-    return Model(flag, _eval_apply(agent.actor), agent.actor_params, select), agent
+    from bac.eval.moments import make_eval_apply
+
+    return Model(flag, make_eval_apply(agent.actor, moments, mc_samples), agent.actor_params,
+                 select, attack_apply=_eval_apply(agent.actor)), agent
 
 
 def _eval_apply(actor) -> Callable:
@@ -247,7 +253,9 @@ def run(args) -> int:
                     print(f"bac: {'error: ' if e.status == 2 else ''}{e}", file=sys.stderr)
                     return e.status
                 dirs = {k: expand_run_dirs(k, [str(d)]) for k, d in trained.items()}
-            loaded = {k: [load_model(k, d, settings.uncertainty_override) for d in ds]
+            loaded = {k: [load_model(k, d, settings.uncertainty_override,
+                                     settings.uncertainty_moments, settings.mc_samples)
+                          for d in ds]
                       for k, ds in dirs.items()}
     except UserError as e:
         print(f"bac: error: {e}", file=sys.stderr)

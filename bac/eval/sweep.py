@@ -43,14 +43,18 @@ from bac.rl.policy import chosen_variance
 class Model(NamedTuple):
     """What the evaluator needs from an agent.
 
-    apply(params, obs [B, H, W, C]) -> (probs_mean [B, A], probs_cov [B, A, A]), eval mode.
+    apply(params, obs [B, H, W, C]) -> (probs_mean [B, A], probs_cov [B, A, A]), eval mode;
+    with eval.propagate_noise it is also called with ``input_var=[B]`` (the level's known
+    pixel variance, normalised units²). probs_cov is what every uncertainty number reads.
     select(key, probs_mean, probs_cov) -> (action [B] int32, overridden [B] bool).
+    attack_apply: the same signature, the moments the attacks differentiate (None: apply).
     """
 
     name: str
     apply: Callable
     params: Any
     select: Callable
+    attack_apply: Callable | None = None
 
 
 class StepOut(NamedTuple):
@@ -85,14 +89,24 @@ def make_policy_step(
         raise UserError("eval.noise_space = 'metres' needs an env with max_depth (metres); "
                           "use eval.noise_space = 'normalised'")
 
-    def select(params, key, obs):
-        pm, pc = model.apply(params, obs)
+    def select(params, key, obs, input_var=None):
+        pm, pc = (model.apply(params, obs) if input_var is None
+                  else model.apply(params, obs, input_var=input_var))
         action, overridden = model.select(key, pm, pc)
         return action, overridden, pm, pc
 
+    attack_apply = model.attack_apply or model.apply
+
+    def known_var(kind, level):
+        """[B] the perturbed image's known pixel variance (normalised units²), or None."""
+        if not settings.propagate_noise:
+            return None
+        sigma = level / max_depth if settings.noise_space == "metres" else level
+        return jnp.where(kind == 0, jnp.square(sigma), 0.0).astype(jnp.float32)
+
     def attack_loss_fn(params, action):
         def loss_fn(x):
-            pm, pc = model.apply(params, x)
+            pm, pc = attack_apply(params, x)
             return perturb.action_loss(pm, pc, action, settings.attack_loss)
 
         return loss_fn
@@ -126,7 +140,7 @@ def make_policy_step(
             branch, (gaussian_branch, attack_branch), params, kind, noise_key, clean_action,
             obs, level
         )
-        action, overridden, pm, pc = select(params, sel_key, observed)
+        action, overridden, pm, pc = select(params, sel_key, observed, known_var(kind, level))
         # An unperturbed batch (sigma = 0, eps = 0) is the clean batch: reuse its outputs so
         # the two forward passes' float rounding (fused differently by XLA) cannot differ.
         same = jnp.all(observed == obs)

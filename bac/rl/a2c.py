@@ -275,9 +275,44 @@ class Losses(NamedTuple):
     critic_grads: Any
 
 
+def _named_layers(params, prefix=""):
+    """[(name, Bayes layer)] of a params tree, names joined by "_" (sorted keys)."""
+    if variational.is_layer(params):
+        return [(prefix, params)]
+    if not isinstance(params, dict):
+        return []
+    return [pair for k in sorted(params)
+            for pair in _named_layers(params[k], f"{prefix}_{k}" if prefix else k)]
+
+
+def posterior_metrics(old_params, new_params, prefix: str) -> dict:
+    """How the posterior moves: per Bayes layer the 10th / 50th / 90th percentile of its
+    σ² = softplus(ρ) values (one per kernel, or per weight) after the update, and the mean
+    |Δρ| of the update over every ρ of the tree. {} for a tree without Bayes layers (DET).
+    Cheap: ρ has at most one value per weight, and per kernel (the default) ≤ 128 per layer."""
+    named = _named_layers(new_params)
+    if not named:
+        return {}
+    out = {}
+    for name, lay in named:
+        q = jnp.quantile(variational.variance(lay).reshape(-1), jnp.array([0.1, 0.5, 0.9]))
+        out[f"{prefix}sigma2_{name}_p10"] = q[0]
+        out[f"{prefix}sigma2_{name}_median"] = q[1]
+        out[f"{prefix}sigma2_{name}_p90"] = q[2]
+    steps = [jnp.abs(n["rho"] - o["rho"]).reshape(-1)
+             for (_, n), o in zip(named, variational.layers(old_params), strict=True)]
+    out[f"{prefix}rho_step_abs_mean"] = jnp.mean(jnp.concatenate(steps))
+    return out
+
+
 def update_metrics(steps_per_update: int, new: TrainState, traj: rollout.Transition,
-                   out: Losses) -> dict:
-    """{name: float32 scalar} logged per update (metrics.csv columns)."""
+                   out: Losses, old: TrainState | None = None) -> dict:
+    """{name: float32 scalar} logged per update (metrics.csv columns).
+
+    With ``old`` (the state before the update) and Bayesian networks, also the posterior's
+    movement (``posterior_metrics``): actor columns ``sigma2_<layer>_{p10,median,p90}`` and
+    ``rho_step_abs_mean``, the critic's prefixed ``critic_``; "kl" is the actor's KL (nats).
+    """
     stats, aux = new.stats, out.actor_aux
     metrics = {
         "update": new.update.astype(jnp.float32),
@@ -300,6 +335,9 @@ def update_metrics(steps_per_update: int, new: TrainState, traj: rollout.Transit
     }
     for name, term in traj.reward_terms.items():
         metrics[f"reward_{name}"] = jnp.mean(term)
+    if old is not None:
+        metrics.update(posterior_metrics(old.actor_params, new.actor_params, ""))
+        metrics.update(posterior_metrics(old.critic_params, new.critic_params, "critic_"))
     return metrics
 
 
@@ -353,7 +391,7 @@ def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx, bootstrap=
                          actor_opt=actor_opt, critic_opt=critic_opt, env_state=env_state,
                          obs=obs, key=key, update=ts.update + 1, stats=stats)
         out = Losses(a_loss, c_loss, aux, kl_coef, values, adv, a_grads, c_grads)
-        return new, update_metrics(cfg.steps_per_update, new, traj, out), \
+        return new, update_metrics(cfg.steps_per_update, new, traj, out, ts), \
             rollout.trace(env, traj, env_state)
 
     return update

@@ -73,6 +73,7 @@ class ActorConfig:
     fuse: str = "none"  # mean and W̄² variance convs: "none" | "grouped" | "block" (linear.py)
     softmax: str = "taylor"  # moments of the softmax: a key of gaussian.SOFTMAX_MOMENTS
     compute_dtype: str = "float32"  # conv / dense operands: "float32" | "bfloat16"
+    input_noise_var: float = 0.0  # known variance of every input pixel (normalised units²)
     obs_shape: tuple[int, int, int] = OBS_SHAPE
 
 
@@ -199,7 +200,7 @@ def _weights(layer):
 
 
 def actor_forward(cfg: ActorConfig, params, obs, *, key=None, train=False, bn_stats=None,
-                  return_bn_stats=False):
+                  return_bn_stats=False, return_logits=False, input_var=None):
     """Actor forward pass (the function behind ``Network.apply``); one path for both kinds,
     the parameters say which (deterministic weights carry no variance).
 
@@ -209,14 +210,21 @@ def actor_forward(cfg: ActorConfig, params, obs, *, key=None, train=False, bn_st
       bn_stats: optional list of per-conv (μ_b, σ_b²) to use instead of batch statistics
         (e.g. to freeze them when comparing against Monte Carlo over sampled weights).
       return_bn_stats: also return the list of batch statistics used.
+      return_logits: return the logits' moments (mean [B, A], cov [B, A, A]; zero cov for
+        deterministic parameters) instead of the probabilities' (any softmax moments can then
+        be taken of them: ``gaussian.SOFTMAX_MOMENTS``).
+      input_var: optional variance of the observation itself (normalised units², a scalar or
+        [B, 32, 32, 1]): a known sensor-noise variance, propagated through every layer from
+        the first conv on (None: the image is exact). Overrides ``cfg.input_noise_var``.
     Returns:
       (probs_mean [B, A], probs_cov [B, A, A]) [, bn_stats]; the covariance is zero for
-      deterministic parameters.
+      deterministic parameters without input variance.
     """
     _check_obs(obs, cfg)
     keys = _layer_keys(key, train, len(cfg.convs))
     cd = COMPUTE_DTYPES[cfg.compute_dtype]
-    m, v = obs.astype(_weights(params["conv1"])[0].dtype), None
+    m = obs.astype(_weights(params["conv1"])[0].dtype)
+    v = _input_variance(cfg.input_noise_var if input_var is None else input_var, m)
     used = []
     for i, s in enumerate(cfg.convs):
         w_mean, w_var = _weights(params[f"conv{i + 1}"])
@@ -233,14 +241,34 @@ def actor_forward(cfg: ActorConfig, params, obs, *, key=None, train=False, bn_st
             m, v = gaussian.dropout(keys[i], m, v, s.dropout)
     m = m.reshape(m.shape[0], -1)
     w_mean, w_var = _weights(params["fc"])
-    if w_var is None:  # deterministic: a plain softmax, zero covariance
-        p = jax.nn.softmax(linear.matmul(m, w_mean, cd), axis=-1)
-        out = (p, jnp.zeros(p.shape + p.shape[-1:], p.dtype))
+    if w_var is None and v is None:  # deterministic: a plain softmax, zero covariance
+        logit_m = linear.matmul(m, w_mean, cd)
+        if return_logits:
+            out = (logit_m, jnp.zeros(logit_m.shape + logit_m.shape[-1:], logit_m.dtype))
+        else:
+            p = jax.nn.softmax(logit_m, axis=-1)
+            out = (p, jnp.zeros(p.shape + p.shape[-1:], p.dtype))
     else:
+        if w_var is None:  # deterministic weights, uncertain input: no weight variance
+            w_var = jnp.zeros(w_mean.shape[-1:], w_mean.dtype)
         logit_m, logit_cov = gaussian.dense_cov(m, v.reshape(v.shape[0], -1), w_mean, w_var,
                                                 compute_dtype=cd)
-        out = gaussian.SOFTMAX_MOMENTS[cfg.softmax](logit_m, logit_cov)
+        out = ((logit_m, logit_cov) if return_logits
+               else gaussian.SOFTMAX_MOMENTS[cfg.softmax](logit_m, logit_cov))
     return (*out, used) if return_bn_stats else out
+
+
+def _input_variance(input_var, obs):
+    """The observation's variance as an array broadcast to obs [B, H, W, C], or None (exact).
+
+    The first conv then adds Σ_g M_k² v_g (+ v_k v_g with Bayes weights) to its output
+    variance (``gaussian.conv2d``); for a per-pixel constant v that is v·Σ M_k² per output.
+    """
+    if input_var is None:
+        return None
+    if isinstance(input_var, int | float) and input_var == 0:
+        return None
+    return jnp.broadcast_to(jnp.asarray(input_var, obs.dtype), obs.shape)
 
 
 def make_actor(kind="bayes", layout="authors", **opts) -> Network:
@@ -254,7 +282,8 @@ def make_actor(kind="bayes", layout="authors", **opts) -> Network:
         ("taylor": the paper's first-order moments; "mean_field": bounded variances,
         ``gaussian.softmax_mean_field``), compute_dtype ("float32" | "bfloat16": the operands
         of every conv and dense product; variances, softmax and parameters stay float32),
-        num_actions), plus ``channels`` (per-conv widths, e.g. narrower for tests).
+        num_actions, input_noise_var: a known per-pixel variance of the observation propagated
+        from the first conv on, ``actor_forward``), plus ``channels`` (per-conv widths).
     """
     if kind not in ("bayes", "det"):
         raise ValueError(f"kind: must be 'bayes' or 'det', got {kind!r}")
