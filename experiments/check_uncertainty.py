@@ -13,6 +13,17 @@ network the posterior actually defines). Levels are posterior variances σ² (ρ
 "authors" means ρ = −6.9 (σ² ≈ 1e-3). ``--softmax`` lists the softmax moment approximations to
 compare against the same Monte Carlo draws: "taylor" (the paper's first order) and "mean_field"
 (``bac.core.gaussian.softmax_mean_field``, variances bounded by p(1 − p)).
+
+On a trained agent (``--run DIR``, a run directory): the observations are real, the first
+``--batch`` starts of the evaluation spawn table (``bac.eval.sweep.make_eval_reset``), clean and
+with the evaluation's Gaussian depth noise at each of ``--sigmas`` metres (one fixed draw per
+level). For Taylor and mean-field it reports the propagated / Monte Carlo variance ratio over
+every state × action (median, p10, p90) and the Spearman rank correlation over the states of
+the greedy action's variance (how well each method orders the states' uncertainty), batch
+norm frozen at the mean pass:
+
+    python experiments/check_uncertainty.py --run experiments/results/pilot-cpu/train-bayes \
+        --samples 2000 --batch 128 --sigmas 0,0.5,1,2
 """
 
 from __future__ import annotations
@@ -30,6 +41,10 @@ from bac.rl import networks
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--run", default=None, help="a trained run directory (real observations)")
+    p.add_argument("--sigmas", default="0,0.5,1,2",
+                   help="--run: Gaussian depth-noise levels in metres (0 = clean)")
+    p.add_argument("--json", default=None, help="--run: also write the summary here (JSON)")
     p.add_argument("--layout", default="authors", choices=("authors", "paper"))
     p.add_argument("--samples", type=int, default=10_000)
     p.add_argument("--batch", type=int, default=16)
@@ -90,10 +105,110 @@ def rel(a, b):
     return np.abs(a - b) / np.maximum(np.abs(b), 1e-12)
 
 
+def spearman(a, b) -> float:
+    """Spearman rank correlation of two 1-D arrays (mid-ranks for ties)."""
+    def ranks(x):
+        _, inv, counts = np.unique(x, return_inverse=True, return_counts=True)
+        return (np.cumsum(counts) - 0.5 * (counts - 1))[inv]
+    ra, rb = ranks(np.asarray(a, np.float64)), ranks(np.asarray(b, np.float64))
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    denom = np.sqrt((ra * ra).sum() * (rb * rb).sum())
+    return float((ra * rb).sum() / denom) if denom > 0 else float("nan")
+
+
+def spawn_observations(env, batch, seed=0):
+    """obs [batch, 32, 32, 1]: the evaluation's starts (its spawn table), one env per key."""
+    from bac.eval.sweep import make_eval_reset
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+    return jax.jit(jax.vmap(make_eval_reset(env)))(keys)[1]
+
+
+def pick_all(a):
+    return np.arange(len(a))
+
+
+def check_run(args) -> list[dict]:
+    """Propagated vs Monte Carlo variances of a trained Bayes actor on real observations."""
+    import bac
+    from bac.errors import UserError
+    from bac.rl import perturb
+
+    try:
+        agent = bac.load(args.run)
+    except UserError as e:
+        raise SystemExit(f"--run: {e}") from None
+    if agent.config.agent.kind != "bayes":
+        raise SystemExit(f"--run {args.run}: holds a {agent.config.agent.kind!r} actor; "
+                         "the check needs a Bayes actor")
+    env = agent.make_env()
+    cfg, params = agent.actor.config, agent.actor_params
+    clean = spawn_observations(env, args.batch, args.seed)
+    rows = []
+    print(f"run={args.run} samples={args.samples} states={args.batch} "
+          f"device={jax.devices()[0].platform}")
+    print(f"{'sigma m':>7} {'method':>10} | {'prop/MC med':>11} {'p10':>9} {'p90':>9} | "
+          f"{'Spearman':>8} | {'var prop med':>12} {'var MC med':>10}")
+    clean_var = {}
+    for i, sigma in enumerate(float(x) for x in args.sigmas.split(",")):
+        obs = clean if sigma == 0 else perturb.gaussian_metres(
+            jax.random.PRNGKey(1000 + i), clean, jnp.float32(sigma), env.max_depth)[0]
+        logit_m, logit_c, stats = networks.actor_forward(cfg, params, obs, return_logits=True,
+                                                         return_bn_stats=True)
+        mc_p, mc_v = monte_carlo(cfg, params, obs, jax.random.PRNGKey(args.seed + 7),
+                                 args.samples, args.chunk, stats)
+        greedy = np.argmax(mc_p, axis=-1)
+        p_act = np.asarray(gaussian.SOFTMAX_MOMENTS[cfg.softmax](logit_m, logit_c)[0])
+        act = np.argmax(p_act, axis=-1)  # the greedy action the evaluation takes
+        print(f"  sigma {sigma:g} m: greedy actions {np.bincount(act, minlength=3).tolist()}, "
+              f"median max p {np.median(p_act.max(-1)):.4f}, "
+              f"median logit var (greedy) "
+              f"{np.median(np.asarray(logit_c)[pick_all(act), act, act]):.3g}")
+        for name in ("taylor", "mean_field"):
+            _, cov = gaussian.SOFTMAX_MOMENTS[name](logit_m, logit_c)
+            var = np.asarray(jnp.diagonal(cov, axis1=1, axis2=2), np.float64)
+            ratio = (var / np.maximum(mc_v, 1e-30)).ravel()
+            pick = np.arange(var.shape[0])
+            row = {"sigma_m": sigma, "method": name,
+                   "ratio_median": float(np.median(ratio)),
+                   "ratio_p10": float(np.quantile(ratio, 0.1)),
+                   "ratio_p90": float(np.quantile(ratio, 0.9)),
+                   "spearman": spearman(var[pick, greedy], mc_v[pick, greedy]),
+                   "var_median": float(np.median(var)), "mc_var_median": float(np.median(mc_v))}
+            row["greedy_var_median"] = float(np.median(var[pick, act]))
+            if sigma == 0:
+                clean_var[name] = var[pick, act]
+            else:  # paired: the same states' clean greedy-action variance
+                row["paired_auroc"] = float(np.mean(var[pick, act] > clean_var[name])
+                                            + 0.5 * np.mean(var[pick, act] == clean_var[name]))
+            rows.append(row)
+            print(f"{sigma:>7g} {name:>10} | {row['ratio_median']:>11.3g} "
+                  f"{row['ratio_p10']:>9.3g} {row['ratio_p90']:>9.3g} | "
+                  f"{row['spearman']:>8.3f} | {row['var_median']:>12.3e} "
+                  f"{row['mc_var_median']:>10.3e}")
+    if "taylor" in clean_var and "mean_field" in clean_var:
+        thr = agent.config.agent.override_threshold
+        q = float(np.mean(clean_var["taylor"] <= thr))
+        mf = float(np.quantile(clean_var["mean_field"], min(q, 1.0)))
+        print(f"override: the Taylor threshold {thr:g} is the {100 * q:.1f}th percentile of the "
+              f"clean greedy-action Taylor variance; that percentile of the mean-field one is "
+              f"{mf:.3g}")
+        rows.append({"override_threshold": thr, "taylor_quantile": q, "mean_field_at": mf})
+    return rows
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.samples % args.chunk:
         raise SystemExit("--samples: must be a multiple of --chunk")
+    if args.run is not None:
+        rows = check_run(args)
+        if args.json:
+            import json
+            from pathlib import Path
+
+            Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
+        return 0
     jax.config.update("jax_enable_x64", False)
     key = jax.random.PRNGKey(args.seed)
     k_obs, k_init, k_mc = jax.random.split(key, 3)

@@ -96,6 +96,27 @@ def _md_cell(x: Any) -> str:
     return x if isinstance(x, str) else "—" if x is None else fmt(x)
 
 
+_MOMENTS_TEXT = {
+    "mean_field": "mean-field softmax moments of the propagated logits (each variance "
+                  "≤ p̄(1 − p̄) ≤ 0.25)",
+    "mc": "Monte Carlo over {n} posterior weight samples per step (batch norm frozen at the "
+          "mean pass)",
+    "taylor": "the first-order (Taylor) softmax moments (unbounded: not a probability's "
+              "variance)",
+}
+
+
+def _moments_sentence(settings) -> str:
+    """Which moments every uncertainty number (action_variance*, AUROCs, override) used."""
+    text = _MOMENTS_TEXT[settings.uncertainty_moments].format(n=settings.mc_samples)
+    noise = (" The Gaussian levels' noise variance (σ / max_depth)² was given to the actor as "
+             "a known input variance (eval.propagate_noise)." if settings.propagate_noise
+             else "")
+    return (f"Uncertainty moments (eval.uncertainty_moments = "
+            f"{settings.uncertainty_moments}): {text}; the actions use the actor's own mean "
+            f"probabilities.{noise}")
+
+
 def write_markdown(
     rows: Sequence[dict], comparisons: Sequence[dict], settings: EvalSettings, path: Path,
     checks: Sequence[Check] | None = None, notes: Sequence[str] = (),
@@ -152,7 +173,7 @@ def write_markdown(
         f"the action it selects on the clean image (white-box, through the full forward "
         f"pass); PGD: {settings.pgd_steps} steps of {settings.pgd_step_size}·ε"
         f"{', random start' if settings.pgd_random_start else ''}. Batch-norm statistics: "
-        f"{settings.batch_stats}. Action: greedy{override}.",
+        f"{settings.batch_stats}. Action: greedy{override}. {_moments_sentence(settings)}",
         "",
         "action_change_rate: fraction of scored steps whose greedy action (argmax of the mean "
         "probabilities) on the perturbed image differs from that on the clean image of the "
