@@ -39,6 +39,7 @@ CSV_COLUMNS = (
     "override_rate",
     "action_variance_median",
     "action_variance_p90",
+    "clean_variance_median",
     "action_change_rate",
     "prob_shift",
     "noise_detection_auroc",
@@ -87,7 +88,8 @@ def write_episodes_csv(results: Sequence[LevelResult], path: Path) -> None:
 MD_COLUMNS = ("model", "perturbation", "level", "level_space", "mean_reward", "ci95",
               "episode_ci95", "drop", "drop_ci95", "collision_rate", "episode_length",
               "truncated_rate", "snr_db", "action_variance", "action_variance_median",
-              "action_variance_p90", "override_rate", "action_change_rate", "prob_shift",
+              "action_variance_p90", "clean_variance_median", "override_rate",
+              "action_change_rate", "prob_shift",
               "noise_detection_auroc", "noise_detection_auroc_pooled", "entropy_detection_auroc",
               *MAP_COLUMNS)
 
@@ -185,7 +187,9 @@ def write_markdown(
         "noise_detection_auroc_pooled: the unpaired AUROC of all perturbed vs all clean steps "
         "(the spread between states enters it). entropy_detection_auroc / _pooled: the same "
         "for the entropy of the mean action probabilities (every model has one). "
-        "action_variance_median / _p90: quantiles of the chosen action's per-step variance. "
+        "action_variance_median / _p90: quantiles of the chosen action's per-step variance; "
+        "clean_variance_median: the median clean-image variance of the same states (those "
+        "this level's episodes visited). "
         "constant: the best single fixed action on clean images in the same episodes. "
         "truncated_rate counts the env's own max_steps truncations and the evaluator's cap. "
         "explored_fraction and map_accuracy: the env map's values at the end of each "

@@ -109,7 +109,9 @@ def summarise(results: Sequence[LevelResult]) -> list[dict]:
     snr_db from the summed squares of the clean observations and of the applied perturbation
     over all scored steps (normalised units). action_variance, override_rate,
     action_change_rate and prob_shift are per-step means; action_variance_median / _p90 the
-    quantiles of the chosen action's per-step variance; noise_detection_auroc (paired) /
+    quantiles of the chosen action's per-step variance; clean_variance_median: the median
+    of the same steps' clean-image variance (the states this level visited, not the clean
+    level's); noise_detection_auroc (paired) /
     _pooled and entropy_detection_auroc / _pooled see _detection_auroc. explored_fraction /
     map_accuracy: means over episodes; None without a map.
     """
@@ -129,6 +131,7 @@ def summarise(results: Sequence[LevelResult]) -> list[dict]:
             means = [r.episode_return[r.seed_index == s].mean() for s in np.unique(r.seed_index)]
             eval_seed_std.append(float(np.std(means, ddof=1)) if len(means) > 1 else 0.0)
         var = _per_step(runs, "var_steps")
+        clean_var = _per_step(runs, "clean_var_steps")  # the clean images of the same states
         rows.append(
             {
                 "model": model,
@@ -156,6 +159,8 @@ def summarise(results: Sequence[LevelResult]) -> list[dict]:
                 "override_rate": _rate(runs, "override_count"),
                 "action_variance_median": float(np.median(var)) if var.size else None,
                 "action_variance_p90": float(np.quantile(var, 0.9)) if var.size else None,
+                "clean_variance_median": (float(np.median(clean_var)) if clean_var.size
+                                          else None),
                 "action_change_rate": _rate(runs, "change_count"),
                 "prob_shift": _rate(runs, "prob_shift_sum"),
                 "noise_detection_auroc": _detection_auroc(runs),
