@@ -12,6 +12,10 @@ same logit moments by one of:
   image of a state see the same weight samples (common random numbers). A known input
   variance (``eval.propagate_noise``) is not sampled here: weights only;
 - "taylor": the first-order J Σ Jᵀ (unbounded: a "variance" can exceed 1).
+
+The bounded variances are those of each method's own mean (mean-field: ≤ p̄(1 − p̄) for its
+probit-moderated p̄), which for a Taylor-trained actor is not exactly the softmax of the mean
+logits it acts on; every one is ≤ 1/4.
 """
 
 from __future__ import annotations
