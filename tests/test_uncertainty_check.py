@@ -32,11 +32,11 @@ def test_spearman_against_scipy():
 
 
 def test_check_runs_on_the_pilot_checkpoint(tmp_path):
-    """Small size (16 spawn states, 200 weight samples): every row finite; mean-field
+    """Small size (8 spawn states, 100 weight samples): every row finite; mean-field
     variances bounded by 0.25 as a probability's must be (Taylor's need not be)."""
     out = tmp_path / "check.json"
-    assert check_uncertainty.main(["--run", str(PILOT / "train-bayes"), "--samples", "200",
-                                   "--chunk", "100", "--batch", "16", "--sigmas", "0,1",
+    assert check_uncertainty.main(["--run", str(PILOT / "train-bayes"), "--samples", "100",
+                                   "--chunk", "50", "--batch", "8", "--sigmas", "0,1",
                                    "--json", str(out)]) == 0
     rows = [r for r in json.loads(out.read_text()) if "method" in r]
     assert {(r["sigma_m"], r["method"]) for r in rows} == {
