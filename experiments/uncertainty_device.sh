@@ -19,12 +19,12 @@ pack() {
 }
 P=experiments/results/pilot-cpu
 nvidia-smi --query-gpu=name --format=csv,noheader > "$out/card.txt" 2>/dev/null
-$PY experiments/check_uncertainty.py --run $P/train-bayes --samples 4000 --chunk 500 \
+[ -z "${SKIP_CHECK:-}" ] && $PY experiments/check_uncertainty.py --run $P/train-bayes --samples 4000 --chunk 500 \
   --batch 128 --sigmas 0,0.5,1,2,4 --json "$out/check_pilot.json" 2>&1 | grep -v -i warn \
   | tee "$out/check_pilot.txt"
 pack
 levels='eval.gaussian_sigmas=[0.0,0.5,1.0,2.0,4.0]'
-for variant in mean_field taylor mc mean_field-propagate; do
+for variant in ${VARIANTS:-mean_field taylor mc mean_field-propagate}; do
   m=${variant%-propagate}; extra=()
   [ "$variant" != "$m" ] && extra=(--set eval.propagate_noise=true)
   $PY -m bac eval-noise --bayes $P/train-bayes --det $P/train-det --config $P/config.toml \
