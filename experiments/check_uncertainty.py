@@ -29,6 +29,7 @@ norm frozen at the mean pass:
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import jax
@@ -80,22 +81,24 @@ def observations(key, batch):
     return jnp.clip(img, 0.0, 1.0)[..., None]
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _mc_chunk(cfg, params, obs, bn_stats, keys):
+    """Sums of the probabilities and of their squares over the weight samples of ``keys``."""
+    def one(k):
+        w = variational.sample(k, params)
+        return networks.actor_forward(cfg, w, obs, bn_stats=bn_stats)[0]
+
+    probs = jax.lax.map(one, keys)  # sequential: vmap over weights makes grouped convs
+    return probs.sum(0), (probs * probs).sum(0)
+
+
 def monte_carlo(cfg, params, obs, key, samples, chunk, bn_stats):
-    """Mean and variance over weight samples of the action probabilities: ([B, A], [B, A])."""
-
-    @jax.jit
-    def chunk_moments(keys):
-        def one(k):
-            w = variational.sample(k, params)
-            return networks.actor_forward(cfg, w, obs, bn_stats=bn_stats)[0]
-
-        probs = jax.lax.map(one, keys)  # sequential: vmap over weights makes grouped convs
-        return probs.sum(0), (probs * probs).sum(0)
-
+    """Mean and variance over weight samples of the action probabilities: ([B, A], [B, A]).
+    One compilation serves every call with the same shapes (obs is an argument)."""
     keys = jax.random.split(key, samples).reshape(-1, chunk, 2)
     s1 = s2 = 0.0
     for ks in keys:
-        a, b = chunk_moments(ks)
+        a, b = _mc_chunk(cfg, params, obs, bn_stats, ks)
         s1, s2 = s1 + np.asarray(a, np.float64), s2 + np.asarray(b, np.float64)
     mean = s1 / samples
     return mean, (s2 / samples - mean * mean) * samples / (samples - 1)
