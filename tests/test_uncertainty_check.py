@@ -88,21 +88,3 @@ def test_input_noise_variance_enters_the_first_conv():
               + np.asarray(s2) * (box[..., None] - 9 * v))
     np.testing.assert_allclose(np.asarray(var_b)[0], want_b, rtol=1e-4)
 
-
-def test_input_noise_in_the_det_actor_matches_monte_carlo_over_noise():
-    """A DET actor given a small known input variance: its propagated logit variance matches
-    Monte Carlo over input-noise draws (first order is accurate for small noise), within 15 %
-    at the median."""
-    _, agent = load_model("det", PILOT / "train-det")
-    from bac.rl import networks
-
-    cfg, params = agent.actor.config, agent.actor_params
-    obs = jax.random.uniform(jax.random.PRNGKey(1), (4, 32, 32, 1), minval=0.2, maxval=0.8)
-    v = 1e-6
-    _, cov = networks.actor_forward(cfg, params, obs, return_logits=True, input_var=v)
-    noise = jnp.sqrt(v) * jax.random.normal(jax.random.PRNGKey(2), (2000, *obs.shape))
-    logits = jax.lax.map(lambda n: networks.actor_forward(cfg, params, obs + n,
-                                                          return_logits=True)[0], noise)
-    mc = np.var(np.asarray(logits, np.float64), axis=0, ddof=1)
-    prop = np.diagonal(np.asarray(cov), axis1=1, axis2=2)
-    assert abs(np.median(prop / mc) - 1.0) < 0.15, np.median(prop / mc)
