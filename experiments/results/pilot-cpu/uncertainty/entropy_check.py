@@ -1,21 +1,46 @@
-import sys; sys.path.insert(0, "experiments")
-import jax, jax.numpy as jnp, numpy as np, bac
-from check_uncertainty import spawn_observations
+"""Paired AUROC of the entropy of the mean probabilities on the pilot agents: the 64 spawn
+states and noise draws of check_uncertainty.py --run (its keys). Run from the repo root:
+PYTHONPATH=. python experiments/results/pilot-cpu/uncertainty/entropy_check.py"""
+
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import bac
 from bac.rl import perturb
+
+sys.path.insert(0, "experiments")
+from check_uncertainty import spawn_observations  # noqa: E402
+
 P = "experiments/results/pilot-cpu/"
-b, d = bac.load(P + "train-bayes"), bac.load(P + "train-det")
-env = b.make_env()
-clean = spawn_observations(env, 64, 0)
-def ent(p):
-    p = np.clip(np.asarray(p, np.float64), 1e-12, 1); return -(p * np.log(p)).sum(-1)
-for name, ag in (("bayes", b), ("det", d)):
-    p0 = ag.actor.apply(ag.actor_params, clean)[0]
-    e0 = ent(p0)
-    for i, s in enumerate([0, 0.5, 1, 2, 4]):
-        if s == 0: continue
-        obs = perturb.gaussian_metres(jax.random.PRNGKey(1000 + i), clean, jnp.float32(s), env.max_depth)[0]
-        p = ag.actor.apply(ag.actor_params, obs)[0]
-        e = ent(p)
-        print(name, s, "entropy paired AUROC %.3f" % (np.mean(e > e0) + 0.5 * np.mean(e == e0)),
-              "greedy changed %.2f" % np.mean(np.argmax(p, -1) != np.argmax(p0, -1)),
-              "median entropy clean %.3f noisy %.3f" % (np.median(e0), np.median(e)), flush=True)
+
+
+def entropy(p):
+    p = np.clip(np.asarray(p, np.float64), 1e-12, 1.0)
+    return -(p * np.log(p)).sum(-1)
+
+
+def main():
+    agents = {"bayes": bac.load(P + "train-bayes"), "det": bac.load(P + "train-det")}
+    env = agents["bayes"].make_env()
+    clean = spawn_observations(env, 64, 0)
+    for name, ag in agents.items():
+        p0 = ag.actor.apply(ag.actor_params, clean)[0]
+        e0 = entropy(p0)
+        for i, s in enumerate([0, 0.5, 1, 2, 4]):
+            if s == 0:
+                continue
+            obs = perturb.gaussian_metres(jax.random.PRNGKey(1000 + i), clean, jnp.float32(s),
+                                          env.max_depth)[0]
+            p = ag.actor.apply(ag.actor_params, obs)[0]
+            e = entropy(p)
+            auroc = np.mean(e > e0) + 0.5 * np.mean(e == e0)
+            changed = np.mean(np.argmax(p, -1) != np.argmax(p0, -1))
+            print(f"{name} {s} entropy paired AUROC {auroc:.3f} greedy changed {changed:.2f} "
+                  f"median entropy clean {np.median(e0):.3f} noisy {np.median(e):.3f}")
+
+
+if __name__ == "__main__":
+    main()
