@@ -74,3 +74,11 @@ def test_mcnemar_exact_hand_computed():
     assert stats.mcnemar_exact(2, 10) == pytest.approx(158 / 4096, abs=1e-12)
     assert stats.mcnemar_exact(3, 3) == 1.0 and stats.mcnemar_exact(0, 0) == 1.0
     assert stats.binom_cdf(3, 10, 0.3) == pytest.approx(0.6496107184, abs=1e-9)
+
+def test_paired_auroc_counts_each_pair_once():
+    # hand-counted: differences +1, 0, -2, +3 -> (2 + 0.5) / 4; NaN pairs dropped
+    assert stats.paired_auroc([2, 1, 0, 4, np.nan], [1, 1, 2, 1, 0]) == pytest.approx(0.625)
+    assert stats.paired_auroc([1.0, 2.0], [1.0, 2.0]) == 0.5
+    assert math.isnan(stats.paired_auroc([np.nan], [1.0]))
+    with pytest.raises(ValueError, match="not paired"):
+        stats.paired_auroc([1.0, 2.0], [1.0])

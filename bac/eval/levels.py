@@ -67,6 +67,8 @@ class LevelResult:
     # the random-dither control (perturbation "dither", level = the Gaussian sigma it mirrors):
     # the probability with which the greedy action was replaced by a random other action
     dither_rate: float | None = None
+    ent_steps: np.ndarray | None = None  # [E, T] entropy of the mean probabilities, NaN: unscored
+    clean_ent_steps: np.ndarray | None = None  # [E, T] the same on the clean images
     train_seed: int = 0  # index of the training run (seed directory) the model came from
     level_space: str = "normalised"  # units of `level`: "metres" or "normalised"
     # env 0 of eval seed 0, its first episode step by step (see Recording): pose [n, 3],
@@ -177,7 +179,7 @@ def _level_result(out: EpisodeStats, i: int, n_seeds: int, model: str, perturbat
         if f in ("first_frame", "recording") or x is None:
             continue
         x = x[sl]
-        per[f] = (x.reshape(-1, x.shape[-1]) if f.endswith("var_steps") or f == "action_counts"
+        per[f] = (x.reshape(-1, x.shape[-1]) if f.endswith("_steps") or f == "action_counts"
                   else x.reshape(-1))
     frame = out.first_frame[i * n_seeds, 0, :, :, 0]
     rec = None

@@ -40,6 +40,7 @@ CSV_COLUMNS = (
     "override_rate",
     "action_variance_median",
     "action_variance_p90",
+    "clean_variance_median",
     "action_change_rate",
     "prob_shift",
     "noise_detection_auroc",
@@ -49,6 +50,9 @@ CSV_COLUMNS = (
     "forward_share",
     "forward_clone_rate",
     "dither_rate",
+    "noise_detection_auroc_pooled",
+    "entropy_detection_auroc",
+    "entropy_detection_auroc_pooled",
     "explored_fraction",
     "map_accuracy",
 )
@@ -176,13 +180,36 @@ def _control_lines(rows: Sequence[dict]) -> list[str]:
 MD_COLUMNS = ("model", "perturbation", "level", "level_space", "mean_reward", "ci95",
               "episode_ci95", "drop", "drop_ci95", "collision_rate", "episode_length",
               "truncated_rate", "snr_db", "action_variance", "action_variance_median",
-              "action_variance_p90", "override_rate", "action_change_rate", "prob_shift",
-              "noise_detection_auroc", "survival_rate", "survival_mcnemar_p", "forward_share",
-              "forward_clone_rate", "dither_rate", *MAP_COLUMNS)
+              "action_variance_p90", "clean_variance_median", "override_rate",
+              "action_change_rate", "prob_shift",
+              "noise_detection_auroc", "noise_detection_auroc_pooled", "entropy_detection_auroc",
+              "survival_rate", "survival_mcnemar_p", "forward_share", "forward_clone_rate",
+              "dither_rate", *MAP_COLUMNS)
 
 
 def _md_cell(x: Any) -> str:
     return x if isinstance(x, str) else "—" if x is None else fmt(x)
+
+
+_MOMENTS_TEXT = {
+    "mean_field": "mean-field softmax moments of the propagated logits (each variance "
+                  "≤ p̄(1 − p̄) ≤ 0.25)",
+    "mc": "Monte Carlo over {n} posterior weight samples per step (batch norm frozen at the "
+          "mean pass)",
+    "taylor": "the first-order (Taylor) softmax moments (unbounded: not a probability's "
+              "variance)",
+}
+
+
+def _moments_sentence(settings) -> str:
+    """Which moments every uncertainty number (action_variance*, AUROCs, override) used."""
+    text = _MOMENTS_TEXT[settings.uncertainty_moments].format(n=settings.mc_samples)
+    noise = (" The Gaussian levels' noise variance (σ / max_depth)² was given to the actor as "
+             "a known input variance (eval.propagate_noise)." if settings.propagate_noise
+             else "")
+    return (f"Uncertainty moments (eval.uncertainty_moments = "
+            f"{settings.uncertainty_moments}): {text}; the actions use the actor's own mean "
+            f"probabilities.{noise}")
 
 
 def write_markdown(
@@ -248,7 +275,7 @@ def write_markdown(
         f"the action it selects on the clean image (white-box, through the full forward "
         f"pass); PGD: {settings.pgd_steps} steps of {settings.pgd_step_size}·ε"
         f"{', random start' if settings.pgd_random_start else ''}. Batch-norm statistics: "
-        f"{settings.batch_stats}. Action: greedy{override}.",
+        f"{settings.batch_stats}. Action: greedy{override}. {_moments_sentence(settings)}",
         "",
         "survival_rate: share of episodes with no collision within the step cap (an "
         "episode either crashes or survives, so a reward drop is mostly a survival change). "
@@ -264,11 +291,16 @@ def write_markdown(
         "action_change_rate: fraction of scored steps whose greedy action (argmax of the mean "
         "probabilities) on the perturbed image differs from that on the clean image of the "
         "same state, both computed in the same step. prob_shift: mean total-variation distance "
-        "between the clean and perturbed action probabilities. noise_detection_auroc: AUROC "
-        "(ties count 1/2) of the chosen action's predicted variance separating perturbed from "
-        "clean images of the same states, over all scored steps of a level (mean over "
-        "training seeds; — for DET and constant, which predict no variance). "
-        "action_variance_median / _p90: quantiles of the chosen action's per-step variance. "
+        "between the clean and perturbed action probabilities. noise_detection_auroc: paired "
+        "AUROC of the chosen action's predicted variance, each state against itself: "
+        "P(perturbed > clean) + P(tie)/2 over the scored steps of a level (mean over training "
+        "seeds; — for DET and constant, which predict no variance; 0.5 = no detection). "
+        "noise_detection_auroc_pooled: the unpaired AUROC of all perturbed vs all clean steps "
+        "(the spread between states enters it). entropy_detection_auroc / _pooled: the same "
+        "for the entropy of the mean action probabilities (every model has one). "
+        "action_variance_median / _p90: quantiles of the chosen action's per-step variance; "
+        "clean_variance_median: the median clean-image variance of the same states (those "
+        "this level's episodes visited). "
         "constant: the best single fixed action on clean images in the same episodes. "
         "truncated_rate counts the env's own max_steps truncations and the evaluator's cap. "
         "explored_fraction and map_accuracy: the env map's values at the end of each "

@@ -49,31 +49,42 @@ EVAL_ACTION_MODE = "greedy"
 class Model(NamedTuple):
     """What the evaluator needs from an agent.
 
-    apply(params, obs [B, H, W, C]) -> (probs_mean [B, A], probs_cov [B, A, A]), eval mode.
+    apply(params, obs [B, H, W, C]) -> (probs_mean [B, A], probs_cov [B, A, A]), eval mode;
+    with eval.propagate_noise it is also called with ``input_var=[B]`` (the level's known
+    pixel variance, normalised units²). probs_cov is what every uncertainty number reads.
     select(key, probs_mean, probs_cov) -> (action [B] int32, overridden [B] bool).
+    attack_apply: the same signature, the moments the attacks differentiate (None: apply).
     """
 
     name: str
     apply: Callable
     params: Any
     select: Callable
+    attack_apply: Callable | None = None
 
     @classmethod
-    def from_agent(cls, name: str, agent, override: bool = False) -> Model:
+    def from_agent(cls, name: str, agent, override: bool = False,
+                   moments: str = "mean_field", mc_samples: int = 32) -> Model:
         """The Model of a loaded ``bac.agent.Agent``: its actor in eval mode, and the test-time
         action rule (argmax, plus the authors' least-uncertain override when ``override``,
-        i.e. eval.uncertainty_override, at the agent's own agent.override_threshold)."""
+        i.e. eval.uncertainty_override, at the agent's own agent.override_threshold).
+        moments / mc_samples: eval.uncertainty_moments / eval.mc_samples, the covariance every
+        uncertainty number reads (``bac.eval.moments``); attacks differentiate the actor's own
+        moments."""
+        from bac.eval.moments import make_eval_apply
+
         actor = agent.actor
         threshold = agent.config.agent.override_threshold
 
-        def apply(params, obs):
+        def attack_apply(params, obs):
             return actor.apply(params, obs, train=False)
 
         def select(key, probs_mean, probs_cov):
             return policy.select_action(key, probs_mean, probs_cov, mode=EVAL_ACTION_MODE,
                                         uncertainty_override=override, threshold=threshold)
 
-        return cls(name, apply, agent.actor_params, select)
+        return cls(name, make_eval_apply(actor, moments, mc_samples), agent.actor_params,
+                   select, attack_apply=attack_apply)
 
 
 class StepOut(NamedTuple):
@@ -87,6 +98,8 @@ class StepOut(NamedTuple):
     clean_var: jax.Array  # [B] the same on the clean image (its own chosen action)
     changed: jax.Array  # [B] bool, greedy action on the perturbed image != on the clean one
     prob_shift: jax.Array  # [B] total-variation distance of the two action distributions
+    entropy: jax.Array  # [B] entropy (nats) of the mean action probabilities, perturbed image
+    clean_entropy: jax.Array  # [B] the same on the clean image
 
 
 def dither(key, action, num_actions: int, rate):
@@ -115,14 +128,24 @@ def make_policy_step(
         raise UserError("eval.noise_space = 'metres' needs an env with max_depth (metres); "
                           "use eval.noise_space = 'normalised'")
 
-    def select(params, key, obs):
-        pm, pc = model.apply(params, obs)
+    def select(params, key, obs, input_var=None):
+        pm, pc = (model.apply(params, obs) if input_var is None
+                  else model.apply(params, obs, input_var=input_var))
         action, overridden = model.select(key, pm, pc)
         return action, overridden, pm, pc
 
+    attack_apply = model.attack_apply or model.apply
+
+    def known_var(kind, level):
+        """[B] the perturbed image's known pixel variance (normalised units²), or None."""
+        if not settings.propagate_noise:
+            return None
+        sigma = level / max_depth if settings.noise_space == "metres" else level
+        return jnp.where(kind == 0, jnp.square(sigma), 0.0).astype(jnp.float32)
+
     def attack_loss_fn(params, action):
         def loss_fn(x):
-            pm, pc = model.apply(params, x)
+            pm, pc = attack_apply(params, x)
             return perturb.action_loss(pm, pc, action, settings.attack_loss)
 
         return loss_fn
@@ -162,7 +185,7 @@ def make_policy_step(
             branch, (gaussian_branch, attack_branch, dither_branch), params, kind, noise_key,
             clean_action, obs, level
         )
-        action, overridden, pm, pc = select(params, sel_key, observed)
+        action, overridden, pm, pc = select(params, sel_key, observed, known_var(kind, level))
         # An unperturbed batch (sigma = 0, eps = 0) is the clean batch: reuse its outputs so
         # the two forward passes' float rounding (fused differently by XLA) cannot differ.
         same = jnp.all(observed == obs)
@@ -176,9 +199,16 @@ def make_policy_step(
                             jnp.argmax(pm, -1) != jnp.argmax(clean_pm, -1))
         shift = 0.5 * jnp.sum(jnp.abs(pm - clean_pm), -1)
         return StepOut(action.astype(jnp.int32), chosen_variance(pc, action), overridden,
-                       observed, noise, chosen_variance(clean_pc, clean_action), changed, shift)
+                       observed, noise, chosen_variance(clean_pc, clean_action), changed, shift,
+                       _entropy(pm), _entropy(clean_pm))
 
     return policy_step
+
+
+def _entropy(probs: jax.Array) -> jax.Array:
+    """Entropy (nats) of each row of probs [B, A] (0 log 0 = 0)."""
+    p = jnp.clip(probs, 0.0, 1.0)
+    return -jnp.sum(jnp.where(p > 0, p * jnp.log(jnp.where(p > 0, p, 1.0)), 0.0), axis=-1)
 
 
 def _group_policy(policy_step: Callable, batch_stats: str) -> Callable:
@@ -224,6 +254,8 @@ class EpisodeStats(NamedTuple):
     action_counts: jax.Array  # [G, M, A] steps of its first episode spent on each action
     var_steps: jax.Array  # [G, M, max_steps] chosen-action variance per step (NaN: unscored)
     clean_var_steps: jax.Array  # [G, M, max_steps] the same on the clean image
+    ent_steps: jax.Array  # [G, M, max_steps] entropy of the mean probabilities per step (NaN)
+    clean_ent_steps: jax.Array  # [G, M, max_steps] the same on the clean image
     explored_fraction: jax.Array | None = None
     map_accuracy: jax.Array | None = None
     recording: Any = None  # a Recording of env 0 of each group ([G, ...]), None: no poses
@@ -366,7 +398,8 @@ def make_evaluator(env: EnvContract, model: Model, settings: EvalSettings) -> Ca
         trace = jnp.full((*shape, settings.max_steps), jnp.nan, jnp.float32)
         za = jnp.zeros((*shape, num_actions), jnp.int32)
         acc0 = EpisodeStats(zf, zi, zb, zb, zf, zi, zf, zf, jnp.zeros_like(obs), zi, zf, za,
-                            trace, trace, zm, zm, _recording0(state, obs, settings.max_steps))
+                            trace, trace, trace, trace, zm, zm,
+                            _recording0(state, obs, settings.max_steps))
         init = (jnp.int32(0), state, obs, jnp.ones(shape, bool), acc0)
 
         def cond(carry):
@@ -405,6 +438,8 @@ def make_evaluator(env: EnvContract, model: Model, settings: EvalSettings) -> Ca
                     out.action, num_actions, dtype=jnp.int32),
                 acc.var_steps.at[:, :, t].set(jnp.where(alive, out.action_var, nan)),
                 acc.clean_var_steps.at[:, :, t].set(jnp.where(alive, out.clean_var, nan)),
+                acc.ent_steps.at[:, :, t].set(jnp.where(alive, out.entropy, nan)),
+                acc.clean_ent_steps.at[:, :, t].set(jnp.where(alive, out.clean_entropy, nan)),
                 # info at a done step describes the step just ended (before auto-reset)
                 _end_value(acc.explored_fraction, info, "explored_fraction", alive),
                 _end_value(acc.map_accuracy, info, "map_accuracy", alive),
