@@ -598,7 +598,7 @@ def test_cli_writes_every_output(tiny_eval):
     for name in ("results.csv", "episodes.csv", "results.md", "fig3_moving_average.png",
                  "fig3_cumulative.png",
                  "robustness_vs_level.png", "uncertainty_vs_level.png", "eval-000.mcap",
-                 "config.toml", "timing.json"):
+                 "config.toml", "timing.json", "gate.csv"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     with open(out / "results.csv") as f:
         rows = list(csv.DictReader(f))
@@ -606,16 +606,25 @@ def test_cli_writes_every_output(tiny_eval):
     keys = {(r["model"], r["perturbation"], float(r["level"])) for r in rows}
     assert keys == {(m, p, lv) for m in ("bayes", "det")
                     for p, lv in (("gaussian", 0.0), ("gaussian", 0.5), ("fgsm", 0.2),
-                                  ("pgd", 0.2))} | {("constant", "gaussian", 0.0)}
+                                  ("pgd", 0.2), ("dither", 0.5))} | {("constant", "gaussian", 0.0)}
     for r in rows:
-        assert r["level_space"] == ("metres" if r["perturbation"] == "gaussian"
+        assert r["level_space"] == ("metres" if r["perturbation"] in ("gaussian", "dither")
                                     else "normalised")
+        clean = r["perturbation"] == "gaussian" and float(r["level"]) == 0.0
+        # defined only where they mean something: empty elsewhere
+        assert (r["survival_mcnemar_p"] == "") == clean
+        assert (r["dither_rate"] == "") == (r["perturbation"] != "dither")
         assert r["ci_method"] == "normal over episodes" and r["train_seeds"] == "1"
         for c in ev.CSV_COLUMNS[3:]:
             if c in ev.TEXT_COLUMNS:
                 continue
             if c.startswith("noise_detection_auroc") and r["model"] != "bayes":
                 assert r[c] == ""  # no predictive variance: no detection score
+                continue
+            if c in ("survival_mcnemar_p", "dither_rate") and r[c] == "":
+                continue  # checked above
+            if r[c] == "" and c in ("clean_variance_median", "entropy_detection_auroc",
+                                    "entropy_detection_auroc_pooled") and r["model"] != "bayes":
                 continue
             v = float(r[c])  # the map columns too: the empty world maps by default
             assert not math.isnan(v), (r["perturbation"], r["level"], c)
@@ -624,8 +633,11 @@ def test_cli_writes_every_output(tiny_eval):
             assert 0.0 <= float(r[c]) <= 1.0, (r["perturbation"], r["level"], c)
         assert float(r["explored_fraction"]) > 0.0  # the lidar saw something by episode end
         assert int(r["episodes"]) == 4
+    with open(out / "gate.csv") as f:
+        gate_rows = list(csv.DictReader(f))
+    assert [(g["model"], g["train_seed"]) for g in gate_rows] == [("bayes", "0"), ("det", "0")]
     md = (out / "results.md").read_text()
-    assert "Bayes" in md and "| model |" in md
+    assert "Bayes" in md and "| model |" in md and "## Competence gate" in md
     verdict = md.splitlines()[2]
     assert verdict.startswith("Check 1") and "Check 2" in verdict
     assert "training variance is NOT covered" in md and "| constant |" in md

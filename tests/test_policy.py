@@ -60,7 +60,8 @@ def test_eval_selection_follows_eval_uncertainty_override():
     p = jnp.array([[0.6, 0.3, 0.1], [0.2, 0.7, 0.1]])
     cov = _cov([[0.5, 0.1, 0.2], [0.1, 0.2, 0.2]])  # row 0: the override fires (0.5 > 0.4)
     agent = SimpleNamespace(config=SimpleNamespace(agent=SimpleNamespace(override_threshold=0.4)),
-                            actor=None, actor_params=None)
+                            actor=SimpleNamespace(config=SimpleNamespace(softmax="taylor"),
+                                                  kind="bayes"), actor_params=None)
     off = settings_from(config.load(None).eval)  # the paper's default: argmax only
     on = settings_from(config.load(None, ["eval.uncertainty_override=true"]).eval)
     a_on, over_on = Model.from_agent("bayes", agent, on.uncertainty_override).select(None, p, cov)
