@@ -176,41 +176,36 @@ def actor_moments(actor, params, obs):
     return jax.vmap(lambda o: actor.apply(params, o))(obs)
 
 
-def make_actor_loss(cfg: Config):
-    """actor_loss(params, probs [B, A], cov [B, A, A], action [B], adv [B], coefs) ->
-    (loss, aux) of the configured agent (terms from bac.rl.losses; aux: nll, kl, kl_term, entropy).
-    coefs: (kl_coef, entropy_coef) of this update (``make_kl_coef``, ``make_entropy_coef``).
+def make_actor_objective(cfg: Config, actor):
+    """objective(params, obs [T, N, 32, 32, 1], action [T, N] int32, adv [T, N], coefs) ->
+    (loss, aux) of the configured agent: the actor applied per rollout step (``actor_moments``),
+    its terms (bac.rl.losses) on the flattened batch, advantages held constant. coefs:
+    (kl_coef, entropy_coef) of this update (``make_kl_coef``, ``make_entropy_coef``); aux: nll,
+    kl, kl_term, entropy.
     """
     a = cfg.agent
     zero = jnp.float32(0.0)
     if a.kind == "det":
-        def det_loss(params, probs, cov, action, adv, coefs):
+        def score(params, probs, cov, action, adv, coefs):
             loss, aux = losses.det_actor_loss(probs, action, adv, entropy_coef=coefs[1])
             nll = -jnp.mean(losses.log_prob(probs, action))
             return loss, {"nll": nll, "kl": zero, "kl_term": zero, "entropy": aux["entropy"]}
-        return det_loss
-    terms = (functools.partial(losses.bayes_actor_loss, kl_mode=a.kl_mode) if a.loss == "paper"
-             else losses.authors_actor_loss)
-    kl_of = functools.partial(variational.kl, form=a.kl_form)
+    else:
+        terms = (functools.partial(losses.bayes_actor_loss, kl_mode=a.kl_mode)
+                 if a.loss == "paper" else losses.authors_actor_loss)
+        kl_of = functools.partial(variational.kl, form=a.kl_form)
 
-    def bayes_loss(params, probs, cov, action, adv, coefs):
-        kl_coef, entropy_coef = coefs
-        kl = kl_of(params)
-        loss, aux = terms(probs, cov, action, adv, kl, kl_weight=kl_coef)
-        return loss - entropy_coef * aux["entropy"], {
-            "nll": aux["nll"], "kl": kl, "kl_term": aux["kl_term"], "entropy": aux["entropy"]}
-    return bayes_loss
-
-
-def make_actor_objective(cfg: Config, actor):
-    """objective(params, obs [T, N, 32, 32, 1], action [T, N] int32, adv [T, N], coefs) ->
-    (loss, aux): the actor applied per rollout step (``actor_moments``), scored by
-    ``make_actor_loss`` on the flattened batch (advantages held constant)."""
-    actor_loss = make_actor_loss(cfg)
+        def score(params, probs, cov, action, adv, coefs):
+            kl_coef, entropy_coef = coefs
+            kl = kl_of(params)
+            loss, aux = terms(probs, cov, action, adv, kl, kl_weight=kl_coef)
+            return loss - entropy_coef * aux["entropy"], {
+                "nll": aux["nll"], "kl": kl, "kl_term": aux["kl_term"],
+                "entropy": aux["entropy"]}
 
     def objective(params, obs, action, adv, coefs):
         probs, cov = actor_moments(actor, params, obs)
-        return actor_loss(params, _flat(probs), _flat(cov), _flat(action), _flat(adv), coefs)
+        return score(params, _flat(probs), _flat(cov), _flat(action), _flat(adv), coefs)
     return objective
 
 
@@ -218,27 +213,24 @@ def make_actor_objective(cfg: Config, actor):
 # update
 
 
-def make_actor_grads(cfg: Config, actor):
-    """grads(params, obs, action, adv, coefs) -> ((loss, aux), grads) of the actor objective
-    over a rollout [T, N, ...].
-
-    With ``agent.actor_microbatches = M > 1`` the T steps are split into M parts of T/M whole
-    steps whose gradients are averaged (lax.scan: 1/M of the activation memory). Each part holds
-    all N envs of its steps, so batch norm sees what it saw when acting and the result equals
-    the unsplit gradient.
-    """
-    m = cfg.agent.actor_microbatches
-    grad_of = jax.value_and_grad(make_actor_objective(cfg, actor), has_aux=True)
+def accumulate(grad_fn, microbatches: int):
+    """grad_fn(params, *batch, extra) -> (value, grads), split along the batch's leading axis
+    into ``microbatches`` equal parts whose results are averaged (lax.scan: 1/M of the
+    activation memory). The parts must be independent given params (here: whole rollout
+    steps, so batch norm sees what it saw when acting); the mean then equals the unsplit one."""
+    m = microbatches
     if m == 1:
-        return grad_of
+        return grad_fn
 
     def split(x):
         return x.reshape((m, x.shape[0] // m) + x.shape[1:])
 
-    def accumulated(params, obs, action, adv, coefs):
+    def accumulated(params, *args):
+        *batch, extra = args
+        parts = tuple(split(x) for x in batch)
+
         def one(part):
-            return grad_of(params, *part, coefs)
-        parts = (split(obs), split(action), split(adv))
+            return grad_fn(params, *part, extra)
         shapes = jax.eval_shape(one, tuple(x[0] for x in parts))
         zero = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
@@ -246,6 +238,14 @@ def make_actor_grads(cfg: Config, actor):
             return jax.tree.map(lambda a, b: a + b / m, acc, one(part)), None
         return jax.lax.scan(body, zero, parts)[0]
     return accumulated
+
+
+def make_actor_grads(cfg: Config, actor):
+    """grads(params, obs, action, adv, coefs) -> ((loss, aux), grads) of the actor objective
+    over a rollout [T, N, ...], accumulated over ``agent.actor_microbatches`` parts of whole
+    rollout steps (``accumulate``)."""
+    grad_of = jax.value_and_grad(make_actor_objective(cfg, actor), has_aux=True)
+    return accumulate(grad_of, cfg.agent.actor_microbatches)
 
 
 def _all_finite(*trees) -> jax.Array:
