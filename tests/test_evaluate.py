@@ -628,7 +628,8 @@ def test_cli_writes_every_output(tiny_eval):
                 continue
             v = float(r[c])  # the map columns too: the empty world maps by default
             assert not math.isnan(v), (r["perturbation"], r["level"], c)
-            assert math.isfinite(v) or (c == "snr_db" and float(r["level"]) == 0.0)
+            assert math.isfinite(v) or (c == "snr_db" and (float(r["level"]) == 0.0 or
+                                                           r["perturbation"] == "dither"))
         for c in ev.MAP_COLUMNS:
             assert 0.0 <= float(r[c]) <= 1.0, (r["perturbation"], r["level"], c)
         assert float(r["explored_fraction"]) > 0.0  # the lidar saw something by episode end

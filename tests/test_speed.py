@@ -135,7 +135,7 @@ def test_side_by_side_children_get_the_cache_folder(tmp_path, monkeypatch):
         def __init__(self, cmd, env, **kw):
             seen.append(env)
 
-        def wait(self):
+        def wait(self, timeout=None):
             return 0
 
         def poll(self):
