@@ -671,11 +671,11 @@ def _check_mcap(path: Path):
                 steps.append((message.log_time, msg))
             elif channel.topic == "/tf":
                 tf_times.append(message.log_time)
-    assert counts["/eval/metrics"] == 9  # 8 levels + the constant baseline
+    assert counts["/eval/metrics"] == 11  # 8 levels, 2 dither controls, the constant baseline
     msgs = _metrics_messages(path.parent)
     assert all(0.0 <= m[c] <= 1.0 for m in msgs for c in ev.MAP_COLUMNS)
     keys = [(m["model"], m["perturbation"], m["level"]) for _, m in labels]
-    assert len(keys) == 8 and len(set(keys)) == 8 and all(m["text"] for _, m in labels)
+    assert len(keys) == 10 and len(set(keys)) == 10 and all(m["text"] for _, m in labels)
     # real-looking time: starts within the last hour, 0.1 s (control_dt) per step
     assert abs(labels[0][0] / 1e9 - time.time()) < 3600
     assert np.allclose(np.diff(tf_times)[np.diff(tf_times) < 5e8], 1e8)
