@@ -11,6 +11,7 @@ TRAIN_CONFIG ?=
 EVAL_CONFIG  ?=
 SET    ?=
 PYTEST_ARGS ?=
+WORKERS ?= 2
 
 .PHONY: venv .venv test check lint bench-env bench-networks bench-train train eval-noise reproduce clean
 
@@ -27,7 +28,7 @@ venv: $(STAMP)
 
 # the whole suite, slow end-to-end tests included; the 25 slowest tests are listed at the end
 test: $(STAMP)
-	$(PY) -m pytest -q --durations=25 $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n $(WORKERS) --dist worksteal --durations=25 $(PYTEST_ARGS)
 
 # quick: lint, then every test not marked slow
 check: lint

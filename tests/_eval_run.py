@@ -1,12 +1,10 @@
-"""One tiny `eval-noise` sweep shared by test_evaluate and test_foxglove (run once per pytest
-process): two random-init checkpoints (no training) evaluated on the real MJX env."""
+"""One tiny `eval-noise` sweep shared by test_evaluate and test_foxglove (run once per suite):
+two random-init checkpoints (no training) evaluated on the real MJX env."""
 
 from __future__ import annotations
 
-import functools
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import jax
@@ -48,10 +46,8 @@ def cli(*args, timeout=900):
     )
 
 
-@functools.lru_cache(maxsize=1)
-def tiny_eval() -> tuple[Path, dict[str, Path], subprocess.CompletedProcess]:
-    """(output directory, {kind: run dir}, the finished process) of TINY_SWEEP, run once."""
-    root = Path(tempfile.mkdtemp(prefix="bac-tiny-eval-"))
+def tiny_eval(root: Path) -> tuple[Path, dict[str, Path], subprocess.CompletedProcess]:
+    """(output directory, {kind: run dir}, the finished process) of TINY_SWEEP, under root."""
     runs = {k: make_run(root / "runs", k) for k in ("bayes", "det")}
     out = root / "eval"
     proc = cli("--bayes", str(runs["bayes"]), "--det", str(runs["det"]), "--out", str(out),

@@ -1,10 +1,8 @@
 """One short CPU training run shared by test_train, test_mcap and test_foxglove (trained once per
-pytest process; compiling the train step costs most of its time)."""
+suite, also under pytest-xdist: see conftest; compiling the train step costs most of its time)."""
 
 from __future__ import annotations
 
-import functools
-import tempfile
 from pathlib import Path
 
 from bac import runner
@@ -28,9 +26,7 @@ SHORT_RUN = [
     "train.seed=0",
 ]
 
-@functools.lru_cache(maxsize=1)
-def short_run() -> Path:
-    """Train SHORT_RUN once into a temporary directory; returns the run directory."""
+def short_run(root: Path) -> Path:
+    """Train SHORT_RUN into ``root / "run"``; returns the run directory."""
     cfg = config.load(None, SHORT_RUN)
-    out = Path(tempfile.mkdtemp(prefix="bac-short-run-")) / "run"
-    return runner.train(cfg, out, quiet=True)
+    return runner.train(cfg, root / "run", quiet=True)

@@ -10,7 +10,10 @@ variables are set in ``os.environ`` before JAX is imported, so subprocesses that
 environment use the same cache; tests that launch a subprocess with a clean environment build
 it with :func:`_subproc.clean_env`, which keeps the cache variables.
 
-Shared fixtures (session scope; each is computed once, on first use):
+Shared fixtures (session scope; each is computed once per suite, on first use). Under
+pytest-xdist every worker is its own process, so :func:`_once_per_suite` keeps the result in the
+base temporary folder that the workers share: the first worker to take the lock computes it, the
+others wait and read it.
 
 - ``short_run``: the run directory of ``_trainer_run.SHORT_RUN`` (a 20-update Bayes run with
   MCAP logs and checkpoints). Read it; never write into it.
@@ -22,7 +25,10 @@ Shared fixtures (session scope; each is computed once, on first use):
 
 from __future__ import annotations
 
+import fcntl
+import json
 import os
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -35,6 +41,11 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 # No size bound: JAX needs the `filelock` package for one, and without it every cache read
 # fails with a warning on stderr (which the CLI tests read). `make clean` empties the folder.
 Path(os.environ["JAX_COMPILATION_CACHE_DIR"]).mkdir(parents=True, exist_ok=True)
+# The suite checks behaviour, not speed, and most of its time is XLA:CPU compiling small
+# programs: LLVM's optimisation passes are skipped (compiles about a third faster here). The
+# programs compute the same IEEE operations; tests that need other flags append to these.
+os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 "
+                      "--xla_llvm_disable_expensive_passes=true")
 
 
 def pytest_configure(config):
@@ -46,18 +57,39 @@ def pytest_configure(config):
                       float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 
+def _once_per_suite(tmp_path_factory, name: str, compute):
+    """``compute(folder)``'s JSON-able result, computed once for the whole suite."""
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the folder every worker's base temp lives in
+    folder, done = root / name, root / f"{name}.json"
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not done.exists():
+            folder.mkdir(exist_ok=True)
+            done.write_text(json.dumps(compute(folder)))
+        return json.loads(done.read_text())
+
+
 @pytest.fixture(scope="session")
-def short_run() -> Path:
+def short_run(tmp_path_factory) -> Path:
     from _trainer_run import short_run as train_once
 
-    return train_once()
+    return Path(_once_per_suite(tmp_path_factory, "short-run",
+                                lambda d: str(train_once(d))))
 
 
 @pytest.fixture(scope="session")
-def tiny_eval():
+def tiny_eval(tmp_path_factory):
     from _eval_run import tiny_eval as eval_once
 
-    return eval_once()
+    def compute(d):
+        out, runs, proc = eval_once(d)
+        return [str(out), {k: str(v) for k, v in runs.items()},
+                [proc.args, proc.returncode, proc.stdout, proc.stderr]]
+
+    out, runs, proc = _once_per_suite(tmp_path_factory, "tiny-eval", compute)
+    return Path(out), {k: Path(v) for k, v in runs.items()}, subprocess.CompletedProcess(*proc)
 
 
 @pytest.fixture(scope="session")

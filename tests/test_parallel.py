@@ -59,7 +59,8 @@ def _final_checkpoint(run_dir: Path):
 
 @pytest.mark.slow
 def test_four_devices_equal_one(tmp_path):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4",
+    env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "")
+           + " --xla_force_host_platform_device_count=4",
            "JAX_PLATFORMS": "cpu"}
     proc = subprocess.run([sys.executable, "-c", SCRIPT, json.dumps(TINY), str(tmp_path)],
                           capture_output=True, text=True, env=env, timeout=900)

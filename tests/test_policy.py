@@ -71,3 +71,41 @@ def test_eval_selection_follows_eval_uncertainty_override():
     np.testing.assert_array_equal(over_on, [True, False])
     np.testing.assert_array_equal(a_off, [0, 1])
     assert not bool(over_off.any())
+
+
+def test_threshold_argument_replaces_the_agents_own():
+    """Model.from_agent(threshold=t) (eval.override_quantile's path) overrides at t, not at
+    agent.override_threshold: the same variances fire at 0.4 and not at 0.6."""
+    from types import SimpleNamespace
+
+    from bac.eval.sweep import Model
+
+    p = jnp.array([[0.6, 0.3, 0.1]])
+    cov = _cov([[0.5, 0.1, 0.2]])
+    agent = SimpleNamespace(config=SimpleNamespace(agent=SimpleNamespace(override_threshold=0.4)),
+                            actor=SimpleNamespace(config=SimpleNamespace(softmax="taylor"),
+                                                  kind="bayes"), actor_params=None)
+    assert bool(Model.from_agent("bayes", agent, True).select(None, p, cov)[1][0])
+    at_06 = Model.from_agent("bayes", agent, True, threshold=0.6)
+    assert not bool(at_06.select(None, p, cov)[1][0])
+
+
+def test_clean_variance_quantile_matches_the_closed_form():
+    """Pooled over two seeds whose variances are U(0, 1) and U(0, 3) (a pixel of a uniform
+    image times the seed's scale), the 0.5 quantile of the mixture is 0.75 (0.5 x + x / 6 = 0.5)
+    and the 0.9 quantile 2.4 (0.5 + x / 6 = 0.9 with x > 1)."""
+    from _stand_in import NoiseEnv
+
+    from bac.eval.levels import clean_variance_quantile
+    from bac.eval.sweep import Model
+
+    def apply(scale, obs):
+        var = scale * obs[:, 0, 0, 0]
+        return jnp.tile(jnp.array([0.2, 0.5, 0.3]), (obs.shape[0], 1)), jax.vmap(jnp.diag)(
+            jnp.stack([var, var, var], -1))
+
+    model = Model("stand-in", apply, jnp.float32(1.0), None)
+    seeds = [jnp.float32(1.0), jnp.float32(3.0)]
+    q50 = clean_variance_quantile(NoiseEnv(), model, seeds, 0.5, starts=2048)
+    q90 = clean_variance_quantile(NoiseEnv(), model, seeds, 0.9, starts=2048)
+    assert abs(q50 - 0.75) < 0.05 and abs(q90 - 2.4) < 0.12

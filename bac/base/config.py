@@ -165,6 +165,11 @@ class EvalConfig:
         "probabilities; true (the authors' code): greedy, and where the greedy action's variance "
         "exceeds the agent's agent.override_threshold while the least-uncertain action's is "
         "below it, that action instead")
+    override_quantile: float = _spec(
+        0.0, lo=0.0, hi=1.0, doc="with uncertainty_override: the override's threshold is this "
+        "quantile of the model's chosen-action variance on clean images (the eval spawn "
+        "table's starts, every training seed pooled; the same moments as every uncertainty "
+        "number), in place of agent.override_threshold; 0 = agent.override_threshold")
     dither: bool = _spec(True, doc="random-dither control: clean images with the greedy action "
                          "replaced by a random other one at each Gaussian level's measured "
                          "action-change rate (a reward change it reproduces is no robustness "

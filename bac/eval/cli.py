@@ -23,7 +23,7 @@ from bac.base.config import describe_fields
 from bac.base.config import load as config_load
 from bac.base.errors import UserError
 from bac.eval import gate
-from bac.eval.levels import evaluate_constant, evaluate_model
+from bac.eval.levels import clean_variance_quantile, evaluate_constant, evaluate_model
 from bac.eval.report import (
     write_csv,
     write_episodes_csv,
@@ -247,11 +247,22 @@ def run(args) -> int:
     if not _same_env([a.config for a in agents]):
         say("warning: the runs were trained in different envs; evaluating in the first one's")
     env = agents[0].make_env()
+    thresholds = {}
+    if settings.uncertainty_override and settings.override_quantile > 0:
+        for name, runs in loaded.items():
+            thresholds[name] = clean_variance_quantile(
+                env, runs[0][0], [m.params for m, _ in runs], settings.override_quantile)
+            say(f"{name}: override threshold {thresholds[name]:.4g} = the "
+                f"{settings.override_quantile:g} quantile of the clean start states' variance")
+            loaded[name] = [(Model.from_agent(name, agent, True, settings.uncertainty_moments,
+                                              settings.mc_samples, thresholds[name]), agent)
+                            for _, agent in runs]
     out.mkdir(parents=True, exist_ok=True)  # only now: a failed input check leaves no folder
     write_eval_record(out, cfg, {name: [agent for _, agent in runs]
                                  for name, runs in loaded.items()})
 
-    timing = {"backend": jax.default_backend(), "device": str(jax.devices()[0])}
+    timing = {"backend": jax.default_backend(), "device": str(jax.devices()[0]),
+              **({"override_thresholds": thresholds} if thresholds else {})}
     t_all = time.perf_counter()
 
     from bac.io.progress import start_ticker
@@ -316,6 +327,10 @@ def run(args) -> int:
                             for i, r in enumerate(fixed))
     notes = [f"constant = fixed action {best_action} (mean reward of each fixed action: "
              f"{fixed_means}).",
+             *([f"Override thresholds (the {settings.override_quantile:g} quantile of each "
+                f"model's clean start-state variance): "
+                + ", ".join(f"{k} {v:.4g}" for k, v in thresholds.items()) + "."]
+               if thresholds else []),
              "Runs: " + "; ".join(f"{k} = " + ", ".join(str(d) for d in ds)
                                   for k, ds in dirs.items())
              + f". Sweep time {timing['total_s']:.1f}s on {timing['device']}."]

@@ -20,7 +20,8 @@ import numpy as np
 
 from bac.base.errors import UserError
 from bac.eval.settings import EVAL_SALT, PERTURBATIONS, EvalSettings
-from bac.eval.sweep import EpisodeStats, Model, make_evaluator
+from bac.eval.sweep import EpisodeStats, Model, make_eval_reset, make_evaluator
+from bac.rl.policy import chosen_variance
 
 
 def episode_keys(settings: EvalSettings) -> tuple[jax.Array, jax.Array]:
@@ -153,6 +154,25 @@ def evaluate_model(
                              f"(longest scored episode {steps} steps)")
         timing[f"{name}_s"] = time.perf_counter() - t_kind
     return results
+
+
+def clean_variance_quantile(env: Any, model: Model, seed_params: Sequence[Any], q: float,
+                            starts: int = 256) -> float:
+    """The q-quantile of the greedy action's probability variance (model.apply's covariance)
+    on clean images: the first observation of ``starts`` evaluation starts
+    (``make_eval_reset``, one fixed key), pooled over every training seed's parameters. This
+    is eval.override_quantile's threshold: the override then fires on about a share 1 - q of
+    clean start states, whatever the scale of the moments."""
+    keys = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(0), EVAL_SALT), starts)
+    obs = jax.jit(jax.vmap(make_eval_reset(env)))(keys)[1]
+
+    @jax.jit
+    def greedy_var(params):
+        pm, pc = model.apply(params, obs)
+        return chosen_variance(pc, jnp.argmax(pm, -1))
+
+    var = np.concatenate([np.asarray(greedy_var(p)) for p in seed_params])
+    return float(np.quantile(var, q))
 
 
 def _change_rates(results: Sequence[LevelResult], train_seed: int,

@@ -64,17 +64,19 @@ class Model(NamedTuple):
 
     @classmethod
     def from_agent(cls, name: str, agent, override: bool = False,
-                   moments: str = "mean_field", mc_samples: int = 32) -> Model:
+                   moments: str = "mean_field", mc_samples: int = 32,
+                   threshold: float | None = None) -> Model:
         """The Model of a loaded ``bac.agent.Agent``: its actor in eval mode, and the test-time
         action rule (argmax, plus the authors' least-uncertain override when ``override``,
         i.e. eval.uncertainty_override, at the agent's own agent.override_threshold).
         moments / mc_samples: eval.uncertainty_moments / eval.mc_samples, the covariance every
         uncertainty number reads (``bac.eval.moments``); attacks differentiate the actor's own
-        moments."""
+        moments. threshold: the override's variance threshold (None: the agent's own)."""
         from bac.eval.moments import make_eval_apply
 
         actor = agent.actor
-        threshold = agent.config.agent.override_threshold
+        if threshold is None:
+            threshold = agent.config.agent.override_threshold
 
         def attack_apply(params, obs):
             return actor.apply(params, obs, train=False)
