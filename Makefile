@@ -28,11 +28,11 @@ venv: $(STAMP)
 
 # the whole suite, slow end-to-end tests included; the 25 slowest tests are listed at the end
 test: $(STAMP)
-	$(PY) -m pytest -q -n $(WORKERS) --dist worksteal --durations=25 $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n $(WORKERS) --dist loadgroup --durations=25 $(PYTEST_ARGS)
 
 # quick: lint, then every test not marked slow
 check: lint
-	$(PY) -m pytest -q -m "not slow" --durations=10 $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n $(WORKERS) -m "not slow" --durations=10 $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check bac envs experiments tests

@@ -41,11 +41,6 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 # No size bound: JAX needs the `filelock` package for one, and without it every cache read
 # fails with a warning on stderr (which the CLI tests read). `make clean` empties the folder.
 Path(os.environ["JAX_COMPILATION_CACHE_DIR"]).mkdir(parents=True, exist_ok=True)
-# The suite checks behaviour, not speed, and most of its time is XLA:CPU compiling small
-# programs: LLVM's optimisation passes are skipped (compiles about a third faster here). The
-# programs compute the same IEEE operations; tests that need other flags append to these.
-os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 "
-                      "--xla_llvm_disable_expensive_passes=true")
 
 
 def pytest_configure(config):
@@ -55,6 +50,26 @@ def pytest_configure(config):
     jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
     jax.config.update("jax_persistent_cache_min_compile_time_secs",
                       float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+
+
+SHARED_RUNS = ("short_run", "tiny_eval")
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    """Order and group the tests for pytest-xdist (`make test` runs 2 workers).
+
+    The slow tests go first, so that the short ones fill the workers' idle ends instead of one
+    long test running alone at the end (a stable sort: the order is otherwise unchanged). The
+    tests of one shared run form one xdist group (``--dist loadgroup``): one worker computes
+    the run and uses it, while the other goes on with other tests instead of waiting for it.
+    """
+    for item in items:
+        for name in SHARED_RUNS:
+            if name in getattr(item, "fixturenames", ()):
+                item.add_marker(pytest.mark.xdist_group(name))
+                break
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 def _once_per_suite(tmp_path_factory, name: str, compute):
