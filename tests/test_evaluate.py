@@ -445,9 +445,11 @@ class ToyActionEnv(ToyEnv):
         return new, self.obs_at(new.t), reward, done, {"collision": info["collision"] | crash}
 
 
-def test_constant_baseline_equals_direct_rollout():
+@pytest.mark.parametrize("propagate", [False, True], ids=["plain", "propagate_noise"])
+def test_constant_baseline_equals_direct_rollout(propagate):
     env = ToyActionEnv()
-    settings = ev.EvalSettings(**{**_fields(SETTINGS), "gaussian_sigmas": (0.0,)})
+    settings = ev.EvalSettings(**{**_fields(SETTINGS), "gaussian_sigmas": (0.0,),
+                                  "propagate_noise": propagate})
     best, fixed = ev.evaluate_constant(env, settings)
     env_keys, _ = ev.episode_keys(settings)
     reset = ev.make_eval_reset(env)

@@ -230,7 +230,7 @@ def _fixed_action_model(num_actions: int) -> Model:
     """Model that always takes the action `params` (an int32 scalar, so the fixed actions
     share one compilation): one-hot probabilities of that action, zero covariance, greedy."""
 
-    def apply(params, obs):
+    def apply(params, obs, input_var=None):  # a known input variance changes nothing here
         a = jnp.full(obs.shape[:1], params, jnp.int32)
         return (jax.nn.one_hot(a, num_actions, dtype=jnp.float32),
                 jnp.zeros((obs.shape[0], num_actions, num_actions), jnp.float32))
