@@ -147,6 +147,21 @@ class EvalConfig:
                                  doc="FGSM L-inf budgets (normalised [0, 1] units)")
     pgd_epsilons: tuple = _spec([1e-3, 0.01, 0.05, 0.1], lo=0.0,
                                 doc="PGD L-inf budgets (normalised [0, 1] units)")
+    dropped_pixels_levels: tuple = _spec([], lo=0.0, hi=1.0,
+                                         doc="depth-sensor corruption (bac.rl.corrupt): "
+                                         "fraction of pixels reading 0 or max range (glass, "
+                                         "black, shiny surfaces); [] = off")
+    range_noise_levels: tuple = _spec([], lo=0.0,
+                                      doc="depth-sensor corruption: k in 1/m of a range-"
+                                      "squared Gaussian error, sigma = k d^2 metres at depth d "
+                                      "(structured light, stereo); [] = off")
+    row_blur_levels: tuple = _spec([], lo=0.0,
+                                   doc="depth-sensor corruption: causal box blur along the "
+                                   "image rows, length in pixels (<= 1: none); [] = off")
+    occlusion_levels: tuple = _spec([], lo=0.0, hi=1.0,
+                                    doc="depth-sensor corruption: centred square patch "
+                                    "reading 0 (lens smudge), side as a fraction of the "
+                                    "image width; [] = off")
     pgd_steps: int = _spec(10, lo=1, doc="PGD iterations")
     pgd_step_size: float = _spec(0.25, lo=0.0, lo_open=True,
                                  doc="PGD step as a fraction of epsilon")

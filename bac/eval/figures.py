@@ -26,7 +26,14 @@ COLOURS = {"bayes": "tab:green", "det": "tab:red"}
 WIDTHS = {"bayes": 2.2, "det": 2.2}
 MARKERS = {"bayes": "o", "det": "s"}
 LABELS = {"bayes": "Bayes", "det": "DET"}
-PERTURBATION_TITLES = {"gaussian": "Gaussian noise", "fgsm": "FGSM attack", "pgd": "PGD attack"}
+PERTURBATION_TITLES = {"gaussian": "Gaussian noise", "fgsm": "FGSM attack", "pgd": "PGD attack",
+                       "dropped_pixels": "Dropped pixels", "range_noise": "Range noise (σ = k·d²)",
+                       "row_blur": "Row blur", "occlusion": "Occlusion (lens smudge)"}
+# x-axis labels of the depth-sensor corruptions (bac.rl.corrupt), with their units.
+CORRUPTION_LABELS = {"dropped_pixels": "dropped fraction of pixels (read 0 or max range)",
+                     "range_noise": "k (1/m): σ = k·d² metres at depth d",
+                     "row_blur": "blur length along rows (pixels)",
+                     "occlusion": "occluded patch side (fraction of image width)"}
 # Models whose action distribution has no variance: left out of the variance panels.
 NO_VARIANCE = ("det",)
 DODGE = 0.035  # sideways offset per model, in decades (symlog) or fractions of the x range
@@ -64,7 +71,10 @@ def wilson(successes: np.ndarray, n: np.ndarray, z: float = Z95) -> tuple[np.nda
 
 
 def level_label(perturbation: str, level_space: str) -> str:
-    """x-axis label with units: σ in metres on the raw depth or normalised, ε normalised."""
+    """x-axis label with units: σ in metres on the raw depth or normalised, ε normalised,
+    the corruptions' own units (CORRUPTION_LABELS)."""
+    if perturbation in CORRUPTION_LABELS:
+        return CORRUPTION_LABELS[perturbation]
     if perturbation == "gaussian":
         return ("noise σ (m, added to the raw depth)" if level_space == "metres"
                 else "noise σ (normalised depth, 1 = max_depth)")

@@ -12,7 +12,14 @@ from typing import Any
 import numpy as np
 
 from bac.eval.levels import LevelResult
-from bac.eval.settings import MAP_COLUMNS, MODELS, PERTURBATIONS, EvalSettings
+from bac.eval.settings import (
+    CORRUPTION_UNITS,
+    LEVEL_UNITS,
+    MAP_COLUMNS,
+    MODELS,
+    PERTURBATIONS,
+    EvalSettings,
+)
 from bac.eval.stats import mean_ci95_t
 from bac.eval.verdict import ALPHA, Check, fmt, fmt_level, fmt_p, summarise, verdict
 
@@ -212,6 +219,17 @@ def _moments_sentence(settings) -> str:
             f"probabilities.{noise}")
 
 
+def _corruption_sentence(rows: Sequence[dict]) -> str:
+    """How the depth-sensor corruption rows were made (empty when there are none)."""
+    if not any(r["perturbation"] in CORRUPTION_UNITS for r in rows):
+        return ""
+    return (" Depth-sensor corruptions (bac.rl.corrupt, on the [0, 1] image, clipped): "
+            "dropped_pixels: that fraction of pixels reads 0 or max range (half each); "
+            "range_noise: N(0, (k·d²)²) metres at depth d, level = k in 1/m; row_blur: causal "
+            "box mean of that many pixels along each row; occlusion: a centred square whose "
+            "side is that fraction of the image width reads 0.")
+
+
 def write_markdown(
     rows: Sequence[dict], comparisons: Sequence[dict], settings: EvalSettings, path: Path,
     checks: Sequence[Check] | None = None, notes: Sequence[str] = (),
@@ -275,7 +293,8 @@ def write_markdown(
         f"the action it selects on the clean image (white-box, through the full forward "
         f"pass); PGD: {settings.pgd_steps} steps of {settings.pgd_step_size}·ε"
         f"{', random start' if settings.pgd_random_start else ''}. Batch-norm statistics: "
-        f"{settings.batch_stats}. Action: greedy{override}. {_moments_sentence(settings)}",
+        f"{settings.batch_stats}. Action: greedy{override}. {_moments_sentence(settings)}"
+        + _corruption_sentence(rows),
         "",
         "survival_rate: share of episodes with no collision within the step cap (an "
         "episode either crashes or survives, so a reward drop is mostly a survival change). "
@@ -347,7 +366,8 @@ _EPISODE_GAP_S = 1.0  # pause between replayed episodes
 
 
 def _unit(level_space: str) -> str:
-    return "m" if level_space == "metres" else "normalised"
+    return "normalised" if level_space == "normalised" else LEVEL_UNITS.get(level_space,
+                                                                              level_space)
 
 
 _MODEL_NAMES = {"bayes": "Bayes", "det": "DET"}
@@ -357,7 +377,8 @@ def _label(r: LevelResult) -> dict:
     """The /eval/label message of r's recorded episode (its text names everything in it)."""
     rewards = np.zeros(0) if r.recording is None else np.asarray(r.recording["reward"])
     ret = float(np.sum(rewards, dtype=np.float64))
-    sym = "σ" if r.perturbation == "gaussian" else "ε"
+    sym = ("σ" if r.perturbation == "gaussian" else "ε" if r.perturbation in ("fgsm", "pgd")
+           else "level")
     text = (f"{_MODEL_NAMES.get(r.model, r.model)} · {r.perturbation} {sym} = "
             f"{fmt_level(r.level)} {_unit(r.level_space)} · training seed {r.train_seed}, "
             f"eval seed 0, episode 0: {rewards.size} steps, return {ret:.2f}")

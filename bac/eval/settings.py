@@ -12,12 +12,27 @@ from typing import Any
 
 from bac.base.config import EvalConfig, check_value
 from bac.base.errors import UserError
-from bac.rl import perturb
+from bac.rl import corrupt, perturb
 
 # "dither" is the random-dither control: clean images, and with probability q the greedy action
 # replaced by a random other action, q being the action-change rate measured at a Gaussian level
 # (its levels are set at run time from those rates; see bac.eval.levels.evaluate_model).
-PERTURBATIONS = ("gaussian", "fgsm", "pgd", "dither")
+# The depth-sensor corruptions (bac.rl.corrupt.FAMILIES) follow, each with its own levels
+# (eval.<family>_levels, default empty) in the units of CORRUPTION_UNITS.
+PERTURBATIONS = ("gaussian", "fgsm", "pgd", "dither", "dropped_pixels", "range_noise",
+                 "row_blur", "occlusion")
+CORRUPTIONS = PERTURBATIONS[4:]  # the same names, in the same order, as corrupt.FAMILIES
+# level_space of each corruption's levels: what one unit of its level is.
+CORRUPTION_UNITS = {
+    "dropped_pixels": "fraction",  # of the pixels
+    "range_noise": "per_metre",  # k in 1/m: sigma = k d^2 metres at depth d
+    "row_blur": "pixels",  # box length along a row
+    "occlusion": "width_fraction",  # side of the centred patch / image width
+}
+assert CORRUPTIONS == corrupt.FAMILIES
+# Short unit of each level_space, for labels ("σ = 0.5 m", "level = 0.1 1/m").
+LEVEL_UNITS = {"metres": "m", "normalised": "(normalised)", "fraction": "(fraction of pixels)",
+               "per_metre": "1/m (σ = k·d² m)", "pixels": "px", "width_fraction": "(of width)"}
 MODELS = ("bayes", "det")
 BATCH_STATS = ("per_env", "across_envs")
 # Mixed into the user's seeds so evaluation streams differ from the training ones.
@@ -58,7 +73,8 @@ class EvalSettings(EvalConfig):
             if f.name != "seeds":
                 object.__setattr__(self, f.name,
                                    check_value("eval", f.name, getattr(self, f.name)))
-        if not (self.gaussian_sigmas or self.fgsm_epsilons or self.pgd_epsilons):
+        if not (self.gaussian_sigmas or self.fgsm_epsilons or self.pgd_epsilons
+                or any(getattr(self, f"{c}_levels") for c in CORRUPTIONS)):
             raise UserError("eval: no levels to evaluate (all level lists are empty)")
         if len(self.seeds) < 1:
             raise UserError("eval.seeds must name at least one seed")
@@ -85,10 +101,15 @@ class EvalSettings(EvalConfig):
             return self.clean_sigmas
         if perturbation == "dither":  # mirrors the perturbed Gaussian levels (rates at run time)
             return tuple(s for s in self.clean_sigmas if s > 0) if self.dither else ()
+        if perturbation in CORRUPTIONS:
+            return tuple(float(v) for v in getattr(self, f"{perturbation}_levels"))
         return tuple(float(e) for e in getattr(self, f"{perturbation}_epsilons"))
 
     def level_space(self, perturbation: str) -> str:
-        """Units of a perturbation's levels: "metres" (raw depth) or "normalised" ([0, 1])."""
+        """Units of a perturbation's levels: "metres" (raw depth) or "normalised" ([0, 1]);
+        a corruption's own unit (CORRUPTION_UNITS)."""
+        if perturbation in CORRUPTION_UNITS:
+            return CORRUPTION_UNITS[perturbation]
         return self.noise_space if perturbation in ("gaussian", "dither") else "normalised"
 
     @property
@@ -96,12 +117,14 @@ class EvalSettings(EvalConfig):
         """Levels per vmapped call; the same for every perturbation so one compile serves all.
 
         levels_per_batch if set, else the size minimising a rough cost: padded slots weighted
-        by their per-step forward/backward passes (gaussian 1, fgsm 2, pgd steps + 2) plus a
+        by their per-step forward/backward passes (gaussian, dither and the corruptions 1,
+        fgsm 2, pgd steps + 2) plus a
         fixed per-call overhead of _CALL_COST slots (a call is latency-bound on a GPU).
         """
         if self.levels_per_batch:
             return self.levels_per_batch
-        weights = {"gaussian": 1.0, "fgsm": 2.0, "pgd": self.pgd_steps + 2.0, "dither": 1.0}
+        weights = {"gaussian": 1.0, "fgsm": 2.0, "pgd": self.pgd_steps + 2.0, "dither": 1.0,
+                   **dict.fromkeys(CORRUPTIONS, 1.0)}
         counts = {p: len(self.levels(p)) for p in PERTURBATIONS}
 
         def cost(c: int) -> float:

@@ -9,8 +9,9 @@ explicit keys. When the env keeps a map (its step info has explored_fraction / m
 decided statically), each first episode's end-of-episode values are recorded too.
 
 Levels are data, not code: the evaluation function takes the perturbation kind (a traced
-scalar; one ``lax.switch`` branch runs) and per-group levels, so ONE compilation per model
-serves every perturbation and level.
+scalar; one ``lax.switch`` branch runs: Gaussian, the attacks, the dither control, or the
+depth-sensor corruptions of ``bac.rl.corrupt``) and per-group levels, so ONE compilation per
+model serves every perturbation and level.
 
 At every step the policy runs on the clean AND the perturbed image of the same state (same
 selection key), which gives action_change_rate, prob_shift and the per-step variances behind
@@ -36,7 +37,7 @@ import jax.numpy as jnp
 
 from bac.base.errors import UserError
 from bac.eval.settings import EVAL_SPAWN_SALT, MAP_COLUMNS, PERTURBATIONS, EvalSettings
-from bac.rl import perturb, policy
+from bac.rl import corrupt, perturb, policy
 from bac.rl.policy import chosen_variance
 
 if TYPE_CHECKING:  # the annotation only: importing envs starts MuJoCo
@@ -121,12 +122,16 @@ def make_policy_step(
     greedy actions (argmax of the mean probabilities) and probabilities can be compared.
     For the attacks the target action a* is what the policy selects on the clean observation,
     and the attack maximises `perturb.action_loss(..., a*, settings.attack_loss)` through the
-    full actor forward pass. max_depth (m): the env's depth normalisation, needed when
-    settings.noise_space is "metres".
+    full actor forward pass. The depth-sensor corruptions (``bac.rl.corrupt``: dropped_pixels,
+    range_noise, row_blur, occlusion) share one branch that picks the family from the kind.
+    max_depth (m): the env's depth normalisation, needed when settings.noise_space is "metres"
+    and for range_noise.
     """
     if settings.noise_space == "metres" and max_depth is None:
         raise UserError("eval.noise_space = 'metres' needs an env with max_depth (metres); "
                           "use eval.noise_space = 'normalised'")
+    if settings.range_noise_levels and max_depth is None:
+        raise UserError("eval.range_noise_levels needs an env with max_depth (metres)")
 
     def select(params, key, obs, input_var=None):
         pm, pc = (model.apply(params, obs) if input_var is None
@@ -174,16 +179,30 @@ def make_policy_step(
     def dither_branch(params, kind, noise_key, target, obs, level):
         return obs, jnp.zeros_like(obs)
 
+    first_corruption = PERTURBATIONS.index(corrupt.FAMILIES[0])
+    depth_m = 1.0 if max_depth is None else float(max_depth)  # range_noise: checked above
+    families = tuple(
+        (lambda key, x, lv, f=f: corrupt.apply(f, key, x, lv, depth_m)) for f in corrupt.FAMILIES)
+
+    def corruption_branch(params, kind, noise_key, target, obs, level):
+        # every env of a batch has the batch's one level (a group is one level), so the
+        # family functions take it as a scalar; the family is picked from the kind (traced)
+        family = jnp.clip(kind - first_corruption, 0, len(families) - 1)
+        observed = jax.lax.switch(family, families, noise_key, obs, level[0])
+        return observed, observed - obs
+
     is_dither_kind = PERTURBATIONS.index("dither")
+    # the branch of each kind: 0 gaussian, 1 fgsm / pgd, 2 dither (clean image), 3 corruptions
+    branch_of_kind = jnp.asarray([0, 1, 1, 2] + [3] * len(corrupt.FAMILIES), jnp.int32)
+    assert len(branch_of_kind) == len(PERTURBATIONS)
 
     def policy_step(params, key, obs, level, kind):
         noise_key, sel_key = jax.random.split(key)
         clean_action, clean_overridden, clean_pm, clean_pc = select(params, sel_key, obs)
-        # 0: gaussian, 1: fgsm or pgd, 2: dither (clean image)
-        branch = jnp.where(kind == is_dither_kind, 2, jnp.minimum(kind, 1))
         observed, noise = jax.lax.switch(
-            branch, (gaussian_branch, attack_branch, dither_branch), params, kind, noise_key,
-            clean_action, obs, level
+            branch_of_kind[kind],
+            (gaussian_branch, attack_branch, dither_branch, corruption_branch), params, kind,
+            noise_key, clean_action, obs, level
         )
         action, overridden, pm, pc = select(params, sel_key, observed, known_var(kind, level))
         # An unperturbed batch (sigma = 0, eps = 0) is the clean batch: reuse its outputs so

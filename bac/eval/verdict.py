@@ -15,7 +15,7 @@ import numpy as np
 
 from bac.eval import stats
 from bac.eval.levels import LevelResult
-from bac.eval.settings import MAP_COLUMNS, MODELS
+from bac.eval.settings import LEVEL_UNITS, MAP_COLUMNS, MODELS
 
 # Statistical tests of the verdict (one-sided / family-wise level).
 ALPHA = 0.05
@@ -424,7 +424,7 @@ def _robustness(rows: Sequence[dict], comparisons: Sequence[dict]) -> str:
     else:
         head = "The evidence does not show that Bayes degrades less than DET"
     f2 = fmt2
-    unit = "m" if b.get("level_space") == "metres" else "(normalised)"
+    unit = LEVEL_UNITS.get(b.get("level_space"), "(normalised)")
     return (
         f"{head}: its reward drop from clean is significantly smaller at {len(less)} of {n} "
         f"perturbed levels, significantly larger at {len(more)}, and not distinguishable at "
