@@ -41,10 +41,22 @@ def mc_moments(cfg, params, obs, samples: int, bn_stats, key) -> tuple[jax.Array
         return networks.actor_forward(cfg, w, obs, bn_stats=bn_stats)[0]
 
     probs = jax.lax.map(one, jax.random.split(key, samples))  # [S, B, A]; sequential in S
-    mean = jnp.mean(probs, axis=0)
-    d = probs - mean
-    cov = jnp.einsum("sbi,sbj->bij", d, d) / (samples - 1)
-    return mean, cov
+    return sample_moments(probs)
+
+
+def sample_moments(probs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(mean [B, A], unbiased covariance [B, A, A]) of S >= 2 probability vectors probs
+    [S, B, A] (weight samples, ensemble members).
+
+    Computed on the deviations from the first vector (the shifted-data form): S identical
+    vectors give exactly that vector as the mean and exactly zero covariance, which a mean
+    rounded in float32 would not."""
+    s = probs.shape[0]
+    d = probs - probs[0]
+    d_mean = jnp.mean(d, axis=0)
+    cov = (jnp.einsum("sbi,sbj->bij", d, d) - s * d_mean[:, :, None] * d_mean[:, None, :]) / (
+        s - 1)
+    return probs[0] + d_mean, cov
 
 
 def make_eval_apply(actor, method: str = "mean_field", mc_samples: int = 32) -> Callable:

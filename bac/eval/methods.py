@@ -1,0 +1,159 @@
+"""Uncertainty methods for the benchmark, each one ``bac.eval.sweep.Model`` (same interface).
+
+A method is a builder returning a ``Model``: ``apply(params, obs [B, H, W, C]) -> (probs_mean
+[B, A], probs_cov [B, A, A])``, the greedy ``select`` and the ``attack_apply`` that FGSM / PGD
+differentiate. The sweep reads nothing else, so adding a method never touches it. Every
+uncertainty number of the evaluation (chosen-action variance, the paired noise-detection
+AUROC) reads ``probs_cov``; the policy is the argmax of ``probs_mean``.
+
+- ``det``: the deterministic A2C actor; zero covariance (no uncertainty of its own).
+- ``bayes-moments``: the paper's moment-propagating Bayes actor; it acts on its own trained
+  mean probabilities, and the covariance is the mean-field softmax moments of its propagated
+  logits (``bac.eval.moments``, each variance ≤ p̄(1 − p̄)).
+- ``bayes-sampling``: the same posterior evaluated by K weight samples (``benchmark.samples``):
+  policy = the mean of the K sampled networks' softmaxes, uncertainty = their unbiased sample
+  covariance (``moments.mc_moments``). The K samples come from ONE fixed key, so every step,
+  clean or corrupted, sees the same K networks (common random numbers: a clean-vs-corrupted
+  difference is the image's, not a new draw's). Batch norm (when the actor has it): every
+  sample is normalised with the statistics of the mean network's pass on the same batch, as
+  ``eval.uncertainty_moments = "mc"`` does. The attacks differentiate this sampled mean.
+- ``ensemble``: the N DET seeds of one multi-seed run as one model (parameters stacked on a
+  leading member axis): policy = the members' mean probabilities, uncertainty = the unbiased
+  covariance across members; identical members give exactly zero covariance
+  (``moments.sample_moments``). The attacks differentiate the members' mean.
+- MC-dropout is not offered: the authors' layout declares dropout rates, but training never
+  runs the actor with dropout on (``train=False`` everywhere in ``bac.rl``), so no trained actor
+  has learnt with it and masks drawn at test time would only be a further corruption.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from bac.base.errors import UserError
+from bac.eval.moments import mc_moments, sample_moments
+from bac.eval.sweep import EVAL_ACTION_MODE, Model
+from bac.rl import networks, policy
+
+METHODS = ("det", "bayes-moments", "bayes-sampling", "ensemble")
+SAMPLING_KEY = 0x5A3B  # the fixed key of bayes-sampling's K weight samples
+NOT_OFFERED = {"mc-dropout": "the actor is never trained with dropout on (bac.eval.methods)"}
+
+
+def _select(threshold: float, override: bool) -> Callable:
+    """The evaluation's action rule: argmax of the mean probabilities (plus the authors'
+    least-uncertain override when ``override``, at ``threshold``)."""
+
+    def select(key, probs_mean, probs_cov):
+        return policy.select_action(key, probs_mean, probs_cov, mode=EVAL_ACTION_MODE,
+                                    uncertainty_override=override, threshold=threshold)
+
+    return select
+
+
+def _no_input_var(apply: Callable) -> Callable:
+    """apply that refuses a known input variance (eval.propagate_noise): sampled weights and
+    ensemble members take the image as exact."""
+
+    def wrapped(params, obs, input_var=None):
+        if input_var is not None:
+            raise UserError("eval.propagate_noise: only det and bayes-moments take a known "
+                            "input variance; set it to false for the benchmark")
+        return apply(params, obs)
+
+    return wrapped
+
+
+def _kind(agent, want: str, method: str) -> None:
+    kind = agent.actor.kind
+    if kind != want:
+        raise UserError(f"{method}: needs a {want!r} actor, {agent.run_dir} holds {kind!r}")
+
+
+def det(agent, override: bool = False) -> Model:
+    """The deterministic actor as it is (zero covariance)."""
+    _kind(agent, "det", "det")
+    return Model.from_agent("det", agent, override)
+
+
+def bayes_moments(agent, override: bool = False) -> Model:
+    """The moment-propagating Bayes actor, mean-field moments for its uncertainty."""
+    _kind(agent, "bayes", "bayes-moments")
+    return Model.from_agent("bayes-moments", agent, override, moments="mean_field")
+
+
+def bayes_sampling(agent, samples: int = 8, override: bool = False) -> Model:
+    """The Bayes posterior by ``samples`` weight samples from the fixed SAMPLING_KEY: policy =
+    mean of the sampled softmaxes, uncertainty = their sample covariance (module docstring)."""
+    _kind(agent, "bayes", "bayes-sampling")
+    if samples < 2:
+        raise UserError(f"benchmark.samples: must be >= 2 (a covariance needs two samples), "
+                        f"got {samples}")
+    cfg = agent.actor.config
+    key = jax.random.PRNGKey(SAMPLING_KEY)
+
+    def apply(params, obs):
+        stats = None
+        if cfg.batch_norm:  # the mean network's batch statistics for every sample
+            stats = networks.actor_forward(cfg, params, obs, return_bn_stats=True)[-1]
+        return mc_moments(cfg, params, obs, samples, stats, key)
+
+    return Model("bayes-sampling", _no_input_var(apply), agent.actor_params,
+                 _select(agent.config.agent.override_threshold, override), attack_apply=apply)
+
+
+def stack_members(params: Sequence[Any]) -> Any:
+    """One pytree of N members' parameters stacked on a new leading axis; a UserError when the
+    members' architectures differ."""
+    ref = jax.tree.structure(params[0])
+    shapes = [x.shape for x in jax.tree.leaves(params[0])]
+    for i, p in enumerate(params[1:], start=1):
+        if jax.tree.structure(p) != ref or [x.shape for x in jax.tree.leaves(p)] != shapes:
+            raise UserError(f"ensemble: member {i} has a different architecture from member 0")
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *params)
+
+
+def ensemble(agents: Sequence[Any], override: bool = False) -> Model:
+    """The DET seeds ``agents`` (>= 2, one architecture) as one model: mean of the members'
+    probabilities, covariance across members."""
+    if len(agents) < 2:
+        raise UserError(f"ensemble: needs at least 2 DET training seeds, got {len(agents)}")
+    for a in agents:
+        _kind(a, "det", "ensemble")
+    actor = agents[0].actor
+
+    def apply(params, obs):
+        # members in turn (lax.map), each by the same program: identical members give
+        # bitwise identical probabilities (a vmap batches the convs and rounds per member)
+        probs = jax.lax.map(lambda p: actor.apply(p, obs, train=False)[0], params)  # [N, B, A]
+        return sample_moments(probs)
+
+    return Model("ensemble", _no_input_var(apply),
+                 stack_members([a.actor_params for a in agents]),
+                 _select(agents[0].config.agent.override_threshold, override),
+                 attack_apply=apply)
+
+
+def build(method: str, bayes: Sequence[Any], det_agents: Sequence[Any], samples: int = 8,
+          override: bool = False) -> tuple[Model, list[Any]]:
+    """(Model, parameters of each training seed) of ``method`` from the loaded agents of the
+    Bayes and the DET run (one agent per training seed). The ensemble is ONE model of all DET
+    seeds (a list of one parameter tree)."""
+    if method not in METHODS:
+        why = NOT_OFFERED.get(method)
+        raise UserError(f"benchmark.methods: {method!r} " + (
+            f"is not offered: {why}" if why else f"is not a method (known: {', '.join(METHODS)})"))
+    if method == "ensemble":
+        model = ensemble(det_agents, override)
+        return model, [model.params]
+    agents = det_agents if method == "det" else bayes
+    if not agents:
+        raise UserError(f"{method}: needs the {'--det' if method == 'det' else '--bayes'} run")
+    one = {"det": lambda a: det(a, override),
+           "bayes-moments": lambda a: bayes_moments(a, override),
+           "bayes-sampling": lambda a: bayes_sampling(a, samples, override)}[method]
+    return one(agents[0]), [a.actor_params for a in agents]
