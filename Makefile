@@ -9,10 +9,11 @@ BAYES  ?=
 DET    ?=
 TRAIN_CONFIG ?=
 EVAL_CONFIG  ?=
+BENCH_CONFIG ?=
 SET    ?=
 PYTEST_ARGS ?=
 
-.PHONY: venv .venv test check lint bench-env bench-networks bench-train train eval-noise reproduce clean
+.PHONY: venv .venv test check lint bench-env bench-networks bench-train train eval-noise benchmark reproduce clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -52,6 +53,12 @@ eval-noise: $(STAMP)
 	$(PY) -m bac eval-noise $(if $(OUT),--out $(OUT),) $(if $(BAYES),--bayes $(BAYES),) \
 	  $(if $(DET),--det $(DET),) $(if $(TRAIN_CONFIG),--train-config $(TRAIN_CONFIG),) \
 	  $(if $(EVAL_CONFIG),--config $(EVAL_CONFIG),) $(foreach s,$(SET),--set $(s))
+
+# uncertainty methods under depth-sensor corruptions: BAYES= and DET= are multi-seed run dirs
+benchmark: $(STAMP)
+	$(PY) -m bac benchmark $(if $(OUT),--out $(OUT),) $(if $(BAYES),--bayes $(BAYES),) \
+	  $(if $(DET),--det $(DET),) $(if $(BENCH_CONFIG),--config $(BENCH_CONFIG),) \
+	  $(foreach s,$(SET),--set $(s))
 
 reproduce: $(STAMP)
 	PYTHON=$(PY) bash experiments/reproduce.sh $(or $(STAGE),status) $(or $(OUT),runs/paper) $(if $(SCALE),--scale $(SCALE),)

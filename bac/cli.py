@@ -1,4 +1,4 @@
-"""Command line: ``python -m bac train ...`` and ``python -m bac eval-noise ...``.
+"""Command line: ``python -m bac train ...``, ``eval-noise ...``, ``benchmark ...``, ``render ...``.
 
 Every bad input prints one line to stderr and exits with status 2; nothing on disk is touched
 before the inputs are validated (an ``--out`` must be new or empty, and a command that fails
@@ -117,6 +117,12 @@ def _add_eval(sub) -> None:
     add_parser(sub)
 
 
+def _add_benchmark(sub) -> None:
+    from bac.eval.benchmark import add_parser  # lazy: only when the parser is made
+
+    add_parser(sub)
+
+
 def make_parser() -> argparse.ArgumentParser:
     p = _Parser(prog=PROG, description="Bayesian Actor-Critic for robust active SLAM on MuJoCo "
                 "MJX, in pure JAX.")
@@ -125,7 +131,9 @@ def make_parser() -> argparse.ArgumentParser:
     sub.required = True
     _add_train(sub)
     _add_eval(sub)
-    sub.choices["eval-noise"].add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
+    _add_benchmark(sub)
+    for name in ("eval-noise", "benchmark"):
+        sub.choices[name].add_argument("--verbose", action="store_true", help=VERBOSE_HELP)
     from bac import render  # `render RUN --out video.mp4`
 
     render.add_parser(sub)

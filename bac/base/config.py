@@ -22,7 +22,12 @@ from bac.base.errors import UserError
 from bac.base.fields import allowed, check_field, suggest
 from bac.base.fields import spec as _spec  # the name every section's fields use
 
-SECTIONS = ("env", "agent", "train", "log", "eval")
+SECTIONS = ("env", "agent", "train", "log", "eval", "benchmark")
+# The sections that make a run (its config hash); [benchmark] only steers `bac benchmark`.
+RUN_SECTIONS = SECTIONS[:5]
+# The uncertainty methods of `bac benchmark` (bac.eval.methods.METHODS; kept here so that
+# loading a config needs no JAX).
+BENCHMARK_METHODS = ("det", "bayes-moments", "bayes-sampling", "ensemble")
 
 
 @dataclass(frozen=True)
@@ -214,12 +219,43 @@ class EvalConfig:
 
 
 @dataclass(frozen=True)
+class BenchmarkConfig:
+    """`python -m bac benchmark`: which uncertainty methods, and the level of each perturbation
+    that its table states (each must be one of the [eval] section's levels of that kind)."""
+
+    methods: tuple = _spec(list(BENCHMARK_METHODS), choices=BENCHMARK_METHODS, words=True,
+                           doc="uncertainty methods to compare (bac.eval.methods; MC-dropout "
+                           "is not offered: the actor is never trained with dropout)")
+    samples: int = _spec(8, lo=2, hi=4096, doc="bayes-sampling: posterior weight samples per "
+                         "step (K forward passes)")
+    gaussian_level: float = _spec(1.0, lo=0.0, doc="the table's Gaussian sigma (eval.noise_space "
+                                  "units, metres by default), one of eval.gaussian_sigmas")
+    dropped_pixels_level: float = _spec(0.1, lo=0.0, hi=1.0, doc="the table's dropped-pixel "
+                                        "fraction, one of eval.dropped_pixels_levels")
+    range_noise_level: float = _spec(0.02, lo=0.0, doc="the table's range-noise k (1/m; sigma = "
+                                     "k d^2 m), one of eval.range_noise_levels")
+    row_blur_level: float = _spec(4.0, lo=0.0, doc="the table's row-blur length (pixels), one "
+                                  "of eval.row_blur_levels")
+    occlusion_level: float = _spec(0.25, lo=0.0, hi=1.0, doc="the table's occlusion patch side "
+                                   "(fraction of the width), one of eval.occlusion_levels")
+    fgsm_level: float = _spec(0.05, lo=0.0, doc="the table's FGSM epsilon (normalised), one of "
+                              "eval.fgsm_epsilons")
+    pgd_level: float = _spec(0.05, lo=0.0, doc="the table's PGD epsilon (normalised), one of "
+                             "eval.pgd_epsilons when those are on")
+    cost_batch: int = _spec(50, lo=1, hi=1 << 16, doc="observations per timed call of each "
+                            "method's compiled forward pass (the cost column)")
+    cost_repeats: int = _spec(20, lo=1, hi=100_000, doc="timed calls per method, after a "
+                              "warm-up; the median call is the cost")
+
+
+@dataclass(frozen=True)
 class Config:
     env: EnvSection = EnvSection()
     agent: AgentConfig = AgentConfig()
     train: TrainConfig = TrainConfig()
     log: LogConfig = LogConfig()
     eval: EvalConfig = EvalConfig()
+    benchmark: BenchmarkConfig = BenchmarkConfig()
 
     @property
     def steps_per_update(self) -> int:
@@ -232,7 +268,7 @@ class Config:
 
 
 _SECTION_TYPES = {"env": EnvSection, "agent": AgentConfig, "train": TrainConfig,
-                  "log": LogConfig, "eval": EvalConfig}
+                  "log": LogConfig, "eval": EvalConfig, "benchmark": BenchmarkConfig}
 
 
 def env_overrides(cfg: Config) -> dict:
@@ -395,10 +431,11 @@ PLACEMENT_KEYS = ("devices", "coordinator_address", "num_processes", "process_id
 
 
 def config_hash(cfg: Config) -> str:
-    """sha256 of the resolved TOML without the placement keys, first 16 hex digits."""
+    """sha256 of the resolved TOML of the RUN_SECTIONS without the placement keys, first 16
+    hex digits ([benchmark] changes no run, so it is not hashed)."""
     neutral = dataclasses.replace(cfg, train=dataclasses.replace(
         cfg.train, **{k: getattr(TrainConfig, k) for k in PLACEMENT_KEYS}))
-    return hashlib.sha256(to_toml(neutral).encode()).hexdigest()[:16]
+    return hashlib.sha256(to_toml(neutral, RUN_SECTIONS).encode()).hexdigest()[:16]
 
 
 def with_seed(cfg: Config, seed: int) -> Config:

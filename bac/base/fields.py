@@ -17,10 +17,13 @@ from dataclasses import field
 from bac.base.errors import UserError
 
 
-def spec(default, *, lo=None, hi=None, lo_open=False, choices=None, ints=False, doc=""):
-    """A dataclass field carrying its validation rule (range / choices) as metadata."""
+def spec(default, *, lo=None, hi=None, lo_open=False, choices=None, ints=False, words=False,
+         doc=""):
+    """A dataclass field carrying its validation rule (range / choices) as metadata.
+
+    ``words``: a list field of strings, each one of ``choices``, none repeated."""
     meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "choices": choices, "ints": ints,
-            "doc": doc}
+            "words": words, "doc": doc}
     if isinstance(default, list | tuple):
         return field(default=tuple(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -31,8 +34,12 @@ def _type_name(t) -> str:
             tuple: "a list of numbers"}[t]
 
 
-def _coerce(key: str, ftype, value, ints: bool = False):
+def _coerce(key: str, ftype, value, ints: bool = False, words: bool = False):
     """Check ``value`` against the field type; ints are accepted for floats."""
+    if ftype is tuple and words:
+        if not (isinstance(value, list | tuple) and all(isinstance(v, str) for v in value)):
+            raise UserError(f"{key}: expected a list of names, got {value!r}")
+        return tuple(value)
     if ftype is tuple and ints:
         ok = isinstance(value, list | tuple) and all(
             isinstance(v, int) and not isinstance(v, bool) for v in value)
@@ -60,6 +67,14 @@ def _coerce(key: str, ftype, value, ints: bool = False):
 
 
 def _check_range(key: str, meta: dict, value) -> None:
+    if meta.get("words"):
+        for v in value:
+            if v not in meta["choices"]:
+                raise UserError(f"{key}: {v!r} is not one of {', '.join(meta['choices'])}"
+                                f"{suggest(v, meta['choices'])}")
+        if len(set(value)) != len(value):
+            raise UserError(f"{key}: a name is given twice in {list(value)!r}")
+        return
     items = value if isinstance(value, tuple) else (value,)
     for v in items:
         if isinstance(v, float) and not math.isfinite(v):
@@ -87,7 +102,8 @@ def suggest(word: str, candidates, prefix: str = "") -> str:
 def check_field(key: str, f: dataclasses.Field, value):
     """``value`` checked by the field's ``_spec`` rule: type, then range / choices."""
     ftype = _FIELD_TYPES[f.type] if isinstance(f.type, str) else f.type
-    value = _coerce(key, ftype, value, f.metadata.get("ints", False))
+    value = _coerce(key, ftype, value, f.metadata.get("ints", False),
+                    f.metadata.get("words", False))
     _check_range(key, dict(f.metadata), value)
     return value
 
@@ -96,6 +112,8 @@ def allowed(f) -> str:
     """The values a field accepts, from its ``_spec`` metadata: "{a|b}", "[0, 1]", "> 0"."""
     m = f.metadata
     ftype = _FIELD_TYPES[f.type] if isinstance(f.type, str) else f.type
+    if m.get("words"):
+        return "list of {" + "|".join(m["choices"]) + "}"
     if m.get("choices"):
         return "{" + "|".join(m["choices"]) + "}"
     if ftype is bool:

@@ -335,3 +335,36 @@ def uncertainty_vs_level(rows: Sequence[dict], path: Path,
          ("action_change_rate", None, "greedy-action change rate (per step)", {"rate"})],
         path, seed_rows,
     )
+
+
+METHOD_COLOURS = {"det": "tab:red", "bayes-moments": "tab:green", "bayes-sampling": "tab:blue",
+                  "ensemble": "tab:purple"}
+
+
+def drop_vs_level(rows: Sequence[dict], kind: str, methods: Sequence[str], path: Path) -> None:
+    """The benchmark's figure of one perturbation: reward drop (± the row's 95% CI) against
+    level, one line per method, starting from the clean level (drop 0). rows: benchmark rows
+    (bac.eval.bench_report.CSV_COLUMNS)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    sel_all = [r for r in rows if r["corruption"] == kind]
+    levels = np.array(sorted({0.0, *(float(r["level"]) for r in sel_all)}))
+    log = _set_level_scale(ax, levels)
+    span = float(levels.max() - levels.min()) or 1.0
+    drawn = [m for m in methods if any(r["method"] == m for r in sel_all)]
+    for k, m in enumerate(drawn):
+        sel = sorted((r for r in sel_all if r["method"] == m), key=lambda r: float(r["level"]))
+        x = np.array([0.0] + [float(r["level"]) for r in sel])
+        y = np.array([0.0] + [float(r["drop"]) for r in sel])
+        ci = np.array([0.0] + [float(r["drop_ci95"]) for r in sel])
+        ax.errorbar(dodge(x, k, len(drawn), log, span), y, yerr=ci, marker="o", ms=4,
+                    capsize=3, lw=1.8, color=METHOD_COLOURS.get(m), label=f"{m} (± 95% CI)")
+    ax.axhline(0.0, color="0.5", lw=0.8)
+    ax.set_xlabel(level_label(kind, sel_all[0]["level_space"] if sel_all else "normalised"))
+    ax.set_ylabel("reward drop from clean")
+    ax.set_title(PERTURBATION_TITLES.get(kind, kind))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -34,13 +34,22 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from bac.base.config import BENCHMARK_METHODS
 from bac.base.errors import UserError
 from bac.eval.moments import mc_moments, sample_moments
 from bac.eval.sweep import EVAL_ACTION_MODE, Model
 from bac.rl import networks, policy
 
-METHODS = ("det", "bayes-moments", "bayes-sampling", "ensemble")
+METHODS = BENCHMARK_METHODS  # the names benchmark.methods accepts (bac.base.config)
 SAMPLING_KEY = 0x5A3B  # the fixed key of bayes-sampling's K weight samples
+SUMMARY = ("Methods: det = the deterministic actor (no uncertainty); bayes-moments = the "
+           "moment-propagating Bayes actor acting on its own mean probabilities, mean-field "
+           "softmax moments as its uncertainty; bayes-sampling = K posterior weight samples "
+           "from one fixed key (the same K networks at every step, clean or corrupted), policy "
+           "= their mean softmax, uncertainty = their sample covariance; ensemble = the DET "
+           "training seeds together, policy = their mean probabilities, uncertainty = the "
+           "covariance across members (its CI is over episodes: it is one model). MC-dropout is "
+           "not offered: the actor is never trained with dropout on.")
 NOT_OFFERED = {"mc-dropout": "the actor is never trained with dropout on (bac.eval.methods)"}
 
 

@@ -505,16 +505,18 @@ def write_figures(
     return paths
 
 
-def write_eval_record(out: Path, cfg, agents: dict) -> None:
-    """What an evaluation ran with: ``config.toml`` holds the sweep's ``[eval]`` section only,
-    and ``run-<model>.toml`` each evaluated run's own resolved config, headed by its directory,
-    checkpoint step and config hash. ``agents``: {model: agent or [agent per training seed]};
-    several runs of one model are ``run-<model>-<i>.toml`` in the given order."""
+def write_eval_record(out: Path, cfg, agents: dict, sections: Sequence[str] = ("eval",),
+                      command: str = "eval-noise") -> None:
+    """What an evaluation ran with: ``config.toml`` holds the ``sections`` the command reads
+    (eval-noise: ``[eval]`` only), and ``run-<model>.toml`` each evaluated run's own resolved
+    config, headed by its directory, checkpoint step and config hash. ``agents``: {model:
+    agent or [agent per training seed]}; several runs of one model are ``run-<model>-<i>.toml``
+    in the given order."""
     from bac.base import config as config_mod
 
     (out / "config.toml").write_text(
-        "# eval-noise settings; each evaluated run's own config is in run-<model>*.toml\n"
-        + config_mod.to_toml(cfg, sections=("eval",)))
+        f"# {command} settings; each evaluated run's own config is in run-<model>*.toml\n"
+        + config_mod.to_toml(cfg, sections=tuple(sections)))
     for name, runs in agents.items():
         runs = list(runs) if isinstance(runs, list | tuple) else [runs]
         for i, agent in enumerate(runs):
