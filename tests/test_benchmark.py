@@ -3,6 +3,7 @@ compiles its own sweep), its table logic on constructed results, and bad inputs 
 errors, exit 2, before anything compiles)."""
 
 import csv
+import functools
 import subprocess
 import sys
 from pathlib import Path
@@ -116,7 +117,7 @@ def test_rows_drop_survival_and_ci_against_hand_computed_values():
         res.append(_result("two", "gaussian", 0.0, clean[s], [0, 0, 1], s))
         res.append(_result("two", "occlusion", 0.25, noisy[s], [1, 0, 1] if s else [0, 1, 1], s))
     res += [_result("one", "gaussian", 0.0, clean[0], [0, 0, 0]),
-            _result("one", "occlusion", 0.25, noisy[0], [1, 0, 0])]
+            _result("one", "occlusion", 0.25, [7.0, 8.0, 5.0], [1, 0, 0])]
     rows = bench_report.benchmark_rows(res, ["two", "one"])
     two = {r["corruption"]: r for r in rows if r["method"] == "two"}
     assert two["occlusion"]["drop"] == pytest.approx(2.0)
@@ -125,7 +126,7 @@ def test_rows_drop_survival_and_ci_against_hand_computed_values():
     assert two["occlusion"]["survival_change"] == pytest.approx(-1 / 3)
     assert two["occlusion"]["ci_over"] == "training seeds (t, n = 2)"
     one = {r["corruption"]: r for r in rows if r["method"] == "one"}
-    d = np.array([3.0, 0.0, 3.0])  # paired episode drops
+    d = np.array([3.0, 0.0, 1.0])  # paired episode drops
     assert one["occlusion"]["drop"] == pytest.approx(d.mean())
     assert one["occlusion"]["drop_ci95"] == pytest.approx(1.959964 * d.std(ddof=1) / np.sqrt(3),
                                                           rel=1e-5)
@@ -133,34 +134,39 @@ def test_rows_drop_survival_and_ci_against_hand_computed_values():
     assert one["occlusion"]["survival_change_ci95"] == pytest.approx(stats.mean_ci95(s)[1])
     assert one["occlusion"]["ci_over"].startswith("episodes")
     won = bench_report.winners(rows, {"occlusion": 0.25}, ["two", "one"])
-    assert len(won) == 1 and "smallest drop one" in won[0]  # 2 vs 2: "one" has the smaller
+    assert len(won) == 1 and "smallest drop one" in won[0]  # 1.33 vs 2
+    assert "intervals overlap two" in won[0]  # 1.33 ± 2.9 reaches 2
 
 
-def _one_line_error(proc, *needles):
-    assert proc.returncode == 2, proc.stderr[-2000:]
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
+def _one_line_error(capsys, argv, *needles):
+    """``bac benchmark argv`` in this process (no compile happens before these errors):
+    exit 2 and one line on stderr naming the needles."""
+    from bac.cli import main
+
+    capsys.readouterr()
+    code = main(["benchmark", *argv])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(lines) == 1, (code, lines)
     for n in needles:
         assert n in lines[0], lines[0]
 
 
-def test_bad_inputs_fail_before_compiling(runs, tmp_path):
+def test_bad_inputs_fail_before_compiling(runs, tmp_path, capsys):
     b, d = str(runs["bayes"]), str(runs["det"])
-    _one_line_error(cli("--bayes", b, "--det", str(tmp_path / "nope"), "--quiet"),
-                    "--det", "no such run directory")
-    _one_line_error(cli("--bayes", b, "--quiet"), "--det", "required", "ensemble")
-    _one_line_error(cli("--bayes", d, "--det", d, "--quiet"), "--bayes", "'det'")
-    _one_line_error(cli("--bayes", b, "--det", d, "--set", "benchmark.occlusion_level=0.3",
-                        "--quiet"), "benchmark.occlusion_level", "eval.occlusion_levels")
-    _one_line_error(cli("--bayes", b, "--det", d, "--set",
-                        'benchmark.methods=["det","mc-dropout"]', "--quiet"),
-                    "benchmark.methods", "mc-dropout")
+    err = functools.partial(_one_line_error, capsys)
+    err(["--bayes", b, "--det", str(tmp_path / "nope")], "--det", "no such run directory")
+    err(["--bayes", b], "--det", "required", "ensemble")
+    err(["--bayes", d, "--det", d], "--bayes", "'det'")
+    err(["--bayes", b, "--det", d, "--set", "benchmark.occlusion_level=0.3"],
+        "benchmark.occlusion_level", "eval.occlusion_levels")
+    err(["--bayes", b, "--det", d, "--set", 'benchmark.methods=["det","mc-dropout"]'],
+        "benchmark.methods", "mc-dropout")
     one_det = make_seeds(tmp_path, "det", 1)  # a one-seed DET run: no ensemble
-    _one_line_error(cli("--det", str(one_det), "--set", 'benchmark.methods=["ensemble"]',
-                        "--quiet"), "ensemble", "at least 2")
+    err(["--det", str(one_det), "--set", 'benchmark.methods=["ensemble"]'],
+        "ensemble", "at least 2")
     full = tmp_path / "full"
     full.mkdir()
     (full / "keep.txt").write_text("mine")
-    _one_line_error(cli("--bayes", b, "--det", d, "--out", str(full), "--quiet"),
-                    "--out", "not empty")
+    err(["--bayes", b, "--det", d, "--out", str(full)], "--out", "not empty")
     assert (full / "keep.txt").read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["full", "train-det"]  # no new folder
