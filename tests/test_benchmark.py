@@ -170,3 +170,17 @@ def test_bad_inputs_fail_before_compiling(runs, tmp_path, capsys):
     err(["--bayes", b, "--det", d, "--out", str(full)], "--out", "not empty")
     assert (full / "keep.txt").read_text() == "mine"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["full", "train-det"]  # no new folder
+
+
+def test_benchmark_section_checked_and_not_part_of_a_run():
+    from bac.base import config
+
+    with pytest.raises(ValueError, match="given twice"):
+        config.load(None, ['benchmark.methods=["det","det"]'])
+    with pytest.raises(ValueError, match="did you mean bayes-sampling"):
+        config.load(None, ['benchmark.methods=["bayes-sampler"]'])
+    base = config.load(None)
+    other = config.load(None, ["benchmark.samples=32", 'benchmark.methods=["ensemble"]'])
+    assert other.benchmark.methods == ("ensemble",)
+    assert config.config_hash(base) == config.config_hash(other)  # steers no training run
+    assert config.config_hash(base) != config.config_hash(config.load(None, ["train.seed=3"]))

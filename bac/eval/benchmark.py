@@ -29,6 +29,9 @@ from bac.io.progress import QUIET_HELP
 from bac.io.rundir import packaged_config, removed_if_left_empty
 
 DEFAULT_CONFIG = packaged_config("benchmark.toml")
+# Sweep order on a CPU, slowest first (K forward passes; then the moments; the one-model
+# ensemble has a fifth of the others' parameter sets to sweep).
+SLOWEST_FIRST = ("bayes-sampling", "bayes-moments", "det", "ensemble")
 # Which run each method needs.
 NEEDS = {"det": "det", "ensemble": "det", "bayes-moments": "bayes", "bayes-sampling": "bayes"}
 EPILOG = """\
@@ -216,7 +219,9 @@ def run(args) -> int:
     workers = 2 if jax.default_backend() == "cpu" else 1  # CPU: two sweeps share the cores
     try:
         with concurrent.futures.ThreadPoolExecutor(workers) as pool:
-            swept = list(pool.map(sweep, list(built)))
+            # the slowest sweeps start first, so the two threads end close together
+            futures = {m: pool.submit(sweep, m) for m in sorted(built, key=SLOWEST_FIRST.index)}
+            swept = [futures[m].result() for m in built]
     except UserError as e:
         print(f"bac: error: {e}", file=sys.stderr)
         return 2

@@ -358,7 +358,8 @@ def drop_vs_level(rows: Sequence[dict], kind: str, methods: Sequence[str], path:
         y = np.array([0.0] + [float(r["drop"]) for r in sel])
         ci = np.array([0.0] + [float(r["drop_ci95"]) for r in sel])
         ax.errorbar(dodge(x, k, len(drawn), log, span), y, yerr=ci, marker="o", ms=4,
-                    capsize=3, lw=1.8, color=METHOD_COLOURS.get(m), label=f"{m} (± 95% CI)")
+                    capsize=3, lw=1.8, color=METHOD_COLOURS.get(m),
+                    label=f"{m} (± 95% CI over {sel[0]['ci_over'].split(' (')[0]})")
     ax.axhline(0.0, color="0.5", lw=0.8)
     ax.set_xlabel(level_label(kind, sel_all[0]["level_space"] if sel_all else "normalised"))
     ax.set_ylabel("reward drop from clean")
