@@ -66,7 +66,8 @@ def test_sampler_with_a_point_posterior_is_the_mean_network():
     a = _agent("bayes", 4, rho=-200.0)  # softplus(-200) = 0 in float32: σ = 0
     model = methods.bayes_sampling(a, samples=4)
     pm, pc = jax.jit(model.apply)(model.params, OBS)
-    np.testing.assert_array_equal(np.asarray(pc), 0.0)
+    # zero up to rounding: the K identical networks run side by side (vmap), not bitwise alike
+    np.testing.assert_allclose(np.asarray(pc), 0.0, atol=1e-12)
     mean_net = variational.means(a.actor_params)  # deterministic weights = the means
     want = np.asarray(a.actor.apply(mean_net, OBS)[0])
     np.testing.assert_allclose(np.asarray(pm), want, rtol=1e-5, atol=1e-7)

@@ -12,11 +12,13 @@ AUROC) reads ``probs_cov``; the policy is the argmax of ``probs_mean``.
   logits (``bac.eval.moments``, each variance ≤ p̄(1 − p̄)).
 - ``bayes-sampling``: the same posterior evaluated by K weight samples (``benchmark.samples``):
   policy = the mean of the K sampled networks' softmaxes, uncertainty = their unbiased sample
-  covariance (``moments.mc_moments``). The K samples come from ONE fixed key, so every step,
-  clean or corrupted, sees the same K networks (common random numbers: a clean-vs-corrupted
-  difference is the image's, not a new draw's). Batch norm (when the actor has it): every
-  sample is normalised with the statistics of the mean network's pass on the same batch, as
-  ``eval.uncertainty_moments = "mc"`` does. The attacks differentiate this sampled mean.
+  covariance (``moments.sample_moments``, the estimator of ``moments.mc_moments``, with the
+  same draws from a fixed key). The K samples come from ONE fixed key, drawn once per training
+  seed, so every step, clean or corrupted, sees the same K networks (common random numbers: a
+  clean-vs-corrupted difference is the image's, not a new draw's). Batch norm (when the actor
+  has it): every sample is normalised with the statistics of the mean network's pass on the
+  same batch, as ``eval.uncertainty_moments = "mc"`` does. The attacks differentiate this
+  sampled mean.
 - ``ensemble``: the N DET seeds of one multi-seed run as one model (parameters stacked on a
   leading member axis): policy = the members' mean probabilities, uncertainty = the unbiased
   covariance across members; identical members give exactly zero covariance
@@ -36,7 +38,8 @@ import jax.numpy as jnp
 
 from bac.base.config import BENCHMARK_METHODS
 from bac.base.errors import UserError
-from bac.eval.moments import mc_moments, sample_moments
+from bac.core import variational
+from bac.eval.moments import sample_moments
 from bac.eval.sweep import EVAL_ACTION_MODE, Model
 from bac.rl import networks, policy
 
@@ -95,24 +98,44 @@ def bayes_moments(agent, override: bool = False) -> Model:
     return Model.from_agent("bayes-moments", agent, override, moments="mean_field")
 
 
+def draw_samples(params: Any, samples: int) -> Any:
+    """The K = ``samples`` weight samples of a Bayes actor's posterior ``params`` from the fixed
+    SAMPLING_KEY, stacked on a leading axis (the same draws as ``moments.mc_moments`` makes
+    from that key). Drawn once per training seed, not at every step: the key is fixed, so the
+    samples are too."""
+    keys = jax.random.split(jax.random.PRNGKey(SAMPLING_KEY), samples)
+    return jax.jit(jax.vmap(variational.sample, in_axes=(0, None)))(keys, params)
+
+
 def bayes_sampling(agent, samples: int = 8, override: bool = False) -> Model:
     """The Bayes posterior by ``samples`` weight samples from the fixed SAMPLING_KEY: policy =
-    mean of the sampled softmaxes, uncertainty = their sample covariance (module docstring)."""
+    mean of the sampled softmaxes, uncertainty = their sample covariance (module docstring).
+
+    Model.params = {"posterior": the actor's parameters, "samples": ``draw_samples`` of them};
+    the sampled networks run side by side (vmap: on a CPU half the time of one after another)."""
     _kind(agent, "bayes", "bayes-sampling")
     if samples < 2:
         raise UserError(f"benchmark.samples: must be >= 2 (a covariance needs two samples), "
                         f"got {samples}")
     cfg = agent.actor.config
-    key = jax.random.PRNGKey(SAMPLING_KEY)
 
     def apply(params, obs):
         stats = None
         if cfg.batch_norm:  # the mean network's batch statistics for every sample
-            stats = networks.actor_forward(cfg, params, obs, return_bn_stats=True)[-1]
-        return mc_moments(cfg, params, obs, samples, stats, key)
+            stats = networks.actor_forward(cfg, params["posterior"], obs,
+                                           return_bn_stats=True)[-1]
+        probs = jax.vmap(lambda w: networks.actor_forward(cfg, w, obs, bn_stats=stats)[0])(
+            params["samples"])  # [K, B, A]
+        return sample_moments(probs)
 
-    return Model("bayes-sampling", _no_input_var(apply), agent.actor_params,
+    return Model("bayes-sampling", _no_input_var(apply),
+                 sampling_params(agent.actor_params, samples),
                  _select(agent.config.agent.override_threshold, override), attack_apply=apply)
+
+
+def sampling_params(params: Any, samples: int) -> dict:
+    """bayes-sampling's parameters of one training seed (see ``bayes_sampling``)."""
+    return {"posterior": params, "samples": draw_samples(params, samples)}
 
 
 def stack_members(params: Sequence[Any]) -> Any:
@@ -165,4 +188,8 @@ def build(method: str, bayes: Sequence[Any], det_agents: Sequence[Any], samples:
     one = {"det": lambda a: det(a, override),
            "bayes-moments": lambda a: bayes_moments(a, override),
            "bayes-sampling": lambda a: bayes_sampling(a, samples, override)}[method]
-    return one(agents[0]), [a.actor_params for a in agents]
+    model = one(agents[0])
+    if method == "bayes-sampling":
+        return model, [model.params] + [sampling_params(a.actor_params, samples)
+                                        for a in agents[1:]]
+    return model, [a.actor_params for a in agents]
