@@ -62,6 +62,7 @@ def test_two_members_closed_form_mean_and_variance():
                                rtol=1e-4, atol=1e-8)
 
 
+@pytest.mark.slow  # compiles the sampler (random ops: ~15 s on 2 cores)
 def test_sampler_with_a_point_posterior_is_the_mean_network():
     a = _agent("bayes", 4, rho=-200.0)  # softplus(-200) = 0 in float32: σ = 0
     model = methods.bayes_sampling(a, samples=4)
@@ -73,6 +74,7 @@ def test_sampler_with_a_point_posterior_is_the_mean_network():
     np.testing.assert_allclose(np.asarray(pm), want, rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.slow  # compiles the sampler (random ops: ~15 s on 2 cores)
 @pytest.mark.parametrize("batch_norm", [False, True])
 def test_sampler_against_numpy_monte_carlo_of_the_same_samples(batch_norm):
     a = _agent("bayes", 5, rho=-3.0, batch_norm=batch_norm)  # σ² = 0.049: samples differ
@@ -94,6 +96,7 @@ def test_sampler_against_numpy_monte_carlo_of_the_same_samples(batch_norm):
     np.testing.assert_allclose(pc, want, rtol=1e-3, atol=1e-9)
 
 
+@pytest.mark.slow  # compiles every method's forward pass and gradient (~40 s on 2 cores)
 def test_every_method_has_the_same_interface():
     bayes = [_agent("bayes", s) for s in (0, 1)]
     dets = [_agent("det", s) for s in (2, 3, 4)]
