@@ -12,7 +12,7 @@ EVAL_CONFIG  ?=
 BENCH_CONFIG ?=
 SET    ?=
 PYTEST_ARGS ?=
-WORKERS ?= 2
+WORKERS ?= 3
 
 .PHONY: venv .venv test check lint bench-env bench-networks bench-train train eval-noise benchmark reproduce clean
 
