@@ -62,12 +62,15 @@ def pytest_collection_modifyitems(config, items):
     The slow tests go first, so that the short ones fill the workers' idle ends instead of one
     long test running alone at the end (a stable sort: the order is otherwise unchanged). The
     tests of one shared run form one xdist group (``--dist loadgroup``): one worker computes
-    the run and uses it, while the other goes on with other tests instead of waiting for it.
+    the run and uses it, while the others go on with other tests instead of waiting for it.
+    A test that needs a shared run is end to end, so it is marked slow too (``make check``
+    leaves it out; ``make test`` and CI run it).
     """
     for item in items:
         for name in SHARED_RUNS:
             if name in getattr(item, "fixturenames", ()):
                 item.add_marker(pytest.mark.xdist_group(name))
+                item.add_marker(pytest.mark.slow)
                 break
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 

@@ -769,6 +769,7 @@ def test_dodge_and_level_axis():
     assert "normalised" in figures.level_label("fgsm", "normalised")
 
 
+@pytest.mark.slow
 def test_figures_render_and_leave_out_empty_panels(toy_results, tmp_path):
     from bac.eval import figures
 

@@ -84,6 +84,7 @@ def test_vector_env_1000_random_steps_next_step_autoreset():
         env.step(np.zeros(3, np.int64))
 
 
+@pytest.mark.slow
 def test_same_step_mode_matches_the_functional_env():
     n, seed, steps = 3, 5, 30
     env = egym.make("empty", num_envs=n, autoreset_mode="same_step", **SMALL)

@@ -57,6 +57,7 @@ def turning():
     return env, final, np.asarray(rewards), jax.tree.map(np.asarray, info)
 
 
+@pytest.mark.slow
 def test_info_has_map_signals_in_range(turning):
     _, _, _, info = turning
     for k in MAP_KEYS:
@@ -69,6 +70,7 @@ def test_info_has_map_signals_in_range(turning):
     assert not info["collision"].any()
 
 
+@pytest.mark.slow
 def test_turning_in_empty_room_agrees_with_truth(turning):
     env, final, _, info = turning
     cfg = env.mapper.config
@@ -83,6 +85,7 @@ def test_turning_in_empty_room_agrees_with_truth(turning):
     assert np.all(np.diff(info["map_entropy"])[grows] <= 1e-7), "entropy rose while exploring"
 
 
+@pytest.mark.slow
 def test_paper_reward_uses_the_map_entropy(turning):
     _, _, rewards, info = turning
     terms = info["reward_terms"]

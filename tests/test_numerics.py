@@ -36,6 +36,7 @@ def _naive_nll(y, mean, cov, jitter=1e-3):
     return 0.5 * (jnp.sum(z * z, -1) + 2 * jnp.sum(jnp.log(jnp.diagonal(chol, 0, -2, -1)), -1))
 
 
+@pytest.mark.slow
 def test_near_identical_images_give_finite_loss_and_gradients():
     """Authors' batch-norm layout at init, 8 near-identical images: the propagated covariance is
     > 1e4 and numerically indefinite along the all-ones direction. The jitted NLL and its
@@ -97,6 +98,7 @@ def _depth_like(key, batch):
     return jnp.clip(img + 0.02 * jax.random.normal(k4, img.shape), 0.0, 1.0)[..., None]
 
 
+@pytest.mark.slow
 def test_kl_term_is_on_the_scale_of_the_nll_at_init():
     """The real authors' layout at init: KL ≈ 1e6 nats. Per datum (the default) at the paper's
     batch (4096 envs × 16 steps) the KL term (≈ 16) is within 10× of the mean NLL of a small
@@ -150,6 +152,7 @@ def test_update_scores_the_moments_the_rollout_acted_on(rollout_setup):
     assert np.max(np.abs(np.asarray(flat_p).reshape(probs.shape) - np.asarray(traj.probs))) > 1e-3
 
 
+@pytest.mark.slow
 def test_microbatches_along_steps_equal_the_full_gradient_with_batch_norm(rollout_setup):
     """Parts of whole rollout steps keep each step's batch-norm statistics, so the accumulated
     gradient equals the unsplit one (DET batch-norm actor: the same batch norm, cheaper)."""

@@ -31,6 +31,7 @@ def test_spearman_against_scipy():
                                                              abs=1e-12)
 
 
+@pytest.mark.slow
 def test_check_runs_on_the_pilot_checkpoint(tmp_path):
     """Small size (8 spawn states, 100 weight samples): every row finite; mean-field
     variances bounded by 0.25 as a probability's must be (Taylor's need not be)."""
