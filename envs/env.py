@@ -226,11 +226,14 @@ class Env(EnvContract):
 
     def _physics(self, qpos, qvel, walls, v, omega) -> mjx.Data:
         """Advance one control period holding the twist (v, omega); returns the last Data."""
-        d = self.mjx_data(qpos, qvel, walls)
-        for _ in range(self.config.substeps):  # few, static: unrolled
+        def substep(_, d):
             ctrl = robot.joint_velocity_targets(d.qpos[2], v, omega)
-            d = mjx.step(self.mjx_model, d.replace(ctrl=ctrl))
-        return d
+            return mjx.step(self.mjx_model, d.replace(ctrl=ctrl))
+
+        # A loop, not unrolled: every program that steps the env holds one mjx.step, whose
+        # compile (about 10 s on a CPU core) dominates the env's; the run time is the same.
+        return jax.lax.fori_loop(0, self.config.substeps, substep,
+                                 self.mjx_data(qpos, qvel, walls))
 
     # --- sensors -------------------------------------------------------------------------
 

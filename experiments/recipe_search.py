@@ -38,6 +38,11 @@ RECIPES: dict[str, tuple[list[str], int]] = {
     "long-anneal-lr3e-4": ([*ANNEAL, "agent.learning_rate=3e-4"], 2000),
     "long-anneal-ent02": ([*ANNEAL, "agent.entropy_coef=0.02"], 2000),
     "envs8-t8-anneal": (["train.num_envs=8", "agent.rollout_steps=8", *ANNEAL], 8000),
+    # CPU screen (issue 23): a larger entropy bonus, annealed, so that the policy keeps turning
+    # while the critic learns where the walls are (at 0.05 the entropy fell to 0.45 by update 100)
+    "envs8-ent15": (["train.num_envs=8", "agent.entropy_coef=0.15", *ANNEAL], 1500),
+    "envs8-t8-ent15": (["train.num_envs=8", "agent.rollout_steps=8", "agent.entropy_coef=0.15",
+                        *ANNEAL], 3000),
 }
 ARMS = ("bayes", "det")
 
