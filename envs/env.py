@@ -76,7 +76,10 @@ class Box:
 
     def sample(self, key) -> jax.Array:
         """Uniform values in [low, high] (float32), from a PRNG key."""
-        return jax.random.uniform(key, self.shape, jnp.float32, self.low, self.high)
+        # one flat draw, reshaped: the same numbers, and a rank-1 draw compiles much faster
+        flat = jax.random.uniform(key, (int(np.prod(self.shape)),), jnp.float32, self.low,
+                                  self.high)
+        return flat.reshape(self.shape)
 
 
 def check_action(action, num_actions: int) -> None:

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from bac.base import draws
 from bac.core import linear
 
 Padding = str | Sequence[tuple[int, int]]
@@ -310,7 +311,7 @@ def dropout(key, x_mean, x_var, rate):
         raise ValueError(f"dropout: rate must be in [0, 1), got {rate}")
     if rate == 0.0:
         return x_mean, x_var
-    keep = jax.random.bernoulli(key, 1.0 - rate, x_mean.shape)
+    keep = draws.bernoulli(key, 1.0 - rate, x_mean.shape)
     scale = keep.astype(x_mean.dtype) / (1.0 - rate)
     return x_mean * scale, (None if x_var is None else x_var * scale * scale)
 

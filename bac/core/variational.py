@@ -17,6 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bac.base import draws
+
 VARIANCE_MODES = ("kernel", "weight")
 KL_FORMS = ("closed", "authors")
 
@@ -30,7 +32,7 @@ def rho_shape(shape: tuple[int, ...], variance: str) -> tuple[int, ...]:
 
 def init(key, shape, *, variance="kernel", mean_std=0.05, rho_init=-6.9, dtype=jnp.float32):
     """A Bayesian layer's parameters: mean ~ N(0, mean_std²), ρ = rho_init everywhere."""
-    mean = mean_std * jax.random.normal(key, tuple(shape), dtype)
+    mean = mean_std * draws.normal(key, tuple(shape), dtype)
     rho = jnp.full(rho_shape(tuple(shape), variance), rho_init, dtype)
     return {"mean": mean, "rho": rho}
 
@@ -107,7 +109,7 @@ def sample(key, params):
     parameter structure of the matching deterministic network.
     """
     if is_layer(params):
-        eps = jax.random.normal(key, params["mean"].shape, params["mean"].dtype)
+        eps = draws.normal(key, params["mean"].shape, params["mean"].dtype)
         rest = {k: v for k, v in params.items() if k not in ("mean", "rho")}
         return {"w": params["mean"] + jnp.sqrt(variance(params)) * eps, **rest}
     if isinstance(params, dict):

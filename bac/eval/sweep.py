@@ -193,6 +193,21 @@ def make_policy_step(
         observed = jax.lax.switch(family, families, noise_key, obs, level[0])
         return observed, observed - obs
 
+    def unused_branch(params, kind, noise_key, target, obs, level):
+        # a kind with no levels in these settings is never evaluated, so its branch is not
+        # compiled (the attack branch, a gradient through the actor, is the dearest one); if
+        # it were run anyway, its images are NaN, never silently the clean ones
+        nan = jnp.full_like(obs, jnp.nan)
+        return nan, nan
+
+    branches = (
+        gaussian_branch,
+        attack_branch if settings.levels("fgsm") or settings.levels("pgd") else unused_branch,
+        dither_branch,
+        corruption_branch if any(settings.levels(f) for f in corrupt.FAMILIES)
+        else unused_branch,
+    )
+
     is_dither_kind = PERTURBATIONS.index("dither")
     # the branch of each kind: 0 gaussian, 1 fgsm / pgd, 2 dither (clean image), 3 corruptions
     branch_of_kind = jnp.asarray([0, 1, 1, 2] + [3] * len(corrupt.FAMILIES), jnp.int32)
@@ -201,11 +216,8 @@ def make_policy_step(
     def policy_step(params, key, obs, level, kind):
         noise_key, sel_key = jax.random.split(key)
         clean_action, clean_overridden, clean_pm, clean_pc = select(params, sel_key, obs)
-        observed, noise = jax.lax.switch(
-            branch_of_kind[kind],
-            (gaussian_branch, attack_branch, dither_branch, corruption_branch), params, kind,
-            noise_key, clean_action, obs, level
-        )
+        observed, noise = jax.lax.switch(branch_of_kind[kind], branches, params, kind,
+                                         noise_key, clean_action, obs, level)
         action, overridden, pm, pc = select(params, sel_key, observed, known_var(kind, level))
         # An unperturbed batch (sigma = 0, eps = 0) is the clean batch: reuse its outputs so
         # the two forward passes' float rounding (fused differently by XLA) cannot differ.

@@ -21,6 +21,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from bac.base import draws
+
 FAMILIES = ("dropped_pixels", "range_noise", "row_blur", "occlusion")
 
 
@@ -28,15 +30,15 @@ def dropped_pixels(key, obs, level):
     """Each pixel independently drops out with probability ``level``: to 0 or to 1 (max range)
     with equal chance."""
     k_drop, k_side = jax.random.split(key)
-    drop = jax.random.uniform(k_drop, obs.shape) < level
-    far = jax.random.bernoulli(k_side, 0.5, obs.shape)
+    drop = draws.uniform(k_drop, obs.shape) < level
+    far = draws.bernoulli(k_side, 0.5, obs.shape)
     return jnp.where(drop, far.astype(obs.dtype), obs)
 
 
 def range_noise(key, obs, level, max_depth: float):
     """N(0, (level · d²)²) metres added at depth d = obs · max_depth, renormalised, clipped."""
     depth = obs * max_depth
-    noisy = depth + level * jnp.square(depth) * jax.random.normal(key, obs.shape, obs.dtype)
+    noisy = depth + level * jnp.square(depth) * draws.normal(key, obs.shape, obs.dtype)
     return jnp.clip(noisy / max_depth, 0.0, 1.0)
 
 

@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bac.base import draws
 from bac.core import gaussian, linear, variational
 
 OBS_SHAPE = (32, 32, 1)
@@ -342,7 +343,7 @@ def _init_critic(cfg: CriticConfig, bayes: bool, key):
             # Glorot-uniform (Keras' default) for the deterministic critic.
             receptive = int(np.prod(shape[:-2]))
             limit = (6.0 / (receptive * (shape[-2] + shape[-1]))) ** 0.5
-            w = jax.random.uniform(k, shape, jnp.float32, -limit, limit)
+            w = draws.uniform(k, shape, jnp.float32, -limit, limit)
             params[name] = {"w": w, "b": bias}
     return params
 

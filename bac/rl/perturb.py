@@ -20,6 +20,7 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
+from bac.base import draws
 from bac.rl import losses
 
 ATTACK_LOSSES = ("ce", "nll")
@@ -42,7 +43,7 @@ def gaussian(
     [0, 1] (then the applied noise is no longer exactly Gaussian near 0 and 1).
     Returns (perturbed [B, ...], noise = perturbed - obs [B, ...]).
     """
-    raw = _per_sample(sigma, obs).astype(obs.dtype) * jax.random.normal(key, obs.shape, obs.dtype)
+    raw = _per_sample(sigma, obs).astype(obs.dtype) * draws.normal(key, obs.shape, obs.dtype)
     perturbed = obs + raw
     if clip:
         perturbed = jnp.clip(perturbed, 0.0, 1.0)
@@ -71,7 +72,7 @@ def gaussian_metres(
     """
     sigma_m = _per_sample(sigma, obs).astype(obs.dtype)
     depth = obs * jnp.asarray(max_depth, obs.dtype)
-    noisy_depth = depth + sigma_m * jax.random.normal(key, obs.shape, obs.dtype)
+    noisy_depth = depth + sigma_m * draws.normal(key, obs.shape, obs.dtype)
     perturbed = depth_to_obs(noisy_depth, jnp.asarray(max_depth, obs.dtype))
     return perturbed, perturbed - obs
 
@@ -132,7 +133,7 @@ def sign_attack(
     """
     eps = _per_sample(eps, obs).astype(obs.dtype)
     alpha = jnp.asarray(step_size, obs.dtype) * eps
-    start = jax.random.uniform(key, obs.shape, obs.dtype, -1.0, 1.0) * eps
+    start = draws.uniform(key, obs.shape, obs.dtype, -1.0, 1.0) * eps
     x0 = jnp.where(random_start, _project(obs + start, obs, eps), obs)
 
     def take_better(best_x, best_loss, x, loss):
