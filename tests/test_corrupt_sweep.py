@@ -141,3 +141,24 @@ def test_corruption_levels_are_checked():
     with pytest.raises(ValueError, match="eval.occlusion_levels"):
         ev.EvalSettings(occlusion_levels=(-0.1,))
     assert ev.EvalSettings().levels("row_blur") == ()  # off by default
+
+
+def test_kinds_without_levels_are_not_compiled_and_give_nan_images():
+    """Settings with no corruption (and no attack) levels leave those branches out of the
+    program: a Gaussian level gives what the full program gives, and a corruption kind run
+    anyway sees NaN images, never silently the clean ones."""
+    model = ev.Model("m", apply, jnp.asarray(WEIGHTS), select)
+    pruned = ev.EvalSettings(**{**{f: getattr(SETTINGS, f) for f in (
+        "episodes", "seeds", "max_steps", "gaussian_sigmas", "fgsm_epsilons", "pgd_epsilons",
+        "dither", "noise_space", "levels_per_batch")}, "gaussian_sigmas": (0.0, 0.1)})
+    env_keys, group_keys = ev.episode_keys(pruned)
+    sigma = jnp.full(2, 0.1, jnp.float32)
+    out = {name: sweep.make_evaluator(RampEnv(), model, s)(
+        model.params, jnp.int32(0), sigma, env_keys, group_keys)
+        for name, s in (("full", SETTINGS), ("pruned", pruned))}
+    np.testing.assert_allclose(out["pruned"].first_frame, out["full"].first_frame, rtol=1e-6)
+    np.testing.assert_allclose(out["pruned"].noise_sq, out["full"].noise_sq, rtol=1e-5)
+    corrupted = sweep.make_evaluator(RampEnv(), model, pruned)(
+        model.params, jnp.int32(es.PERTURBATIONS.index("occlusion")), jnp.full(2, 0.25),
+        env_keys, group_keys)
+    assert np.all(np.isnan(np.asarray(corrupted.first_frame)))

@@ -12,6 +12,9 @@ Levels are data, not code: the evaluation function takes the perturbation kind (
 scalar; one ``lax.switch`` branch runs: Gaussian, the attacks, the dither control, or the
 depth-sensor corruptions of ``bac.rl.corrupt``) and per-group levels, so ONE compilation per
 model serves every perturbation and level.
+The attack branch and the corruption branch are compiled only when the settings give them
+levels (the attacks' gradient through the actor is the dearest part of the program); a kind
+left out that way is never evaluated, and would see NaN images if it were.
 
 At every step the policy runs on the clean AND the perturbed image of the same state (same
 selection key), which gives action_change_rate, prob_shift and the per-step variances behind
