@@ -43,6 +43,10 @@ RECIPES: dict[str, tuple[list[str], int]] = {
     "envs8-ent15": (["train.num_envs=8", "agent.entropy_coef=0.15", *ANNEAL], 1500),
     "envs8-t8-ent15": (["train.num_envs=8", "agent.rollout_steps=8", "agent.entropy_coef=0.15",
                         *ANNEAL], 3000),
+    # width: twice the default actor's channels (a 4-channel conv stack may be what keeps the
+    # policy from seeing where the walls are)
+    "envs8-wide": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
+                    *ANNEAL], 800),
 }
 ARMS = ("bayes", "det")
 
