@@ -34,6 +34,7 @@ sys.path.insert(0, str(REPO))
 
 from bac import build, runner  # noqa: E402
 from bac.base import config, draws  # noqa: E402
+from bac.base.errors import UserError  # noqa: E402
 from bac.eval import settings as eval_settings  # noqa: E402
 from bac.eval.levels import episode_keys  # noqa: E402
 from bac.eval.sweep import Model, make_evaluator  # noqa: E402
@@ -128,12 +129,22 @@ def main() -> int:
     p.add_argument("--set", action="append", default=[], dest="overrides")
     p.add_argument("--json", type=Path)
     args = p.parse_args()
+    known = {"draw_16x32x32x1", "env_step_16_envs", "trainer", "eval_sweep"}
+    bad = [x for x in args.parts.split(",") if x not in known]
+    if bad or args.json is not None and args.json.exists():
+        print(f"bench_compile: unknown part(s) {bad}" if bad else
+              f"bench_compile: {args.json} exists; not overwritten", file=sys.stderr)
+        return 2
     eval_toml = REPO / "bac/configs/eval_noise.toml"
     result = {"device": str(jax.devices()[0]), "config": args.config, "jax": jax.__version__,
               "note": "compile seconds, old path (shaped draws, unrolled substeps) vs new"}
     for kind in args.kinds.split(","):
-        cfg = config.load(args.config, [f"agent.kind={kind}", *args.overrides])
-        eval_cfg = config.load(str(eval_toml), [f"agent.kind={kind}", *args.overrides])
+        try:
+            cfg = config.load(args.config, [f"agent.kind={kind}", *args.overrides])
+            eval_cfg = config.load(str(eval_toml), [f"agent.kind={kind}", *args.overrides])
+        except UserError as err:
+            print(f"bench_compile: {err}", file=sys.stderr)
+            return 2
         rows = {}
         for name, fn in programs(cfg, eval_cfg).items():
             if name not in args.parts.split(","):
@@ -160,9 +171,6 @@ def main() -> int:
         result[kind] = rows
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        if args.json.exists():
-            print(f"bench_compile: {args.json} exists; not overwritten", file=sys.stderr)
-            return 2
         args.json.write_text(json.dumps(result, indent=2) + "\n")
     return 0
 

@@ -4,10 +4,11 @@ several times faster on XLA:CPU.
 With JAX's partitionable Threefry (the default since JAX 0.5), a draw of shape S hashes each
 element's row-major index, so ``normal(key, (prod(S),)).reshape(S)`` is bit for bit
 ``normal(key, S)`` (tests/test_draws.py checks it against ``jax.random``). XLA:CPU compiles the
-hash's long elementwise chain far more slowly in a rank-4 loop nest than in a flat one: about
-4 s against 0.7 s per draw on one core (``experiments/bench_compile.py``), and a conv net's
-initialisation, an image's noise and a dropout mask are rank-4 draws. Under ``vmap`` the batch
-adds one axis, which stays cheap.
+hash's long elementwise chain far more slowly in a rank-4 loop nest than in a flat one, and a
+conv net's initialisation, an image's noise and a dropout mask are rank-4 draws
+(``experiments/bench_compile.py``: the trainer's init compiles about 3x faster with these). Under
+``vmap`` the batch adds one axis, which stays cheap. The non-partitionable Threefry hashes the
+flat index range whatever the shape, so the two draws are equal there too.
 """
 
 from __future__ import annotations
