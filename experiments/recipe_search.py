@@ -47,6 +47,16 @@ RECIPES: dict[str, tuple[list[str], int]] = {
     # policy from seeing where the walls are)
     "envs8-wide": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
                     *ANNEAL], 800),
+    # the same with more updates (1500 on CPU: the 800-update screen had one of 3 Bayes seeds
+    # passing parts 2-4), and on a GPU wider still or with the larger bonus
+    "envs8-wide-long": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
+                         *ANNEAL], 1500),
+    "envs8-wide-3k": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
+                       *ANNEAL], 3000),
+    "envs8-wide16": (["train.num_envs=8",
+                      "agent.actor_channels=[16,16,16,16,16,16,16,32,32,32]", *ANNEAL], 3000),
+    "envs8-wide-ent15": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
+                          "agent.entropy_coef=0.15", *ANNEAL], 3000),
 }
 ARMS = ("bayes", "det")
 
