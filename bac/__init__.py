@@ -1,5 +1,9 @@
 """bac: Bayesian Actor-Critic for robust active SLAM, in pure JAX."""
 
+from bac.base import xla_flags as _xla_flags
+
+_xla_flags.apply()  # before any JAX computation: XLA reads XLA_FLAGS when its backend starts
+
 __version__ = "0.1.0"
 
 

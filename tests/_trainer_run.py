@@ -6,8 +6,6 @@ from __future__ import annotations
 from pathlib import Path
 
 from bac import runner
-
-# Bayes agent, tiny actor, a big empty room and short episodes: collisions are rare, so the
 from bac.base import config
 
 # Bayes agent, tiny actor, a big empty room and short episodes: collisions are rare, so the
@@ -20,11 +18,13 @@ SHORT_RUN = [
     "env.map_cell_size=0.25",  # a 40 m room at the default 0.05 m is 650k cells per env on CPU
     "agent.kind=bayes", "agent.actor_channels=[4,4,4,4,4,4,4,8,8,8]",
     "agent.actor_batch_norm=false", "agent.actor_init_std=0.2", "agent.advantage=td",
+    "agent.critic_channels=[8,16,16]", "agent.critic_hidden=[64]",  # default.toml's narrow critic
     "agent.learning_rate=3e-3", "agent.critic_learning_rate=1e-3", "agent.entropy_coef=0.0",
     "train.num_envs=16", "agent.rollout_steps=16", "train.total_env_steps=5120",  # 20 updates
     "train.checkpoint_every_updates=10", "log.every_updates=10", "log.segment_updates=10",
     "train.seed=0",
 ]
+
 
 def short_run(root: Path) -> Path:
     """Train SHORT_RUN into ``root / "run"``; returns the run directory."""

@@ -113,3 +113,45 @@ def tiny_eval(tmp_path_factory):
 @pytest.fixture(scope="session")
 def cache_env() -> dict[str, str]:
     return dict(os.environ)
+
+
+# --------------------------------------------------------------------------------------------
+# CPU-time ledger. On 2 cores the suite's wall time is bound by its total CPU work, not by its
+# longest test, so the end of the run lists the tests that cost the most CPU seconds (this
+# process and the subprocesses it waited for; a shared run is charged to the test whose setup
+# computed it). Unlike --durations, the figures barely move when the machine is loaded.
+
+def _cpu_seconds() -> float:
+    import resource
+
+    own, kids = (resource.getrusage(w) for w in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    start = item.stash.get(_CPU_START, None)
+    if start is not None:
+        outcome.get_result().user_properties.append(("cpu_s", _cpu_seconds() - start))
+
+
+def _mark_start(item):
+    item.stash[_CPU_START] = _cpu_seconds()
+
+
+_CPU_START = pytest.StashKey[float]()
+pytest_runtest_setup = pytest_runtest_call = pytest_runtest_teardown = _mark_start
+
+
+def pytest_terminal_summary(terminalreporter):
+    rows = [(dict(r.user_properties).get("cpu_s", 0.0), r.when, r.nodeid)
+            for reports in terminalreporter.stats.values() for r in reports
+            if getattr(r, "when", None) and getattr(r, "user_properties", None)]
+    if not rows:
+        return
+    rows.sort(reverse=True)
+    tr = terminalreporter
+    tr.write_sep("=", f"most CPU seconds (total {sum(r[0] for r in rows):.0f} s)")
+    for cpu, when, nodeid in rows[:25]:
+        tr.write_line(f"{cpu:8.1f}s {when:<8} {nodeid}")

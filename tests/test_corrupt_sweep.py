@@ -102,7 +102,8 @@ def test_clean_level_has_no_noise(swept):
 
 def test_dropped_pixels_fraction_and_power(swept):
     r, x, q = swept[0]["dropped_pixels"], _clean_frames(), LEVELS["dropped_pixels"]
-    dropped = r.frame != x[0]
+    # the sweep renders the clean frame in its own program: equal to x within float rounding
+    dropped = ~np.isclose(r.frame, x[0], rtol=1e-5, atol=1e-6)
     assert set(np.unique(r.frame[dropped])) <= {0.0, 1.0}
     assert abs(dropped.mean() - q) < 4 * np.sqrt(q * (1 - q) / dropped.size)
     # E[noise^2] per pixel: q (x^2 + (1 - x)^2) / 2, summed over an episode's steps

@@ -3,12 +3,15 @@
 im2col convolutions (``agent.conv_impl = "im2col"``) are checked against a direct numpy
 correlation loop (the reference) and against XLA's convolution, forward and backward; the
 compilation cache (``bac.base.cache``) for its folder rules and for reaching ``bac train``
-subprocesses.
+subprocesses; the default XLA flags (``bac.base.xla_flags``) for keeping the user's flags, and
+the code they select against XLA's other code generator.
 """
 
 from __future__ import annotations
 
+import os
 import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +19,7 @@ import numpy as np
 import pytest
 
 from bac import side_by_side
-from bac.base import cache, config
+from bac.base import cache, config, xla_flags
 from bac.core import linear
 from bac.rl import networks
 
@@ -146,3 +149,63 @@ def test_side_by_side_children_get_the_cache_folder(tmp_path, monkeypatch):
     cfgs = {"a": config.load(None), "b": config.load(None)}
     side_by_side.train_all(cfgs, {n: tmp_path / n for n in cfgs}, lambda s: None)
     assert [e["BAC_CACHE_DIR"] for e in seen] == [str(tmp_path / "cache")] * 2
+
+
+# --------------------------------------------------------------------------------------------
+# the XLA flags bac sets by default (bac.base.xla_flags)
+
+
+def test_xla_defaults_keep_the_users_flags_and_can_be_turned_off():
+    flag = "--xla_cpu_use_fusion_emitters=false"
+    assert xla_flags.with_defaults("") == flag
+    assert xla_flags.with_defaults("--a=1") == f"--a=1 {flag}"
+    # a flag the user names keeps the user's value (with or without the leading dashes)
+    assert xla_flags.with_defaults("--xla_cpu_use_fusion_emitters=true") == \
+        "--xla_cpu_use_fusion_emitters=true"
+    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    xla_flags.apply(env)
+    assert env["XLA_FLAGS"] == f"--xla_force_host_platform_device_count=4 {flag}"
+    off = {"BAC_XLA_DEFAULTS": "0"}
+    xla_flags.apply(off)
+    assert "XLA_FLAGS" not in off
+    # `import bac` applies them before JAX's backend starts (a fresh process)
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "BAC_XLA_DEFAULTS")}
+    out = subprocess.run([sys.executable, "-c", "import os, bac; print(os.environ['XLA_FLAGS'])"],
+                         capture_output=True, text=True, env=env, check=True).stdout
+    assert out.strip() == flag
+
+
+GRADIENT_SCRIPT = """
+import sys
+import jax, jax.numpy as jnp, numpy as np
+from bac.rl import networks
+obs = jax.random.uniform(jax.random.PRNGKey(1), (8, 32, 32, 1))
+actor = networks.make_actor("bayes", "authors", channels=[4] * 7 + [8] * 3, batch_norm=False,
+                            mean_std=0.2)
+params = actor.init(jax.random.PRNGKey(0))
+def loss(p, o):
+    probs, cov = actor.apply(p, o)
+    var = jnp.diagonal(cov, 0, 1, 2)
+    return jnp.sum(jnp.log(probs[:, 0])) + jnp.sum(jnp.log(var)), (probs, cov)
+out = jax.jit(jax.value_and_grad(loss, has_aux=True))(params, obs)
+np.savez(sys.argv[1], *[np.asarray(x) for x in jax.tree.leaves(out)])
+"""
+
+
+def test_actor_gradient_is_the_same_with_fusion_emitters_on_and_off(tmp_path):
+    """The default turns XLA:CPU's fusion emitters off; the other code generator must compute
+    the same Bayes actor outputs and parameter gradients (within float32 rounding). XLA reads
+    the flag once per process, so each setting runs in its own."""
+    outs = []
+    for on in ("true", "false"):
+        f = tmp_path / f"{on}.npz"
+        env = dict(os.environ, XLA_FLAGS=f"--xla_cpu_use_fusion_emitters={on}",
+                   JAX_ENABLE_COMPILATION_CACHE="false")  # each compiles its own program
+        subprocess.run([sys.executable, "-c", GRADIENT_SCRIPT, str(f)], env=env, check=True,
+                       capture_output=True)
+        with np.load(f) as z:
+            outs.append([z[k] for k in sorted(z.files, key=lambda k: int(k.split("_")[1]))])
+    assert len(outs[0]) > 3
+    for a, b in zip(*outs, strict=True):  # float32 sums in another order: 1e-5 of the scale
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5 * float(np.max(np.abs(a))))
+    assert all(float(np.max(np.abs(g))) > 0 for g in outs[0][3:])  # every gradient compared

@@ -175,7 +175,9 @@ def test_ticker_prints_the_elapsed_time_until_stopped():
 
     out, stop = io.StringIO(), threading.Event()
     start_ticker("compiling…", stop, every_s=0.05, stream=out, first_s=0.05)
-    time.sleep(0.4)
+    deadline = time.monotonic() + 30  # a loaded machine may delay the ticker's thread
+    while len(out.getvalue().splitlines()) < 3 and time.monotonic() < deadline:
+        time.sleep(0.05)
     stop.set()
     time.sleep(0.2)
     lines = out.getvalue().splitlines()
