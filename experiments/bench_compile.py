@@ -78,6 +78,25 @@ def _compile_s(fn, *args) -> float:
     return time.perf_counter() - t0
 
 
+def lower_sweep(cfg: config.Config, eval_cfg: config.Config):
+    """The evaluation sweep of one greedy model of ``cfg`` under ``eval_cfg``, lowered (the
+    program ``eval-noise`` compiles per model)."""
+    comp = build.build(cfg)
+    params = jax.eval_shape(comp.actor.init, jax.random.PRNGKey(0))
+    st = eval_settings.settings_from(eval_cfg.eval)
+
+    def select(key, pm, pc):
+        return policy.select_action(key, pm, pc, mode="greedy")
+
+    model = Model("m", lambda p, o, input_var=None: comp.actor.apply(p, o, train=False),
+                  params, select)
+    env_keys, group_keys = episode_keys(st)
+    c = st.batch_levels
+    levels = jnp.zeros(c * env_keys.shape[0], jnp.float32)
+    return make_evaluator(comp.env, model, st).lower(
+        params, jnp.int32(0), levels, jnp.tile(env_keys, (c, 1, 1)), jnp.tile(group_keys, (c, 1)))
+
+
 def programs(cfg: config.Config, eval_cfg: config.Config) -> dict:
     """name -> () -> compile seconds, each built from scratch (so old/new trace anew)."""
     def draw():
@@ -99,22 +118,9 @@ def programs(cfg: config.Config, eval_cfg: config.Config) -> dict:
         return init_s, chunk_s
 
     def sweep():
-        comp = build.build(cfg)
-        params = jax.eval_shape(comp.actor.init, jax.random.PRNGKey(0))
-        st = eval_settings.settings_from(eval_cfg.eval)
-
-        def select(key, pm, pc):
-            return policy.select_action(key, pm, pc, mode="greedy")
-
-        model = Model("m", lambda p, o, input_var=None: comp.actor.apply(p, o, train=False),
-                      params, select)
-        env_keys, group_keys = episode_keys(st)
-        c = st.batch_levels
-        levels = jnp.zeros(c * env_keys.shape[0], jnp.float32)
-        evaluate = make_evaluator(comp.env, model, st)
+        lowered = lower_sweep(cfg, eval_cfg)
         t0 = time.perf_counter()
-        evaluate.lower(params, jnp.int32(0), levels, jnp.tile(env_keys, (c, 1, 1)),
-                       jnp.tile(group_keys, (c, 1))).compile()
+        lowered.compile()
         return time.perf_counter() - t0
 
     return {"draw_16x32x32x1": draw, "env_step_16_envs": env_step, "trainer": trainer_parts,

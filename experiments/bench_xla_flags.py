@@ -30,17 +30,14 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from _repo_path import REPO  # noqa: E402  (repo root on sys.path)
+from bench_compile import lower_sweep  # noqa: E402  (experiments/, beside this script)
 
 from bac import build, runner  # noqa: E402
 from bac.base import config, parallel  # noqa: E402
 from bac.base.errors import UserError  # noqa: E402
-from bac.eval import settings as eval_settings  # noqa: E402
-from bac.eval.levels import episode_keys  # noqa: E402
-from bac.eval.sweep import Model, make_evaluator  # noqa: E402
-from bac.rl import a2c, policy  # noqa: E402
+from bac.rl import a2c  # noqa: E402
 
 OPTION = "xla_cpu_use_fusion_emitters"
 
@@ -49,23 +46,6 @@ def _timed(fn):
     t0 = time.perf_counter()
     out = fn()
     return out, round(time.perf_counter() - t0, 2)
-
-
-def _sweep_lowered(cfg, eval_cfg):
-    comp = build.build(cfg)
-    params = jax.eval_shape(comp.actor.init, jax.random.PRNGKey(0))
-    st = eval_settings.settings_from(eval_cfg.eval)
-
-    def select(key, pm, pc):
-        return policy.select_action(key, pm, pc, mode="greedy")
-
-    model = Model("m", lambda p, o, input_var=None: comp.actor.apply(p, o, train=False),
-                  params, select)
-    env_keys, group_keys = episode_keys(st)
-    c = st.batch_levels
-    levels = jnp.zeros(c * env_keys.shape[0], jnp.float32)
-    return make_evaluator(comp.env, model, st).lower(
-        params, jnp.int32(0), levels, jnp.tile(env_keys, (c, 1, 1)), jnp.tile(group_keys, (c, 1)))
 
 
 def child(cfg, eval_cfg, updates: int, repeats: int) -> dict:
@@ -81,7 +61,7 @@ def child(cfg, eval_cfg, updates: int, repeats: int) -> dict:
     chunks = runner.Chunks(trainer, shardings, parallel.replicated(mesh))
     chunk_low = chunks._jit(updates).lower(ts)
     chunk, row_chunk = _timed(chunk_low.compile)
-    _, row_sweep = _timed(_sweep_lowered(cfg, eval_cfg).compile)
+    _, row_sweep = _timed(lower_sweep(cfg, eval_cfg).compile)
     times, first = [], None
     for i in range(repeats + 1):  # the first chunk is not timed (first-run costs)
         t0 = time.perf_counter()
