@@ -132,13 +132,12 @@ def main(argv=None) -> int:
         jax.config.update("jax_enable_compilation_cache", False)
         print(json.dumps(child(*cfgs[args.child], args.updates, args.repeats)))
         return 0
-    parent_argv = [a for a in argv]
     result = {"device": str(jax.devices()[0]), "config": args.config, "jax": jax.__version__,
               "option": OPTION, "updates": args.updates, "repeats": args.repeats}
     for i, kind in enumerate(kinds):
         runs = {}
         for setting in ("off", "on") if i % 2 == 0 else ("on", "off"):
-            runs[setting] = _run_child(parent_argv, kind, setting)
+            runs[setting] = _run_child(argv, kind, setting)
         row = {s: {k: v for k, v in r.items() if k != "first_chunk_metrics"}
                for s, r in runs.items()}
         for key in ("init_compile_s", "chunk_compile_s", "train_compile_s",

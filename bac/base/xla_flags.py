@@ -1,9 +1,10 @@
 """The XLA flags bac sets by default, in ``XLA_FLAGS``, before JAX starts its CPU backend.
 
 - ``--xla_cpu_use_fusion_emitters=false``: XLA:CPU then generates its fused loops with the
-  classic emitters instead of the newer MLIR fusion emitters. On this project's programs the
-  fusion emitters cost about 1.6x the compile time (the trainer's chunk, the evaluation sweep)
-  and make the code no faster; ``experiments/bench_xla_flags.py`` measures both, side by side.
+  classic emitters instead of the newer MLIR fusion emitters. With the fusion emitters, the
+  Bayes trainer's chunk of default.toml (the slowest program here) took 1.6x as long to compile
+  and DET's eval sweep 1.5x; DET's chunk compiled about 1.1x faster with them, and training
+  ran no faster (one run each: ``experiments/bench_xla_flags.py``, side by side).
   The flag is read by XLA:CPU only; a GPU backend ignores it.
 
 ``apply`` runs when ``bac`` is imported, so the CLI, the experiments scripts, the tests and a
