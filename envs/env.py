@@ -187,6 +187,10 @@ class Env(EnvContract):
             self.mapper = self._make_mapper()
         self._commands = np.asarray(ACTION_PRESETS[config.actions], np.float32)
         self._spawns = self._spawn_table()
+        # One traced step per env object: every program that steps this env (training chunk,
+        # evaluation sweep, gate rollouts, eval_shape probes) reuses its jaxpr, and vmap reuses
+        # its batched form, instead of tracing and batching mjx.step again (seconds each on CPU).
+        self._step_jit = jax.jit(self._step)
         self.spawn_table = config.spawn_table if (config.spawn == "random"
                                                   and self.walls is not None) else 0
 
@@ -334,6 +338,9 @@ class Env(EnvContract):
         yourself (e.g. on the host with ``action_space.contains``).
         """
         check_action(action, self.num_actions)
+        return self._step_jit(state, action)
+
+    def _step(self, state: EnvState, action):
         action = jnp.asarray(action, jnp.int32)
         v, omega = robot.command_to_twist(*jnp.asarray(self._commands)[action])
         d = self._physics(state.qpos, state.qvel, state.walls, v, omega)

@@ -341,8 +341,15 @@ def _sum_sq(x: jax.Array) -> jax.Array:
 
 
 def _vmap2(fn: Callable) -> Callable:
-    """vmap over the two leading dims [G, M]."""
-    return jax.vmap(jax.vmap(fn))
+    """fn mapped over the two leading dims [G, M] of every argument, as one vmap over the G*M
+    flattened rows: vmap batches fn's jaxpr once instead of twice (for the env step, seconds of
+    tracing on a CPU); the reshapes are free and each row is computed as before."""
+    def mapped(*args):
+        g, m = jax.tree.leaves(args)[0].shape[:2]
+        flat = jax.tree.map(lambda x: x.reshape((g * m, *x.shape[2:])), args)
+        return jax.tree.map(lambda y: y.reshape((g, m, *y.shape[1:])), jax.vmap(fn)(*flat))
+
+    return mapped
 
 
 def _has_map(env_step: Callable, state: Any, shape: tuple[int, ...]) -> bool:
