@@ -62,6 +62,15 @@ class EnvConfig:
     (the reference) recomputes every cell and recounts the grid each step; both give the
     same map and metrics. odometry_noise: relative
     std of the odometry increments the map is built at (0 = the true pose).
+    physics: "mjx" (default) steps MuJoCo MJX (``mjx.step``: the velocity actuators, the
+    Euler integrator and the chassis-wall contacts); "kinematic" computes what ``mjx.step``
+    computes for this base in free space, in closed form: its dead-beat actuators (kv = inertia /
+    timestep, ``envs.robot``) reach the commanded joint velocity in every substep, so each
+    substep is qvel = target, qpos += timestep * qvel. It has no contact forces: driving into a
+    wall the lidar sees ends the episode (collision_distance 0.21 m) before the 0.18 m chassis
+    touches it, so the two differ only where the chassis meets a wall the lidar cannot see (its
+    90-degree blind sector, or between beams). An env step compiles in about half the time on a
+    CPU (no mjx.step in the program); tests that check plumbing rather than physics use it.
     sensors: how depth and lidar are cast (``envs.sensors``): "planar" (default) the exact 2-D
     column/beam test for level sensors among vertical wall boxes on a flat floor (the env
     refuses a model that is not such a world), "mjx" ``vmap(mjx.ray)`` per pixel and beam (any
@@ -99,6 +108,9 @@ class EnvConfig:
                             "(reference)")
     odometry_noise: float = _rule(0.05, lo=0, hi=10.0,
                                   doc="relative std of the odometry the map is built at")
+    physics: str = _rule("mjx", choices=("mjx", "kinematic"),
+                         doc="mjx.step with robot-wall contacts, or the base's free-space "
+                         "motion in closed form (no contacts; faster to compile and run)")
     sensors: str = _rule("planar", choices=sensors.SENSORS,
                          doc="how depth and lidar are cast: exact 2-D test, or mjx.ray "
                          "(reference)")

@@ -231,16 +231,32 @@ class Env(EnvContract):
         return self._data0.replace(qpos=qpos, qvel=qvel, mocap_pos=mocap_pos,
                                    mocap_quat=mocap_quat)
 
-    def _physics(self, qpos, qvel, walls, v, omega) -> mjx.Data:
-        """Advance one control period holding the twist (v, omega); returns the last Data."""
+    def _physics(self, qpos, qvel, walls, v, omega):
+        """Advance one control period holding the twist (v, omega).
+
+        Returns (qpos [3], qvel [3], d): d is the last ``mjx.Data`` with kinematics, or None
+        with physics = "kinematic" and the planar sensors (which read no Data).
+        """
+        if self.config.physics == "kinematic":
+            dt = float(self.mj_model.opt.timestep)
+
+            def free_substep(_, q_v):
+                vel = robot.joint_velocity_targets(q_v[0][2], v, omega)
+                return q_v[0] + dt * vel, vel
+
+            qpos, qvel = jax.lax.fori_loop(0, self.config.substeps, free_substep, (qpos, qvel))
+            d = None if self.planar_scene is not None else mjx.kinematics(
+                self.mjx_model, self.mjx_data(qpos, qvel, walls))
+            return qpos, qvel, d
+
         def substep(_, d):
             ctrl = robot.joint_velocity_targets(d.qpos[2], v, omega)
             return mjx.step(self.mjx_model, d.replace(ctrl=ctrl))
 
         # A loop, not unrolled: every program that steps the env holds one mjx.step, whose
         # compile (about 10 s on a CPU core) dominates the env's; the run time is the same.
-        return jax.lax.fori_loop(0, self.config.substeps, substep,
-                                 self.mjx_data(qpos, qvel, walls))
+        d = jax.lax.fori_loop(0, self.config.substeps, substep, self.mjx_data(qpos, qvel, walls))
+        return d.qpos, d.qvel, d
 
     # --- sensors -------------------------------------------------------------------------
 
@@ -343,8 +359,8 @@ class Env(EnvContract):
     def _step(self, state: EnvState, action):
         action = jnp.asarray(action, jnp.int32)
         v, omega = robot.command_to_twist(*jnp.asarray(self._commands)[action])
-        d = self._physics(state.qpos, state.qvel, state.walls, v, omega)
-        qpos = d.qpos.at[2].set(worlds.wrap_angle(d.qpos[2]))
+        qpos, qvel, d = self._physics(state.qpos, state.qvel, state.walls, v, omega)
+        qpos = qpos.at[2].set(worlds.wrap_angle(qpos[2]))
         lidar = self._lidar(d, qpos, state.walls)
         depth = self._depth(d, qpos, state.walls)
         collision = jnp.min(lidar) < self.config.collision_distance
@@ -365,7 +381,7 @@ class Env(EnvContract):
         truncated = (t >= self.config.max_steps) & ~terminated
         done = terminated | truncated
         episode_return = state.episode_return + reward
-        stepped = EnvState(qpos=qpos, qvel=d.qvel, walls=state.walls, key=key, t=t,
+        stepped = EnvState(qpos=qpos, qvel=qvel, walls=state.walls, key=key, t=t,
                            episode_return=episode_return, turn_history=history,
                            map_state=map_state, map_entropy=entropy)
         obs = self._obs(depth)

@@ -53,7 +53,7 @@ def _unrolled_physics(self, qpos, qvel, walls, v, omega):
     for _ in range(self.config.substeps):
         ctrl = robot.joint_velocity_targets(d.qpos[2], v, omega)
         d = mjx.step(self.mjx_model, d.replace(ctrl=ctrl))
-    return d
+    return d.qpos, d.qvel, d
 
 
 @contextmanager

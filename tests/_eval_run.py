@@ -26,7 +26,7 @@ def make_run(root: Path, kind: str, channels: str = TINY_CHANNELS, ckpt_channels
     from bac.io import checkpoint
 
     sets = [f"agent.kind={kind}", f"agent.actor_channels={channels}", "env.name=empty",
-            "env.lidar_beams=16"]
+            "env.lidar_beams=16", "env.physics=kinematic"]
     cfg = config.load(None, sets)
     d = root / f"{kind}-{channels.count('4')}"
     d.mkdir(parents=True)

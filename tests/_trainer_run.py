@@ -14,7 +14,7 @@ from bac.base import config
 # batch, so in a room where every image looks alike it cannot express a global preference.
 # The one-step TD advantage (the paper's) gives the cleanest signal for this short run.
 SHORT_RUN = [
-    "env.name=empty", "env.size=40.0", "env.max_steps=50",
+    "env.name=empty", "env.size=40.0", "env.max_steps=50", "env.physics=kinematic",
     "env.map_cell_size=0.25",  # a 40 m room at the default 0.05 m is 650k cells per env on CPU
     "agent.kind=bayes", "agent.actor_channels=[4,4,4,4,4,4,4,8,8,8]",
     "agent.actor_batch_norm=false", "agent.actor_init_std=0.2", "agent.advantage=td",

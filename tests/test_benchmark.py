@@ -37,7 +37,8 @@ def make_seeds(root: Path, kind: str, n: int) -> Path:
     run = root / f"train-{kind}"
     for i in range(n):
         cfg = config.load(None, [f"agent.kind={kind}", f"agent.actor_channels={CHANNELS}",
-                                 "env.name=empty", "env.lidar_beams=16", f"train.seed={i}"])
+                                 "env.name=empty", "env.lidar_beams=16", "env.physics=kinematic",
+                                 f"train.seed={i}"])
         d = run / f"seed-{i}"
         d.mkdir(parents=True)
         (d / "config.toml").write_text(config.to_toml(cfg))

@@ -24,6 +24,7 @@ TINY = """
 [env]
 name = "empty"
 max_steps = 20
+physics = "kinematic"
 [agent]
 kind = "bayes"
 actor_channels = [4, 4, 4, 4, 4, 4, 4, 4, 4, 4]

@@ -33,7 +33,7 @@ from bac.io.progress import QUIET_HELP, Progress
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_ACTOR = ["agent.actor_channels=[2,2,2,2,2,2,2,2,2,2]", "agent.actor_batch_norm=false",
-              "env.name=empty", "env.lidar_beams=8"]
+              "env.name=empty", "env.lidar_beams=8", "env.physics=kinematic"]
 TOY = ["agent.kind=det", "train.num_envs=4", "agent.rollout_steps=5",
        "train.checkpoint_every_updates=5", "train.keep_checkpoints=10", "log.every_updates=5",
        "log.segment_updates=10", "log.mcap=false"]

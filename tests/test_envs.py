@@ -17,6 +17,7 @@ import pytest
 from mujoco import mjx
 
 import envs
+from envs import robot as robot_mod
 
 WORLDS = ("circuit2", "empty", "maze")
 
@@ -373,11 +374,59 @@ def test_contact_keeps_the_chassis_out_of_the_wall(compiled):
     qpos, qvel, walls = jnp.array([face - 0.19, 0.0, 0.0]), jnp.zeros(3), jnp.asarray(env.walls)
     fronts = []
     for _ in range(30):
-        d = physics(qpos, qvel, walls, jnp.float32(0.2), jnp.float32(0.0))
-        qpos, qvel = d.qpos, d.qvel
+        qpos, qvel, _ = physics(qpos, qvel, walls, jnp.float32(0.2), jnp.float32(0.0))
         fronts.append(float(qpos[0]) + 0.18)
     assert max(fronts) < face + 0.015 and fronts[-1] < face + 0.005
     assert abs(float(qvel[0])) < 0.01  # stopped by the wall
+
+
+def test_kinematic_physics_is_mujocos_free_space_motion():
+    """physics = "kinematic" against MuJoCo's own CPU mj_step of the same model: 60 control
+    steps of random commands from the middle of a 40 m room (no wall within reach) give the same
+    joint positions and velocities, substep by substep."""
+    env = envs.make("empty", physics="kinematic", size=40.0, mapping=False)
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    mocap_pos, mocap_quat = robot_mod.walls_to_mocap(jnp.asarray(env.walls))
+    d.mocap_pos[:], d.mocap_quat[:] = np.asarray(mocap_pos), np.asarray(mocap_quat)
+    d.qpos[:] = [0.3, -0.2, 2.9]  # near +pi, so the yaw crosses the wrap
+    physics = jax.jit(env._physics)
+    qpos, qvel, walls = jnp.asarray(d.qpos, jnp.float32), jnp.zeros(3), jnp.asarray(env.walls)
+    commands = np.asarray(envs.config.ACTION_PRESETS[env.config.actions], np.float32)
+    for a in np.random.default_rng(0).integers(0, len(commands), 60):
+        v, omega = (np.float32(x) for x in robot_mod.command_to_twist(*commands[a]))
+        for _ in range(env.config.substeps):
+            d.ctrl[:] = np.asarray(robot_mod.joint_velocity_targets(d.qpos[2], v, omega))
+            mujoco.mj_step(m, d)
+        qpos, qvel, data = physics(qpos, qvel, walls, v, omega)
+        assert data is None  # the planar sensors read no Data
+        np.testing.assert_allclose(np.asarray(qpos), d.qpos, atol=2e-5)
+        np.testing.assert_allclose(np.asarray(qvel), d.qvel, atol=1e-5)
+    assert d.ncon == 0
+
+
+def test_kinematic_and_mjx_physics_play_the_same_episodes():
+    """Whole env steps in circuit 2 under both physics, the same random actions from the same
+    spawns: the same poses, rewards and episode ends (the lidar ends an episode before the
+    chassis can touch a wall it sees, so contacts never act)."""
+    runs = {}
+    for physics in ("mjx", "kinematic"):
+        env = envs.make("circuit2", physics=physics, mapping=False, lidar_beams=32)
+        step = jax.jit(jax.vmap(env.step))
+        state, _ = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(3), 8))
+        actions = np.random.default_rng(1).integers(0, 3, (120, 8))
+        poses, rewards, dones = [], [], []
+        for a in actions:
+            state, _, reward, done, info = step(state, jnp.asarray(a, jnp.int32))
+            poses.append(np.asarray(info["pose"]))
+            rewards.append(np.asarray(reward))
+            dones.append(np.asarray(done))
+        runs[physics] = np.array(poses), np.array(rewards), np.array(dones)
+    (p_m, r_m, d_m), (p_k, r_k, d_k) = runs["mjx"], runs["kinematic"]
+    assert d_m.sum() >= 2  # some episodes end on a wall within the window
+    np.testing.assert_array_equal(d_m, d_k)
+    np.testing.assert_allclose(r_m, r_k, atol=1e-4)
+    np.testing.assert_allclose(p_m, p_k, atol=1e-3)
 
 
 def test_truncation_at_max_steps(compiled):

@@ -234,7 +234,7 @@ def test_paper_configs_train_with_finite_metrics(tmp_path, name):
     sets = ["train.num_envs=2", "agent.rollout_steps=4", "agent.actor_microbatches=2",
             "agent.actor_channels=[4,4,4,4,8,8,8,16,16,16]", "train.total_env_steps=16",
             "log.mcap=false", "log.every_updates=2", "log.segment_updates=2",
-            "train.checkpoint_every_updates=2"]
+            "train.checkpoint_every_updates=2", "env.physics=kinematic"]
     cfg = config.load(f"experiments/{name}.toml", sets)
     assert cfg.agent.actor_batch_norm and cfg.agent.actor_layout == "authors"
     runner.train(cfg, tmp_path / "run", quiet=True)

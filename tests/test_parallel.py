@@ -24,6 +24,7 @@ from bac.base.errors import UserError
 # 8 steps (placement is plumbing: the network size does not matter to it).
 TINY = [
     "env.name=empty", "env.max_steps=20", "env.mapping=false", "env.lidar_beams=16",
+    "env.physics=kinematic",
     "agent.kind=bayes", "agent.actor_channels=[2,2,2,2,2,2,2,4,4,4]",
     "agent.critic_channels=[4,4,4]", "agent.critic_hidden=[8]", "agent.rollout_steps=8",
     "train.num_envs=8", "train.total_env_steps=192", "train.checkpoint_every_updates=3",

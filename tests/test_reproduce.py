@@ -25,13 +25,14 @@ def repro(monkeypatch):
     mod = _load("reproduce")
     monkeypatch.setattr(mod, "TRAIN_STAGES", ("train-det",))
     monkeypatch.setattr(mod, "STAGES", ("train-det", "eval", "report"))
+    # no attacks: their gradient through the actor is the dearest part of the sweep to compile
     monkeypatch.setattr(mod, "EVALS", {"eval-main": {"--det": "train-det", "--set": [
-        "eval.uncertainty_override=true"]}})
+        "eval.uncertainty_override=true", "eval.fgsm_epsilons=[]", "eval.pgd_epsilons=[]"]}})
     # 2 updates per seed first; a narrow critic and 16 lidar beams (the stages are plumbing)
     cpu = mod.SCALES["cpu"]
     scale = dict(cpu, steps_per_seed=4 * 16 * 2, train_sets=[
         *cpu["train_sets"], "agent.critic_channels=[4,4,4]", "agent.critic_hidden=[8]",
-        "env.lidar_beams=16"])
+        "env.lidar_beams=16", "env.physics=kinematic"])
     monkeypatch.setitem(mod.SCALES, "cpu", scale)
     return mod
 

@@ -21,7 +21,7 @@ import bac
 from bac import side_by_side
 from bac.base import config
 
-TINY = ["env.name=empty", "env.lidar_beams=16", "env.max_steps=30",
+TINY = ["env.name=empty", "env.lidar_beams=16", "env.max_steps=30", "env.physics=kinematic",
         "agent.actor_channels=[4,4,4,4,4,4,4,4,4,4]", "agent.critic_channels=[4,4,4]",
         "agent.critic_hidden=[8]", "agent.rollout_steps=4", "train.num_envs=2",
         "train.total_env_steps=24", "log.mcap=false", "log.every_updates=1"]
