@@ -9,7 +9,8 @@ the option (XLA reads the variable once per process), in the order off, on for t
 and on, off for the next, so a load change or a first-process effect touches both alike:
 
 - compile: the trainer's ``init``, its chunk of ``--updates`` updates (as ``bac train`` runs it)
-  and the evaluation sweep of the packaged eval_noise.toml, each compiled ahead of time;
+  and the evaluation sweep of the packaged eval_noise.toml, each compiled ahead of time (XLA's
+  compile; the tracing and lowering before it are reported apart, ``*_trace_lower_s``);
 - speed: ``--repeats`` chunks after one untimed chunk; the best gives env-steps/s;
 - agreement: the first chunk's metrics under both settings (max relative difference per
   metric, relative to max(|value|, 1e-3) so that a mean near 0 does not read as a change),
@@ -55,13 +56,15 @@ def child(cfg, eval_cfg, updates: int, repeats: int) -> dict:
     mesh = parallel.make_mesh(cfg.train.devices, cfg.train.num_envs)
     keys = runner.seed_keys(cfg)
     shardings = parallel.state_shardings(mesh, jax.eval_shape(jax.vmap(trainer.init), keys))
-    init_low = jax.jit(jax.vmap(trainer.init), out_shardings=shardings).lower(keys)
+    init_low, lower_init = _timed(
+        lambda: jax.jit(jax.vmap(trainer.init), out_shardings=shardings).lower(keys))
     init, row_init = _timed(init_low.compile)
     ts = init(keys)
     chunks = runner.Chunks(trainer, shardings, parallel.replicated(mesh))
-    chunk_low = chunks._jit(updates).lower(ts)
+    chunk_low, lower_chunk = _timed(lambda: chunks._jit(updates).lower(ts))
     chunk, row_chunk = _timed(chunk_low.compile)
-    _, row_sweep = _timed(lower_sweep(cfg, eval_cfg).compile)
+    sweep_low, lower_sweep_s = _timed(lambda: lower_sweep(cfg, eval_cfg))
+    _, row_sweep = _timed(sweep_low.compile)
     times, first = [], None
     for i in range(repeats + 1):  # the first chunk is not timed (first-run costs)
         t0 = time.perf_counter()
@@ -75,6 +78,9 @@ def child(cfg, eval_cfg, updates: int, repeats: int) -> dict:
     return {"xla_flags": os.environ.get("XLA_FLAGS", ""), "init_compile_s": row_init,
             "chunk_compile_s": row_chunk, "train_compile_s": round(row_init + row_chunk, 2),
             "eval_sweep_compile_s": row_sweep,
+            # tracing and lowering (Python), before XLA's compile above
+            "train_trace_lower_s": round(lower_init + lower_chunk, 2),
+            "eval_sweep_trace_lower_s": lower_sweep_s,
             "env_steps_per_s": round(steps / min(times), 1), "first_chunk_metrics": first}
 
 
