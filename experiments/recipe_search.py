@@ -57,6 +57,13 @@ RECIPES: dict[str, tuple[list[str], int]] = {
                       "agent.actor_channels=[16,16,16,16,16,16,16,32,32,32]", *ANNEAL], 3000),
     "envs8-wide-ent15": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
                           "agent.entropy_coef=0.15", *ANNEAL], 3000),
+    # GPU: every DET seed of envs8-wide-long had its policy entropy below 0.3 by update 188 and
+    # went forward in 96-98 % of steps; a slower actor (lr 3e-4), or 8x the envs per update
+    # (less noisy gradients at the same number of updates; nearly free on a GPU)
+    "envs8-wide-lr3e-4-3k": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
+                              "agent.learning_rate=3e-4", *ANNEAL], 3000),
+    "envs64-wide-3k": (["train.num_envs=64", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
+                        *ANNEAL], 3000),
 }
 ARMS = ("bayes", "det")
 
