@@ -15,15 +15,13 @@ first-process effect touches both alike. Ratios are kinematic / mjx.
 
 from __future__ import annotations
 
-import argparse
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import jax
 from _repo_path import REPO  # noqa: E402  (repo root on sys.path)
-from bench_xla_flags import _rel_diffs, child  # noqa: E402  (experiments/, beside this script)
+from bench_xla_flags import _rel_diffs, child, parse_args  # noqa: E402  (experiments/)
 
 from bac.base import config  # noqa: E402
 from bac.base.errors import UserError  # noqa: E402
@@ -48,24 +46,10 @@ def _configs(path: str, kind: str, physics: str, overrides: list[str]):
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--config", default=str(REPO / "experiments/default.toml"))
-    p.add_argument("--kinds", default="bayes,det")
-    p.add_argument("--updates", type=int, default=4, help="updates per compiled chunk")
-    p.add_argument("--repeats", type=int, default=3, help="timed chunks per setting")
-    p.add_argument("--set", action="append", default=[], dest="overrides")
-    p.add_argument("--json", type=Path)
-    p.add_argument("--child", help=argparse.SUPPRESS)  # internal: "kind,physics"
-    args = p.parse_args(argv)
-    kinds = [args.child.split(",")[0]] if args.child else args.kinds.split(",")
-    bad = [k for k in kinds if k not in ("bayes", "det")]
-    if bad or args.updates < 1 or args.repeats < 1:
-        print(f"bench_physics: unknown kind(s) {bad}" if bad else
-              "bench_physics: --updates and --repeats must be >= 1", file=sys.stderr)
+    parsed = parse_args("bench_physics", __doc__, argv)
+    if parsed is None:
         return 2
-    if not args.child and args.json is not None and args.json.exists():
-        print(f"bench_physics: {args.json} exists; not overwritten", file=sys.stderr)
-        return 2
+    args, kinds = parsed
     try:
         for kind in kinds:
             _configs(args.config, kind, "kinematic", args.overrides)

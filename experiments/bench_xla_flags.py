@@ -104,26 +104,37 @@ def _rel_diffs(a: dict, b: dict) -> dict:
     return dict(sorted(out.items(), key=lambda kv: -kv[1]))
 
 
-def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def parse_args(prog: str, doc: str, argv: list[str]):
+    """(args, kinds) of a side-by-side benchmark's command line (this script's and
+    bench_physics.py's), or None after a one-line error on stderr. ``--child`` is the internal
+    flag of one measured process (its first comma field is the kind)."""
+    p = argparse.ArgumentParser(prog=prog, description=doc.split("\n\n")[0])
     p.add_argument("--config", default=str(REPO / "experiments/default.toml"))
     p.add_argument("--kinds", default="bayes,det")
     p.add_argument("--updates", type=int, default=4, help="updates per compiled chunk")
     p.add_argument("--repeats", type=int, default=3, help="timed chunks per setting")
     p.add_argument("--set", action="append", default=[], dest="overrides")
     p.add_argument("--json", type=Path)
-    p.add_argument("--child", help=argparse.SUPPRESS)  # internal: one (kind, setting) process
+    p.add_argument("--child", help=argparse.SUPPRESS)  # internal: "kind" or "kind,variant"
     args = p.parse_args(argv)
-    kinds = [args.child] if args.child else args.kinds.split(",")
+    kinds = [args.child.split(",")[0]] if args.child else args.kinds.split(",")
     bad = [k for k in kinds if k not in ("bayes", "det")]
     if bad or args.updates < 1 or args.repeats < 1:
-        print(f"bench_xla_flags: unknown kind(s) {bad}" if bad else
-              "bench_xla_flags: --updates and --repeats must be >= 1", file=sys.stderr)
-        return 2
+        print(f"{prog}: unknown kind(s) {bad}" if bad else
+              f"{prog}: --updates and --repeats must be >= 1", file=sys.stderr)
+        return None
     if not args.child and args.json is not None and args.json.exists():
-        print(f"bench_xla_flags: {args.json} exists; not overwritten", file=sys.stderr)
+        print(f"{prog}: {args.json} exists; not overwritten", file=sys.stderr)
+        return None
+    return args, kinds
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parsed = parse_args("bench_xla_flags", __doc__, argv)
+    if parsed is None:
         return 2
+    args, kinds = parsed
     cfgs = {}
     for kind in kinds:
         try:
