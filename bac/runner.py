@@ -1,8 +1,9 @@
 """The host loop of a training run: chunks of jitted updates, checkpoints, CSV/MCAP, progress.
 
 ``train(cfg, out_dir, resume=False, quiet=False)`` trains ``cfg.train.seeds`` seeds in one
-program (``jax.vmap`` over keys). With one seed the run directory is ``out_dir``; with N seeds
-``out_dir`` holds the resolved config and one ``seed-<s>/`` run directory per seed.
+program (``jax.vmap`` or ``lax.map`` over keys: ``seeds_loop``). With one seed the run
+directory is ``out_dir``; with N seeds ``out_dir`` holds the resolved config and one
+``seed-<s>/`` run directory per seed.
 Host work (I/O) happens between chunks of ``log.every_updates`` updates, outside jit.
 """
 
@@ -34,6 +35,29 @@ from bac.rl import a2c
 def seed_keys(cfg: Config) -> jax.Array:
     """Raw PRNG keys [S, 2], one per seed."""
     return jnp.stack([jax.random.PRNGKey(cfg.train.seed + i) for i in range(cfg.train.seeds)])
+
+
+def seeds_loop(cfg: Config) -> str:
+    """``"vmap"`` or ``"map"``: how one program runs the seeds (``train.seeds_loop``).
+
+    vmap batches every op over the seeds, so each conv has per-seed weights, which XLA:CPU
+    lowers to a grouped convolution: on 2 CPU cores five vmapped seeds ran slower in total than
+    one seed (experiments/results/benchmarks/cpu/README.md). ``"auto"`` is "map" on CPU and
+    "vmap" elsewhere; one seed is always vmapped (the program of a single run is unchanged).
+    """
+    mode = cfg.train.seeds_loop
+    if cfg.train.seeds == 1:
+        return "vmap"
+    if mode == "auto":
+        return "map" if jax.default_backend() == "cpu" else "vmap"
+    return mode
+
+
+def over_seeds(fn, loop: str):
+    """``fn`` of one seed's pytree, applied over the leading seed axis by ``loop``."""
+    if loop == "vmap":
+        return jax.vmap(fn)
+    return lambda tree: jax.lax.map(fn, tree)
 
 
 # --------------------------------------------------------------------------------------------
@@ -184,7 +208,8 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
         step = int(old["step"])
     if parallel.is_main_process():
         prep.write(cfg, dirs, meta["config_toml"], step)
-    trip = Trip(cfg, comp, Chunks(trainer, shardings, parallel.replicated(mesh)), dirs, meta,
+    chunks = Chunks(trainer, shardings, parallel.replicated(mesh), seeds_loop(cfg))
+    trip = Trip(cfg, comp, chunks, dirs, meta,
                 quiet, resume, stop_after_updates, out, t_start)
     try:
         _run_loop(trip, ts)
@@ -257,20 +282,22 @@ def chunk_updates(remaining: int, every: int) -> int:
 
 
 class Chunks:
-    """jit(vmap(run n updates)) over the device mesh, compiled once per chunk length.
+    """jit(over the seeds(run n updates)) over the device mesh, compiled once per chunk length.
 
     The state keeps its shardings (envs split over devices, the rest replicated); metrics and
     traces come back replicated, so every process can read them. ``compile(n, ts)`` compiles
-    ahead of time (so the caller can time it); ``__call__(n)`` returns the program.
+    ahead of time (so the caller can time it); ``__call__(n)`` returns the program. ``loop``:
+    ``seeds_loop``'s "vmap" or "map".
     """
 
-    def __init__(self, trainer, shardings, replicated):
+    def __init__(self, trainer, shardings, replicated, loop: str = "vmap"):
         self.trainer, self.shardings, self.replicated = trainer, shardings, replicated
+        self.loop = loop
         self.cache: dict = {}
 
     def _jit(self, n: int):
         return jax.jit(
-            jax.vmap(lambda ts: self.trainer.run(ts, n)), donate_argnums=0,
+            over_seeds(lambda ts: self.trainer.run(ts, n), self.loop), donate_argnums=0,
             in_shardings=(self.shardings,),
             out_shardings=(self.shardings, self.replicated, self.replicated))
 

@@ -88,7 +88,8 @@ def _prepare(cfg: config.Config, updates: int):
     # The trainer's own sharded chunk: envs split over train.devices devices (0 = all).
     mesh = parallel.make_mesh(cfg.train.devices, cfg.train.num_envs)
     ts, shardings = runner.init_state(cfg, trainer, mesh)
-    chunks = runner.Chunks(trainer, shardings, parallel.replicated(mesh))
+    chunks = runner.Chunks(trainer, shardings, parallel.replicated(mesh),
+                           runner.seeds_loop(cfg))
 
     def chunk(ts):
         ts, metrics, _ = chunks(updates)(ts)

@@ -60,7 +60,8 @@ def child(cfg, eval_cfg, updates: int, repeats: int) -> dict:
         lambda: jax.jit(jax.vmap(trainer.init), out_shardings=shardings).lower(keys))
     init, row_init = _timed(init_low.compile)
     ts = init(keys)
-    chunks = runner.Chunks(trainer, shardings, parallel.replicated(mesh))
+    chunks = runner.Chunks(trainer, shardings, parallel.replicated(mesh),
+                           runner.seeds_loop(cfg))
     chunk_low, lower_chunk = _timed(lambda: chunks._jit(updates).lower(ts))
     chunk, row_chunk = _timed(chunk_low.compile)
     sweep_low, lower_sweep_s = _timed(lambda: lower_sweep(cfg, eval_cfg))

@@ -8,6 +8,12 @@ env step x T (random actions), actor forward x T (the rollout's share), rollout 
 critic on final_obs), critic value-and-grad, actor value-and-grad, and the whole update. With
 ``--trace DIR`` a ``jax.profiler`` trace of a few updates is written (Perfetto JSON) and its device
 ops are summed by name, so the hottest kernels are listed too.
+
+Each part also gets XLA's own operation count of its compiled program (``cost_analysis``
+flops) and the rate it ran at, next to the rate of one large float32 matrix product measured
+in the same run (``matmul_gflops``): how far a part is from what the cores can do arithmetically.
+XLA counts a loop's body once, so the parts that loop over the T rollout steps report one step's
+flops; ``update_gflop_loops_counted`` adds the other T - 1.
 """
 
 from __future__ import annotations
@@ -33,17 +39,40 @@ from bac.rl import a2c  # noqa: E402
 from bac.rl import rollout as rollout_mod  # noqa: E402
 
 
-def _time(fn, *args, repeats: int = 5) -> tuple[float, float]:
-    """(compile+first call seconds, median seconds of ``repeats`` further calls)."""
+def _time(fn, *args, repeats: int = 5) -> tuple[float, float, float | None]:
+    """(compile+first call seconds, median seconds of ``repeats`` further calls, XLA's flop
+    count of the compiled program or None where the backend gives none)."""
     t = time.perf_counter()
-    jax.block_until_ready(fn(*args))
+    compiled = fn.lower(*args).compile()
+    jax.block_until_ready(compiled(*args))
     first = time.perf_counter() - t
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
+        jax.block_until_ready(compiled(*args))
         times.append(time.perf_counter() - t)
-    return first, statistics.median(times)
+    return first, statistics.median(times), _flops(compiled)
+
+
+def _flops(compiled) -> float | None:
+    cost = compiled.cost_analysis()
+    if isinstance(cost, list | tuple):  # older JAX: one dict per program
+        cost = cost[0] if cost else None
+    flops = (cost or {}).get("flops")
+    return float(flops) if flops is not None and flops >= 0 else None
+
+
+def matmul_gflops(n: int = 1024, repeats: int = 5) -> float:
+    """GFLOP/s of one float32 [n, n] @ [n, n] product (2 n³ flops), best of ``repeats``."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    mm = jax.jit(lambda x: x @ x)
+    jax.block_until_ready(mm(a))
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(mm(a))
+        best = min(best, time.perf_counter() - t)
+    return 2 * n**3 / best / 1e9
 
 
 def parts(cfg: config.Config, repeats: int) -> dict:
@@ -69,8 +98,8 @@ def parts(cfg: config.Config, repeats: int) -> dict:
 
     roll = jax.jit(rollout)
     roll_args = (ts.actor_params, ts.critic_params, ts.env_state, ts.obs, ts.key)
-    first, med = _time(roll, *roll_args, repeats=repeats)
-    out = {"rollout": {"first_call_s": first, "median_s": med}}
+    first, med, flops = _time(roll, *roll_args, repeats=repeats)
+    out = {"rollout": _part(first, med, flops)}
     _, _, traj = roll(*roll_args)
     flat_obs = traj.obs.reshape((-1,) + traj.obs.shape[2:])
     targets = jnp.zeros(flat_obs.shape[0], jnp.float32)
@@ -98,16 +127,34 @@ def parts(cfg: config.Config, repeats: int) -> dict:
         ("actor_value_and_grad", actor_grad, (ts.actor_params, traj.obs, traj.action, adv)),
         ("update", update, (ts,)),
     ):
-        first, med = _time(fn, *args, repeats=repeats)
-        out[name] = {"first_call_s": first, "median_s": med}
-        print(f"{name:24s} compile+first {first:7.2f} s   median {med * 1e3:9.2f} ms",
-              flush=True)
+        out[name] = _part(*_time(fn, *args, repeats=repeats))
+        gflops = out[name]["gflop_per_s"]
+        print(f"{name:24s} compile+first {out[name]['first_call_s']:7.2f} s   median "
+              f"{out[name]['median_s'] * 1e3:9.2f} ms"
+              + ("" if gflops is None else f"   {gflops:7.2f} GFLOP/s"), flush=True)
     total = out["update"]["median_s"]
     for name in out:
         out[name]["share_of_update"] = out[name]["median_s"] / total
+    out["matmul_gflops"] = matmul_gflops()
+    if out["update"]["gflop"] is not None:
+        # XLA counts a loop's body once: the rollout's T steps (env step + actor forward) are
+        # added T - 1 more times from the two per-step parts (each also one loop body).
+        step = out["env_step_x_T"]["gflop"] + out["actor_forward_x_T"]["gflop"]
+        gflop = out["update"]["gflop"] + (t_len - 1) * step
+        out["update_gflop_loops_counted"] = gflop
+        out["update_gflop_per_s"] = gflop / total
+        out["update_arithmetic_floor_s"] = gflop / out["matmul_gflops"]  # at the matmul's rate
+        print(f"update: {gflop:.3f} GFLOP (XLA's count, loops unrolled), "
+              f"{gflop / total:.2f} GFLOP/s against {out['matmul_gflops']:.1f} for a float32 "
+              "matmul on the same cores", flush=True)
     out["env_steps_per_update"] = n * t_len
     out["update_env_steps_per_s"] = n * t_len / total
     return out, (update, ts)
+
+
+def _part(first: float, median: float, flops: float | None) -> dict:
+    return {"first_call_s": first, "median_s": median, "gflop": None if flops is None
+            else flops / 1e9, "gflop_per_s": None if flops is None else flops / median / 1e9}
 
 
 def trace_summary(update, ts, trace_dir: Path, updates: int = 3, top: int = 30) -> list:

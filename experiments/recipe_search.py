@@ -1,7 +1,7 @@
 """Search a training recipe that passes the competence gate, for both arms, by measurement.
 
 Each recipe is a list of ``--set`` keys on top of experiments/default.toml. Every (recipe, arm)
-trains ``--seeds`` seeds in one ``python -m bac train`` process (``train.seeds``, vmapped), then
+trains ``--seeds`` seeds in one ``python -m bac train`` process (``train.seeds``), then
 the gate (``bac.eval.gate``) plays clean episodes of every seed under the greedy and the sampled
 rule, and the fixed actions in the same episodes:
 
@@ -60,6 +60,10 @@ RECIPES: dict[str, tuple[list[str], int]] = {
     # GPU: every DET seed of envs8-wide-long had its policy entropy below 0.3 by update 188 and
     # went forward in 96-98 % of steps; a slower actor (lr 3e-4), or 8x the envs per update
     # (less noisy gradients at the same number of updates; nearly free on a GPU)
+    # CPU: the same actor learning rate cut on the CPU budget of envs8-wide-long (at 1e-3 the
+    # sampled policy's moving-average reward peaked near update 200-400 and then fell)
+    "envs8-wide-lr3e-4": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
+                           "agent.learning_rate=3e-4", *ANNEAL], 1500),
     "envs8-wide-lr3e-4-3k": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
                               "agent.learning_rate=3e-4", *ANNEAL], 3000),
     "envs64-wide-3k": (["train.num_envs=64", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",

@@ -3,7 +3,7 @@
   python experiments/reproduce.py STAGE OUTDIR [--scale gpu|cpu] [--budget-s S] [--pack DIR]
 
 Stages, in order (``all`` runs each unfinished one in turn; ``status`` only prints):
-  train-bayes          paper loss, authors' actor layout, circuit 2, S seeds vmapped in one program
+  train-bayes          paper loss, authors' actor layout, circuit 2, S seeds in one program
   train-bayes-authors  the same with the authors' loss (``agent.loss = "authors"``)
   train-det            the deterministic A2C baseline (the same stabilisers as Bayes)
   train-det-literal    the authors' literal DET (no entropy bonus, raw advantages)

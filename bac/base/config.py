@@ -114,7 +114,12 @@ class TrainConfig:
                                  "least one update (num_envs x rollout_steps), rounded up to "
                                  "whole updates, and config.toml records the rounded value")
     seed: int = _spec(0, lo=0, hi=2**31 - 1, doc="PRNG seed (first seed when seeds > 1)")
-    seeds: int = _spec(1, lo=1, hi=1024, doc="seeds trained together by jax.vmap")
+    seeds: int = _spec(1, lo=1, hi=1024, doc="seeds trained together in one program")
+    seeds_loop: str = _spec("auto", choices=("auto", "vmap", "map"),
+                            doc="how the seeds share the program: vmap (one batched op per layer; "
+                            "XLA:CPU turns the per-seed weights into grouped convolutions) or map "
+                            "(one seed after another, plain convolutions); auto = map on CPU, "
+                            "vmap elsewhere")
     checkpoint_every_updates: int = _spec(200, lo=1, doc="periodic checkpoint interval (updates)")
     keep_checkpoints: int = _spec(3, lo=1, doc="periodic checkpoints kept (the final one always)")
     # Placement (bac.base.parallel): where the run executes, not what it computes, so these stay out
@@ -432,7 +437,7 @@ def to_toml(cfg: Config, sections=SECTIONS) -> str:
     return "\n".join(lines) + "\n"
 
 
-PLACEMENT_KEYS = ("devices", "coordinator_address", "num_processes", "process_id")
+PLACEMENT_KEYS = ("devices", "seeds_loop", "coordinator_address", "num_processes", "process_id")
 
 
 def config_hash(cfg: Config) -> str:
