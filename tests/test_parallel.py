@@ -47,6 +47,10 @@ SCRIPT = textwrap.dedent("""
     for d in (1, 4):
         cfg = config.load(None, overrides + [f"train.devices={d}"])
         runner.train(cfg, f"{out}/devices-{d}", quiet=True)
+    # two seeds mapped one after another (CPU's default loop), each sharded over 4 devices
+    cfg = config.load(None, overrides + ["train.devices=4", "train.seeds=2",
+                                         "train.seeds_loop=map"])
+    runner.train(cfg, f"{out}/seeds-2-map", quiet=True)
     print(json.dumps(report))
 """)
 
@@ -87,6 +91,12 @@ def test_four_devices_equal_one(tmp_path):
             np.testing.assert_array_equal(b, a, err_msg=name)
     # Optimiser moments are non-zero, so both runs really took gradient steps.
     assert any(np.abs(v).sum() > 0 for k, v in one.items() if "opt" in k and "mu" in k)
+    # The first of two mapped seeds (train.seed = 3) is the single run of seed 3.
+    _, mapped = _final_checkpoint(tmp_path / "seeds-2-map" / "seed-3")
+    _, other = _final_checkpoint(tmp_path / "seeds-2-map" / "seed-4")
+    for name in params:
+        np.testing.assert_allclose(mapped[name], one[name], rtol=2e-4, atol=1e-5, err_msg=name)
+    assert any(not np.array_equal(mapped[k], other[k]) for k in params)
 
 
 def test_mesh_rejects_more_devices_than_exist():
