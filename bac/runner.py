@@ -41,9 +41,10 @@ def seeds_loop(cfg: Config) -> str:
     """``"vmap"`` or ``"map"``: how one program runs the seeds (``train.seeds_loop``).
 
     vmap batches every op over the seeds, so each conv has per-seed weights, which XLA:CPU
-    lowers to a grouped convolution: on 2 CPU cores five vmapped seeds ran slower in total than
-    one seed (experiments/results/benchmarks/cpu/README.md). ``"auto"`` is "map" on CPU and
-    "vmap" elsewhere; one seed is always vmapped (the program of a single run is unchanged).
+    lowers to a grouped convolution: on 2 CPU cores five mapped seeds trained as fast (Bayes)
+    or 1.13x faster (DET) than five vmapped ones on an idle box, and 1.26-1.34x faster under
+    load (experiments/results/benchmarks/cpu/README.md). ``"auto"`` is "map" on CPU and "vmap"
+    elsewhere; one seed is always vmapped (the program of a single run is unchanged).
     """
     mode = cfg.train.seeds_loop
     if cfg.train.seeds == 1:
