@@ -66,16 +66,17 @@ def main(argv=None) -> int:
     for kind in kinds:
         rows = {name: benches[(kind, name)].result() for name, _, _ in settings}
         rate = {name: r["env_steps_per_s"] for name, r in rows.items()}
-        first = {name: np.asarray(benches[(kind, name)].metrics["actor_loss"]) for name in rate}
+        # the last chunk's actor loss of every seed: map and vmap train the same seeds
+        last_loss = {name: np.asarray(benches[(kind, name)].metrics["actor_loss"])
+                     for name in rate}
         out["kinds"][kind] = {
             "env_steps_per_s": rate,
             "compile_s": {name: r["compile_s"] for name, r in rows.items()},
             "map_over_vmap": round(rate["map"] / rate["vmap"], 3),
             "vmap_over_one_seed": round(rate["vmap"] / rate["one_seed"], 3),
             "map_over_one_seed": round(rate["map"] / rate["one_seed"], 3),
-            # the last chunk's actor loss of every seed: map and vmap train the same seeds
             "actor_loss_max_abs_diff_map_vs_vmap": float(
-                np.max(np.abs(first["map"] - first["vmap"]))),
+                np.max(np.abs(last_loss["map"] - last_loss["vmap"]))),
         }
         k = out["kinds"][kind]
         print(f"{kind}: env-steps/s one seed {rate['one_seed']:.0f}, {seeds} seeds vmapped "
