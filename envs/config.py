@@ -37,7 +37,13 @@ class EnvConfig:
     """Resolved environment settings (every field can be overridden in ``envs.make``).
 
     world: "circuit2" | "empty" | "maze". actions / rewards: preset names.
-    max_steps: episode length cap (truncation). substeps: physics steps per 0.1 s control step.
+    max_steps: episode length cap (truncation), in 0.1 s control steps.
+    substeps: physics steps per 0.1 s control step.
+    action_repeat: control steps one ``env.step`` holds its action for (Brax's action repeat,
+    Atari's frame skip): the rewards of those steps are summed, the episode ends at the first
+    collision or at max_steps control steps, and the observation is the last one. The agent
+    then decides every 0.1 s x action_repeat and its discount spans that time per step; the
+    episode itself (metres driven, reward scale) is the same as with action_repeat = 1.
     spawn: "random" (sampled free pose) | "start" (the world's start pose).
     clearance: minimum distance (m) from a spawned robot centre to any wall.
     collision_distance: lidar range (m) below which the step is a collision.
@@ -83,6 +89,8 @@ class EnvConfig:
     rewards: str = _rule("paper", choices=tuple(rewards.PRESETS), doc="reward preset")
     max_steps: int = _rule(1000, lo=1, hi=10**7, doc="episode length cap (truncation)")
     substeps: int = _rule(2, lo=1, hi=20, doc="physics steps per 0.1 s control step")
+    action_repeat: int = _rule(1, lo=1, hi=100, doc="0.1 s control steps per env.step (the "
+                               "action held, rewards summed; max_steps counts control steps)")
     spawn: str = _rule("random", choices=("random", "start"),
                        doc="random free pose, or the world's start pose")
     clearance: float = _rule(0.4, lo=0.0, hi=5.0, lo_open=True,

@@ -17,7 +17,8 @@ trainer and the evaluator read, so which a stand-in env must give):
   V(``final_obs``).
 - ``final_obs`` (obs): the observation the step produced, before any auto-reset.
 - ``collision`` (bool), ``episode_return`` (float32: this episode's rewards so far, this step's
-  included), ``pose`` ([3] after the step), ``episode_length`` (int32).
+  included), ``pose`` ([3] after the step), ``episode_length`` (int32; ``envs.Env`` counts
+  0.1 s control steps, ``action_repeat`` per step call).
 
 Logging keys, only recorded:
 
@@ -105,8 +106,8 @@ class EnvContract(Protocol):
     max_depth: float | None = None  # metres an observation of 1.0 stands for (None: no depth)
     mapper: MapView | None = None  # the map hook (its ``grid`` is logged), None without one
     spawn_table: int = 0  # fixed worlds: number of tabled spawn poses (0: none)
-    # the episode step limit (truncated at t == max_steps), None for none: with it the rollout
-    # reads V(final_obs) only where an episode can be cut, else at every step
+    # the episode limit in step calls (truncated at the max_steps-th), None for none: with it
+    # the rollout reads V(final_obs) only where an episode can be cut, else at every step
     max_steps: int | None = None
     sensor_geometry: SensorGeometry | None = None  # what logs draw; None: no camera / lidar
 

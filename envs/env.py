@@ -149,22 +149,25 @@ class Env(EnvContract):
     [0, 1]: depth / max_depth), mj_model, mjx_model,
     max_depth (m), lidar_angles ([n_beams] rad, robot frame), lidar_max_range (m),
     world_extent (xmin, xmax, ymin, ymax) m, walls ([K, 5] for fixed worlds, None for maze),
-    num_walls (K), control_dt (s), spawn_table (tabled spawn poses, 0 for none),
-    camera (sensors.Camera), planar_scene (sensors.PlanarScene
-    for sensors="planar", else None), reward_preset, mapper.
+    num_walls (K), control_dt (s per ``step``: 0.1 x action_repeat), action_repeat,
+    spawn_table (tabled spawn poses, 0 for none), camera (sensors.Camera), planar_scene
+    (sensors.PlanarScene for sensors="planar", else None), reward_preset, mapper.
     """
 
     num_actions = 3
     observation_shape = (RESOLUTION, RESOLUTION, 1)
     action_space = Discrete(3, ACTION_NAMES)
     observation_space = Box(observation_shape, 0.0, 1.0, np.float32)
-    control_dt = 0.1
+    control_period = 0.1  # s of one control step (physics substeps x timestep)
 
     def __init__(self, config: EnvConfig, mapper=None):
         self.config = config
         self.mapper = mapper
+        self.action_repeat = config.action_repeat
+        self.control_dt = self.control_period * config.action_repeat  # s per env.step
         self.world = _make_world(config)
-        self.mj_model = robot.build_model(self.world.slot_sizes, self.control_dt / config.substeps,
+        self.mj_model = robot.build_model(self.world.slot_sizes,
+                                          self.control_period / config.substeps,
                                           name=f"kobuki_{config.world}")
         self.mjx_model = mjx.put_model(self.mj_model)
         self._data0 = mjx.make_data(self.mjx_model)
@@ -196,8 +199,9 @@ class Env(EnvContract):
 
     @property
     def max_steps(self) -> int:
-        """The episode step limit (the contract's), ``config.max_steps``."""
-        return self.config.max_steps
+        """The episode limit in ``step`` calls (the contract's): ``config.max_steps`` control
+        steps, ``action_repeat`` of them per call (the last call may hold fewer)."""
+        return -(-self.config.max_steps // self.config.action_repeat)
 
     @property
     def sensor_geometry(self) -> SensorGeometry:
@@ -341,7 +345,8 @@ class Env(EnvContract):
         return state, obs
 
     def step(self, state: EnvState, action):
-        """One 0.1 s control step with auto-reset. action: int scalar in {0, 1, 2}
+        """One 0.1 s control step with auto-reset (``action_repeat`` of them holding the same
+        action, rewards summed, when the config sets it). action: int scalar in {0, 1, 2}
         (0 forward, 1 left, 2 right; see ``action_space``).
 
         Returns (state, obs [32, 32, 1], reward float32, done bool, info) — ``envs.contract``
@@ -356,27 +361,82 @@ class Env(EnvContract):
         check_action(action, self.num_actions)
         return self._step_jit(state, action)
 
-    def _step(self, state: EnvState, action):
-        action = jnp.asarray(action, jnp.int32)
-        v, omega = robot.command_to_twist(*jnp.asarray(self._commands)[action])
-        qpos, qvel, d = self._physics(state.qpos, state.qvel, state.walls, v, omega)
-        qpos = qpos.at[2].set(worlds.wrap_angle(qpos[2]))
-        lidar = self._lidar(d, qpos, state.walls)
-        depth = self._depth(d, qpos, state.walls)
-        collision = jnp.min(lidar) < self.config.collision_distance
+    def _control_step(self, qpos, qvel, walls, history, map_state, entropy, action, k_map):
+        """One 0.1 s control step holding ``action``, without termination or reset.
 
-        key, k_reset, k_map = jax.random.split(state.key, 3)
-        history = jnp.concatenate([state.turn_history[1:], (action != rewards.FORWARD)[None]]) \
-            if self.reward_preset.history_len else state.turn_history
-        map_state, entropy, map_metrics = state.map_state, state.map_entropy, {}
+        Returns (qpos, qvel, d, lidar, collision, history, map_state, entropy, map_metrics,
+        terms, reward); d is the physics' last ``mjx.Data`` (None where nothing reads it).
+        """
+        v, omega = robot.command_to_twist(*jnp.asarray(self._commands)[action])
+        qpos, qvel, d = self._physics(qpos, qvel, walls, v, omega)
+        qpos = qpos.at[2].set(worlds.wrap_angle(qpos[2]))
+        lidar = self._lidar(d, qpos, walls)
+        collision = jnp.min(lidar) < self.config.collision_distance
+        if self.reward_preset.history_len:
+            history = jnp.concatenate([history[1:], (action != rewards.FORWARD)[None]])
+        map_metrics = {}
         if self.mapper is not None:
             map_state, entropy, map_metrics = self.mapper.update(k_map, map_state, qpos, lidar)
         terms = self.reward_preset.terms(
             rewards.RewardInputs(action, collision, lidar, history, entropy,
                                  map_metrics.get("map_info_gain", jnp.float32(0.0))))
-        reward = rewards.total(terms)
+        return (qpos, qvel, d, lidar, collision, history, map_state, entropy, map_metrics,
+                terms, rewards.total(terms))
 
-        t = state.t + 1
+    def _repeated_steps(self, state: EnvState, action, k_map):
+        """``action_repeat`` control steps as ``_control_step`` returns one, and the episode's
+        control steps after them. The steps after a collision or after the episode's last one
+        (max_steps) are not taken: the state stays and they add nothing. Rewards, reward terms
+        and map_info_gain are summed; lidar and the other map metrics are the last step's."""
+        walls = state.walls
+        shapes = jax.eval_shape(self._control_step, state.qpos, state.qvel, walls,
+                                state.turn_history, state.map_state, state.map_entropy, action,
+                                k_map)
+        zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+
+        def body(carry, key):
+            live, t, (qpos, qvel, lidar, hit, history, map_state, entropy, metrics, terms,
+                      reward) = carry
+
+            def kept(new, old):  # a step not taken leaves the old value
+                return jax.tree.map(lambda n, o: jnp.where(live, n, o), new, old)
+
+            def added(new, old):  # ... and adds nothing
+                return jax.tree.map(lambda n, o: o + jnp.where(live, n, 0), new, old)
+
+            (n_qpos, n_qvel, _, n_lidar, n_hit, n_history, n_map_state, n_entropy, n_metrics,
+             n_terms, n_reward) = self._control_step(qpos, qvel, walls, history, map_state,
+                                                     entropy, action, key)
+            metrics = {k: (added if k == "map_info_gain" else kept)(v, metrics[k])
+                       for k, v in n_metrics.items()}
+            acc = (*kept((n_qpos, n_qvel, n_lidar), (qpos, qvel, lidar)), hit | (live & n_hit),
+                   *kept((n_history, n_map_state, n_entropy), (history, map_state, entropy)),
+                   metrics, added(n_terms, terms), added(n_reward, reward))
+            t = t + live.astype(t.dtype)
+            return (live & ~n_hit & (t < self.config.max_steps), t, acc), None
+
+        acc0 = (state.qpos, state.qvel, zeros[3], jnp.bool_(False), state.turn_history,
+                state.map_state, state.map_entropy, zeros[8], zeros[9], zeros[10])
+        keys = jax.random.split(k_map, self.config.action_repeat)
+        (_, t, acc), _ = jax.lax.scan(body, (jnp.bool_(True), state.t, acc0), keys)
+        qpos, qvel = acc[0], acc[1]
+        d = None if self.planar_scene is not None else mjx.kinematics(
+            self.mjx_model, self.mjx_data(qpos, qvel, walls))
+        return (qpos, qvel, d, *acc[2:]), t
+
+    def _step(self, state: EnvState, action):
+        action = jnp.asarray(action, jnp.int32)
+        key, k_reset, k_map = jax.random.split(state.key, 3)
+        if self.config.action_repeat == 1:
+            moved, t = self._control_step(state.qpos, state.qvel, state.walls,
+                                          state.turn_history, state.map_state,
+                                          state.map_entropy, action, k_map), state.t + 1
+        else:
+            moved, t = self._repeated_steps(state, action, k_map)
+        (qpos, qvel, d, lidar, collision, history, map_state, entropy, map_metrics, terms,
+         reward) = moved
+        depth = self._depth(d, qpos, state.walls)
+
         terminated = collision
         truncated = (t >= self.config.max_steps) & ~terminated
         done = terminated | truncated

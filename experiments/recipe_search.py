@@ -68,6 +68,19 @@ RECIPES: dict[str, tuple[list[str], int]] = {
                               "agent.learning_rate=3e-4", *ANNEAL], 3000),
     "envs64-wide-3k": (["train.num_envs=64", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
                         *ANNEAL], 3000),
+    # action repeat (env.action_repeat): each decision holds its action for 4 control steps
+    # (0.4 s), so one turn decision turns 6.9 degrees instead of 1.7 and the discount's horizon
+    # spans 4x the time; at 1 a wall 1 m ahead is 100 decisions away, and one step's turn
+    # barely changes where the robot goes, so the advantage of turning is buried in noise
+    "envs8-wide-ar4": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
+                        "env.action_repeat=4", *ANNEAL], 600),
+    "envs8-wide-ar4-2k": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
+                           "env.action_repeat=4", *ANNEAL], 2000),
+    "envs32-wide-ar4-2k": (["train.num_envs=32",
+                            "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
+                            "env.action_repeat=4", *ANNEAL], 2000),
+    "envs8-wide-ar8": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
+                        "env.action_repeat=8", *ANNEAL], 1000),
 }
 ARMS = ("bayes", "det")
 

@@ -52,6 +52,14 @@ def episode_keys(seed: int, episodes: int) -> jax.Array:
     return jax.vmap(lambda j: jax.random.fold_in(root, j))(jnp.arange(episodes))
 
 
+def gate_steps(env: Any, max_steps: int) -> int:
+    """The step calls a gate episode lasts at most: ``max_steps``, or the env's own episode
+    limit where that is shorter (an env with an action repeat ends sooner in step calls), so
+    that an episode that reaches it has survived."""
+    limit = getattr(env, "max_steps", None)
+    return min(max_steps, int(limit)) if isinstance(limit, int | np.integer) else max_steps
+
+
 def make_gate_rollout(env: Any, apply: Callable, max_steps: int,
                       snapshot_every: int = 25) -> Callable:
     """Jitted rollout(params, keys [E], sample: bool) -> dict of per-episode arrays and
@@ -65,6 +73,7 @@ def make_gate_rollout(env: Any, apply: Callable, max_steps: int,
 
     reset = jax.vmap(make_eval_reset(env))
     step = jax.vmap(env.step)
+    max_steps = gate_steps(env, max_steps)
     n_snap = max(1, -(-max_steps // snapshot_every))
     num_actions = int(env.num_actions)
 
@@ -122,7 +131,7 @@ def gate_episodes(env: Any, apply: Callable, params: Any, *, episodes: int, max_
     snaps = np.asarray(out["snapshots"])[np.asarray(out["snapshot_ok"])]
     return GateEpisodes(
         episode_return=np.asarray(out["episode_return"], np.float64), length=length,
-        survived=(~np.asarray(out["collided"])) & (length >= max_steps),
+        survived=(~np.asarray(out["collided"])) & (length >= gate_steps(env, max_steps)),
         forward_clone=counts[:, 0] == length, action_counts=counts, snapshots=snaps)
 
 
