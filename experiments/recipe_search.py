@@ -74,6 +74,8 @@ RECIPES: dict[str, tuple[list[str], int]] = {
     # barely changes where the robot goes, so the advantage of turning is buried in noise
     "envs8-wide-ar4": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
                         "env.action_repeat=4", *ANNEAL], 600),
+    "envs8-wide-ar4-1k": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
+                           "env.action_repeat=4", *ANNEAL], 1000),
     "envs8-wide-ar4-2k": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
                            "env.action_repeat=4", *ANNEAL], 2000),
     "envs32-wide-ar4-2k": (["train.num_envs=32",
