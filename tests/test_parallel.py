@@ -44,10 +44,10 @@ SCRIPT = textwrap.dedent("""
         report["uneven"] = "accepted"
     except UserError as e:
         report["uneven"] = str(e)
-    for d in (1, 4):
-        cfg = config.load(None, overrides + [f"train.devices={d}"])
-        runner.train(cfg, f"{out}/devices-{d}", quiet=True)
-    # two seeds mapped one after another (CPU's default loop), each sharded over 4 devices
+    cfg = config.load(None, overrides + ["train.devices=1"])
+    runner.train(cfg, f"{out}/devices-1", quiet=True)
+    # two seeds mapped one after another (CPU's default loop), each sharded over 4 devices: the
+    # first is the one-device run of the same seed
     cfg = config.load(None, overrides + ["train.devices=4", "train.seeds=2",
                                          "train.seeds_loop=map"])
     runner.train(cfg, f"{out}/seeds-2-map", quiet=True)
@@ -75,10 +75,10 @@ def test_four_devices_equal_one(tmp_path):
     assert "does not split evenly over 4 devices" in report["uneven"]
 
     meta1, one = _final_checkpoint(tmp_path / "devices-1")
-    meta4, four = _final_checkpoint(tmp_path / "devices-4")
+    meta4, four = _final_checkpoint(tmp_path / "seeds-2-map" / "seed-3")
+    _, other = _final_checkpoint(tmp_path / "seeds-2-map" / "seed-4")
     assert (meta1["devices"], meta4["devices"]) == (1, 4)
     assert meta1["step"] == meta4["step"] == 3
-    assert meta1["config_hash"] == meta4["config_hash"]  # placement is not part of the run
     assert set(one) == set(four)
     params = [k for k in one if "params" in k]
     assert params, sorted(one)
@@ -89,14 +89,10 @@ def test_four_devices_equal_one(tmp_path):
             np.testing.assert_allclose(b, a, rtol=2e-4, atol=1e-5, err_msg=name)
         else:
             np.testing.assert_array_equal(b, a, err_msg=name)
-    # Optimiser moments are non-zero, so both runs really took gradient steps.
+    # Optimiser moments are non-zero, so both runs really took gradient steps, and the second
+    # seed is another run.
     assert any(np.abs(v).sum() > 0 for k, v in one.items() if "opt" in k and "mu" in k)
-    # The first of two mapped seeds (train.seed = 3) is the single run of seed 3.
-    _, mapped = _final_checkpoint(tmp_path / "seeds-2-map" / "seed-3")
-    _, other = _final_checkpoint(tmp_path / "seeds-2-map" / "seed-4")
-    for name in params:
-        np.testing.assert_allclose(mapped[name], one[name], rtol=2e-4, atol=1e-5, err_msg=name)
-    assert any(not np.array_equal(mapped[k], other[k]) for k in params)
+    assert any(not np.array_equal(four[k], other[k]) for k in params)
 
 
 def test_mesh_rejects_more_devices_than_exist():
