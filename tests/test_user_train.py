@@ -36,7 +36,7 @@ def test_too_small_total_env_steps_is_refused_naming_the_minimum(tmp_path, capsy
     code = cli.main(["train", "--config", str(REPO / "experiments" / "default.toml"), "--out",
                      str(out), "--set", "train.total_env_steps=5"])
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and "minimum is 256" in err[0], err  # 16 envs x 16 steps
+    assert code == 2 and len(err) == 1 and "minimum is 128" in err[0], err  # 8 envs x 16 steps
     assert not out.exists()
 
 
