@@ -4,7 +4,7 @@ cd /work/main
 while pgrep -f "pytest -q -n 2" >/dev/null; do sleep 20; done
 PY=.venv/bin/python
 Q=runs/q
-C5=experiments/results/cpu-5seeds/config.toml
+C5=experiments/results/cpu-5seeds-envs8-anneal/config.toml
 EV="--set eval.gaussian_sigmas=[0.0,0.5,1.0,2.0] --set eval.fgsm_epsilons=[] --set eval.dither=false"
 date > $Q/start.txt
 # 1. propagated vs MC on a trained 5-seed Bayes agent (seed 1: the one that drives most)
