@@ -168,6 +168,15 @@ def test_xla_defaults_keep_the_users_flags_and_can_be_turned_off():
     off = {"BAC_XLA_DEFAULTS": "0"}
     xla_flags.apply(off)
     assert "XLA_FLAGS" not in off
+    # XLA 0.11 stops at an unknown flag: a newer jaxlib (or none found) gets none of them
+    for version in ((0, 11), (1, 0), None):
+        newer = {"XLA_FLAGS": "--a=1"}
+        xla_flags.apply(newer, version=lambda v=version: v)
+        assert newer == {"XLA_FLAGS": "--a=1"}, version
+    older = {}
+    xla_flags.apply(older, version=lambda: (0, 10))
+    assert older == {"XLA_FLAGS": flag}
+    assert xla_flags.jaxlib_version()[:2] == tuple(int(x) for x in jax.__version__.split(".")[:2])
     # `import bac` applies them before JAX's backend starts (a fresh process)
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "BAC_XLA_DEFAULTS")}
     out = subprocess.run([sys.executable, "-c", "import os, bac; print(os.environ['XLA_FLAGS'])"],
