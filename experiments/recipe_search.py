@@ -1,6 +1,7 @@
 """Search a training recipe that passes the competence gate, for both arms, by measurement.
 
-Each recipe is a list of ``--set`` keys on top of experiments/default.toml. Every (recipe, arm)
+Each recipe is a list of ``--set`` keys on top of experiments/recipe_base.toml (default.toml
+until 2026-12-19; ``envs8-wide-ar4`` on it is today's default.toml). Every (recipe, arm)
 trains ``--seeds`` seeds in one ``python -m bac train`` process (``train.seeds``), then
 the gate (``bac.eval.gate``) plays clean episodes of every seed under the greedy and the sampled
 rule, and the fixed actions in the same episodes:
@@ -26,8 +27,10 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-BASE = REPO / "experiments/default.toml"
+BASE = REPO / "experiments/recipe_base.toml"  # the default.toml the recipes were defined on
 ANNEAL = ["agent.entropy_anneal=linear"]
+WIDE = "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]"  # twice the narrow actor's channels
+WIDE16 = "agent.actor_channels=[16,16,16,16,16,16,16,32,32,32]"
 # name -> (--set keys, updates); steps per update = num_envs x rollout_steps (16 x 16 unless set)
 RECIPES: dict[str, tuple[list[str], int]] = {
     "default": ([], 640),
@@ -45,44 +48,34 @@ RECIPES: dict[str, tuple[list[str], int]] = {
                         *ANNEAL], 3000),
     # width: twice the default actor's channels (a 4-channel conv stack may be what keeps the
     # policy from seeing where the walls are)
-    "envs8-wide": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
-                    *ANNEAL], 800),
+    "envs8-wide": (["train.num_envs=8", WIDE, *ANNEAL], 800),
     # the same with more updates (1500 on CPU: the 800-update screen had one of 3 Bayes seeds
     # passing parts 2-4), and on a GPU wider still or with the larger bonus
-    "envs8-wide-long": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
-                         *ANNEAL], 1500),
-    "envs8-wide-3k": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
-                       *ANNEAL], 3000),
-    "envs8-wide16": (["train.num_envs=8",
-                      "agent.actor_channels=[16,16,16,16,16,16,16,32,32,32]", *ANNEAL], 3000),
-    "envs8-wide-ent15": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
-                          "agent.entropy_coef=0.15", *ANNEAL], 3000),
+    "envs8-wide-long": (["train.num_envs=8", WIDE, *ANNEAL], 1500),
+    "envs8-wide-3k": (["train.num_envs=8", WIDE, *ANNEAL], 3000),
+    "envs8-wide16": (["train.num_envs=8", WIDE16, *ANNEAL], 3000),
+    "envs8-wide-ent15": (["train.num_envs=8", WIDE, "agent.entropy_coef=0.15", *ANNEAL], 3000),
     # GPU: every DET seed of envs8-wide-long had its policy entropy below 0.3 by update 188 and
     # went forward in 96-98 % of steps; a slower actor (lr 3e-4), or 8x the envs per update
     # (less noisy gradients at the same number of updates; nearly free on a GPU)
     # CPU: the same actor learning rate cut on the CPU budget of envs8-wide-long (at 1e-3 the
     # sampled policy's moving-average reward peaked near update 200-400 and then fell)
-    "envs8-wide-lr3e-4": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
-                           "agent.learning_rate=3e-4", *ANNEAL], 1500),
-    "envs8-wide-lr3e-4-3k": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
-                              "agent.learning_rate=3e-4", *ANNEAL], 3000),
-    "envs64-wide-3k": (["train.num_envs=64", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
-                        *ANNEAL], 3000),
+    "envs8-wide-lr3e-4": (["train.num_envs=8", WIDE, "agent.learning_rate=3e-4", *ANNEAL], 1500),
+    "envs8-wide-lr3e-4-3k": (["train.num_envs=8", WIDE, "agent.learning_rate=3e-4", *ANNEAL], 3000),
+    "envs64-wide-3k": (["train.num_envs=64", WIDE, *ANNEAL], 3000),
     # action repeat (env.action_repeat): each decision holds its action for 4 control steps
     # (0.4 s), so one turn decision turns 6.9 degrees instead of 1.7 and the discount's horizon
     # spans 4x the time; at 1 a wall 1 m ahead is 100 decisions away, and one step's turn
     # barely changes where the robot goes, so the advantage of turning is buried in noise
-    "envs8-wide-ar4": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
-                        "env.action_repeat=4", *ANNEAL], 600),
-    "envs8-wide-ar4-1k": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
-                           "env.action_repeat=4", *ANNEAL], 1000),
-    "envs8-wide-ar4-2k": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
-                           "env.action_repeat=4", *ANNEAL], 2000),
-    "envs32-wide-ar4-2k": (["train.num_envs=32",
-                            "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
-                            "env.action_repeat=4", *ANNEAL], 2000),
-    "envs8-wide-ar8": (["train.num_envs=8", "agent.actor_channels=[8,8,8,8,8,8,8,16,16,16]",
-                        "env.action_repeat=8", *ANNEAL], 1000),
+    "envs8-wide-ar4": (["train.num_envs=8", WIDE, "env.action_repeat=4", *ANNEAL], 600),
+    "envs8-wide-ar4-1k": (["train.num_envs=8", WIDE, "env.action_repeat=4", *ANNEAL], 1000),
+    "envs8-wide-ar4-2k": (["train.num_envs=8", WIDE, "env.action_repeat=4", *ANNEAL], 2000),
+    "envs32-wide-ar4-2k": (["train.num_envs=32", WIDE, "env.action_repeat=4", *ANNEAL], 2000),
+    "envs8-wide-ar8": (["train.num_envs=8", WIDE, "env.action_repeat=8", *ANNEAL], 1000),
+    # what the H200 lease of 2026-12-19 ran as envs8-wide-3k and envs8-wide16: the recipes then
+    # sat on default.toml, which had action repeat 4 already (results/gpu-h200-recipes/)
+    "envs8-wide-ar4-3k": (["train.num_envs=8", WIDE, "env.action_repeat=4", *ANNEAL], 3000),
+    "envs8-wide16-ar4": (["train.num_envs=8", WIDE16, "env.action_repeat=4", *ANNEAL], 3000),
 }
 ARMS = ("bayes", "det")
 
