@@ -92,12 +92,14 @@ def steps_per_update(sets: list[str]) -> int:
     return int(vals.get("train.num_envs", 16)) * int(vals.get("agent.rollout_steps", 16))
 
 
-def train_cmd(recipe: str, arm: str, seeds: int, scale: float, out: Path) -> list[str]:
+def train_cmd(recipe: str, arm: str, seeds: int, scale: float, out: Path,
+              first_seed: int = 0) -> list[str]:
     sets, updates = RECIPES[recipe]
     n = max(2, round(updates * scale))
     total = n * steps_per_update(sets)
     keys = [*sets, f"agent.kind={arm}", f"train.total_env_steps={total}",
-            f"train.seeds={seeds}", "log.mcap=false", f"train.checkpoint_every_updates={n}",
+            f"train.seed={first_seed}", f"train.seeds={seeds}", "log.mcap=false",
+            f"train.checkpoint_every_updates={n}",
             f"log.every_updates={max(1, min(100, n // 2))}", f"log.segment_updates={n}"]
     return [sys.executable, "-m", "bac", "train", "--quiet", "--config", str(BASE),
             "--out", str(out), *[a for k in keys for a in ("--set", k)]]
@@ -235,7 +237,8 @@ def run_search(args) -> int:
             if (out / f"{name}.gate.json").is_file():
                 continue
             run = out / name
-            script = (" ".join(map(_q, train_cmd(r, a, args.seeds, args.updates_scale, run)))
+            script = (" ".join(map(_q, train_cmd(r, a, args.seeds, args.updates_scale, run,
+                                                  args.first_seed)))
                       + f" && echo {{\\\"train_s\\\": $SECONDS}} > {_q(str(out / name))}"
                       ".time.json && "
                       + " ".join(map(_q, gate_cmd(run, args.episodes, args.max_steps,
@@ -272,6 +275,7 @@ def main(argv=None) -> int:
     r.add_argument("--recipes", default=",".join(RECIPES))
     r.add_argument("--arms", default=",".join(ARMS))
     r.add_argument("--seeds", type=int, default=5)
+    r.add_argument("--first-seed", type=int, default=0, help="train.seed: seeds first-seed, ...")
     r.add_argument("--parallel", type=int, default=2)
     r.add_argument("--updates-scale", type=float, default=1.0)
     r.add_argument("--episodes", type=int, default=50)
