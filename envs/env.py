@@ -21,7 +21,7 @@ another. With ``mapping=False`` ``state.map_state`` is ``()`` and ``state.map_en
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -139,6 +139,24 @@ def _make_world(cfg: EnvConfig) -> worlds.World:
         return worlds.fixed_world("empty", worlds.room_walls(cfg.size), (0.0, 0.0, 0.0),
                                   cfg.clearance)
     return worlds.maze_world(cfg.maze_cells, cfg.maze_cell, cfg.clearance)
+
+
+class ControlStep(NamedTuple):
+    """What one control step (or ``action_repeat`` of them) leaves: the base's joints, the
+    last physics ``mjx.Data`` (None where nothing reads it), the lidar [beams] m, the collision,
+    the turn history, the map state and entropy, the map metrics, the reward terms and their sum."""
+
+    qpos: jax.Array
+    qvel: jax.Array
+    d: Any
+    lidar: jax.Array
+    collision: jax.Array
+    history: jax.Array
+    map_state: Any
+    entropy: jax.Array
+    map_metrics: dict
+    terms: dict
+    reward: jax.Array
 
 
 class Env(EnvContract):
@@ -361,12 +379,9 @@ class Env(EnvContract):
         check_action(action, self.num_actions)
         return self._step_jit(state, action)
 
-    def _control_step(self, qpos, qvel, walls, history, map_state, entropy, action, k_map):
-        """One 0.1 s control step holding ``action``, without termination or reset.
-
-        Returns (qpos, qvel, d, lidar, collision, history, map_state, entropy, map_metrics,
-        terms, reward); d is the physics' last ``mjx.Data`` (None where nothing reads it).
-        """
+    def _control_step(self, qpos, qvel, walls, history, map_state, entropy, action,
+                      k_map) -> ControlStep:
+        """One 0.1 s control step holding ``action``, without termination or reset."""
         v, omega = robot.command_to_twist(*jnp.asarray(self._commands)[action])
         qpos, qvel, d = self._physics(qpos, qvel, walls, v, omega)
         qpos = qpos.at[2].set(worlds.wrap_angle(qpos[2]))
@@ -380,23 +395,26 @@ class Env(EnvContract):
         terms = self.reward_preset.terms(
             rewards.RewardInputs(action, collision, lidar, history, entropy,
                                  map_metrics.get("map_info_gain", jnp.float32(0.0))))
-        return (qpos, qvel, d, lidar, collision, history, map_state, entropy, map_metrics,
-                terms, rewards.total(terms))
+        return ControlStep(qpos, qvel, d, lidar, collision, history, map_state, entropy,
+                           map_metrics, terms, rewards.total(terms))
 
-    def _repeated_steps(self, state: EnvState, action, k_map):
-        """``action_repeat`` control steps as ``_control_step`` returns one, and the episode's
-        control steps after them. The steps after a collision or after the episode's last one
+    def _repeated_steps(self, state: EnvState, action, k_map) -> tuple[ControlStep, jax.Array]:
+        """``action_repeat`` control steps as one ``ControlStep``, and the episode's control
+        steps after them. The steps after a collision or after the episode's last one
         (max_steps) are not taken: the state stays and they add nothing. Rewards, reward terms
         and map_info_gain are summed; lidar and the other map metrics are the last step's."""
         walls = state.walls
-        shapes = jax.eval_shape(self._control_step, state.qpos, state.qvel, walls,
-                                state.turn_history, state.map_state, state.map_entropy, action,
-                                k_map)
-        zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+        # zeros shaped like one step's outputs (eval_shape traces, it runs nothing)
+        zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(
+            self._control_step, state.qpos, state.qvel, walls, state.turn_history, state.map_state,
+            state.map_entropy, action, k_map))
+        # the collision accumulates from False; d is rebuilt after the loop where it is read
+        acc0 = ControlStep(state.qpos, state.qvel, None, zeros.lidar, jnp.bool_(False),
+                           state.turn_history, state.map_state, state.map_entropy,
+                           zeros.map_metrics, zeros.terms, zeros.reward)
 
         def body(carry, key):
-            live, t, (qpos, qvel, lidar, hit, history, map_state, entropy, metrics, terms,
-                      reward) = carry
+            live, t, acc = carry
 
             def kept(new, old):  # a step not taken leaves the old value
                 return jax.tree.map(lambda n, o: jnp.where(live, n, o), new, old)
@@ -404,25 +422,24 @@ class Env(EnvContract):
             def added(new, old):  # ... and adds nothing
                 return jax.tree.map(lambda n, o: o + jnp.where(live, n, 0), new, old)
 
-            (n_qpos, n_qvel, _, n_lidar, n_hit, n_history, n_map_state, n_entropy, n_metrics,
-             n_terms, n_reward) = self._control_step(qpos, qvel, walls, history, map_state,
-                                                     entropy, action, key)
-            metrics = {k: (added if k == "map_info_gain" else kept)(v, metrics[k])
-                       for k, v in n_metrics.items()}
-            acc = (*kept((n_qpos, n_qvel, n_lidar), (qpos, qvel, lidar)), hit | (live & n_hit),
-                   *kept((n_history, n_map_state, n_entropy), (history, map_state, entropy)),
-                   metrics, added(n_terms, terms), added(n_reward, reward))
+            new = self._control_step(acc.qpos, acc.qvel, walls, acc.history, acc.map_state,
+                                     acc.entropy, action, key)
+            metrics = {k: (added if k == "map_info_gain" else kept)(v, acc.map_metrics[k])
+                       for k, v in new.map_metrics.items()}
+            acc = ControlStep(
+                *kept((new.qpos, new.qvel), (acc.qpos, acc.qvel)), None,
+                kept(new.lidar, acc.lidar), acc.collision | (live & new.collision),
+                *kept((new.history, new.map_state, new.entropy),
+                      (acc.history, acc.map_state, acc.entropy)),
+                metrics, added(new.terms, acc.terms), added(new.reward, acc.reward))
             t = t + live.astype(t.dtype)
-            return (live & ~n_hit & (t < self.config.max_steps), t, acc), None
+            return (live & ~new.collision & (t < self.config.max_steps), t, acc), None
 
-        acc0 = (state.qpos, state.qvel, zeros[3], jnp.bool_(False), state.turn_history,
-                state.map_state, state.map_entropy, zeros[8], zeros[9], zeros[10])
         keys = jax.random.split(k_map, self.config.action_repeat)
         (_, t, acc), _ = jax.lax.scan(body, (jnp.bool_(True), state.t, acc0), keys)
-        qpos, qvel = acc[0], acc[1]
         d = None if self.planar_scene is not None else mjx.kinematics(
-            self.mjx_model, self.mjx_data(qpos, qvel, walls))
-        return (qpos, qvel, d, *acc[2:]), t
+            self.mjx_model, self.mjx_data(acc.qpos, acc.qvel, walls))
+        return acc._replace(d=d), t
 
     def _step(self, state: EnvState, action):
         action = jnp.asarray(action, jnp.int32)
