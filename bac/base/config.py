@@ -28,6 +28,8 @@ RUN_SECTIONS = SECTIONS[:5]
 # The uncertainty methods of `bac benchmark` (bac.eval.methods.METHODS; kept here so that
 # loading a config needs no JAX).
 BENCHMARK_METHODS = ("det", "bayes-moments", "bayes-sampling", "ensemble")
+# agent.loss per agent.kind ("paper" is each kind's own standard surrogate; bac.rl.losses)
+LOSSES_OF_KIND = {"bayes": ("paper", "authors", "pg"), "det": ("paper", "nll")}
 
 
 @dataclass(frozen=True)
@@ -41,8 +43,11 @@ class EnvSection:
 @dataclass(frozen=True)
 class AgentConfig:
     kind: str = _spec("bayes", choices=("bayes", "det"), doc="Bayesian or deterministic actor")
-    loss: str = _spec("paper", choices=("paper", "authors"),
-                      doc="Bayes actor loss: paper (NLL*A) or authors' variant")
+    loss: str = _spec("paper", choices=("paper", "authors", "pg", "nll"),
+                      doc="actor surrogate. bayes: paper (A * Gaussian NLL of the mean "
+                      "probabilities, + KL), authors (their variant), pg (-A log p_mean, + KL); "
+                      "det: paper (-A log pi, the standard A2C) or nll (A * Gaussian NLL "
+                      "with S = jitter I, the Bayes surrogate without the Bayesian network)")
     actor_layout: str = _spec("authors", choices=("authors", "paper"), doc="actor CNN layout")
     critic_kind: str = _spec("det", choices=("det", "bayes"), doc="critic network kind")
     learning_rate: float = _spec(1e-3, lo=0.0, lo_open=True, hi=1.0, doc="actor Adam step size")
@@ -53,6 +58,10 @@ class AgentConfig:
     warmup_updates: int = _spec(0, lo=0, doc="linear warm-up length (updates)")
     adam_eps: float = _spec(1e-7, lo=0.0, lo_open=True, hi=1.0, doc="Adam epsilon")
     max_grad_norm: float = _spec(0.5, lo=0.0, doc="global-norm gradient clip; 0 disables")
+    actor_max_grad_norm: float = _spec(-1.0, lo=-1.0,
+                                       doc="the actor's own global-norm clip (the critic keeps "
+                                       "agent.max_grad_norm); -1 = agent.max_grad_norm, 0 "
+                                       "disables")
     gamma: float = _spec(0.99, lo=0.0, hi=1.0, doc="discount")
     rollout_steps: int = _spec(16, lo=1, hi=4096, doc="T: env steps per update (n of n-step)")
     advantage: str = _spec("nstep", choices=("nstep", "td"),
@@ -340,6 +349,13 @@ def from_dict(data: dict) -> Config:
         # Parts are whole rollout steps, so batch norm sees the same N envs as when acting.
         raise UserError(f"agent.actor_microbatches: must divide agent.rollout_steps "
                         f"({cfg.agent.rollout_steps}), got {cfg.agent.actor_microbatches}")
+    if -1.0 < cfg.agent.actor_max_grad_norm < 0.0:
+        raise UserError("agent.actor_max_grad_norm: must be -1 (agent.max_grad_norm), 0 "
+                        f"(no clip) or > 0, got {cfg.agent.actor_max_grad_norm}")
+    allowed_losses = LOSSES_OF_KIND[cfg.agent.kind]
+    if cfg.agent.loss not in allowed_losses:
+        raise UserError(f"agent.loss: {cfg.agent.loss!r} is not a loss of agent.kind = "
+                        f"{cfg.agent.kind!r} (its losses: {', '.join(allowed_losses)})")
     if cfg.train.total_env_steps < cfg.steps_per_update:
         # one update is the smallest run; rounding 5 up to 256 silently surprised users
         raise UserError(f"train.total_env_steps: {cfg.train.total_env_steps} is less than one "

@@ -84,9 +84,17 @@ def _rho_labels(params):
     return jax.tree_util.tree_map_with_path(label, params)
 
 
-def make_optimizer(base_lr: float, cfg: Config, rho_lr: float = 0.0
-                   ) -> optax.GradientTransformation:
-    """Adam (configurable schedule) after optional global-norm clipping.
+def actor_clip(cfg: Config) -> float:
+    """The actor's global-norm clip: agent.actor_max_grad_norm, or agent.max_grad_norm when
+    that is -1 (0: none). The critic always uses agent.max_grad_norm."""
+    a = cfg.agent
+    return a.max_grad_norm if a.actor_max_grad_norm < 0 else a.actor_max_grad_norm
+
+
+def make_optimizer(base_lr: float, cfg: Config, rho_lr: float = 0.0,
+                   clip: float | None = None) -> optax.GradientTransformation:
+    """Adam (configurable schedule) after optional global-norm clipping (``clip``; None:
+    agent.max_grad_norm; 0: none).
 
     ``rho_lr > 0`` gives the posterior variances (every ``rho`` leaf) their own Adam step size:
     Adam moves a parameter by about its step size per update whatever the gradient's scale, so
@@ -96,8 +104,9 @@ def make_optimizer(base_lr: float, cfg: Config, rho_lr: float = 0.0
         return optax.adam(make_schedule(lr, cfg), eps=cfg.agent.adam_eps)
     step = (adam(base_lr) if rho_lr <= 0 else
             optax.multi_transform({"rest": adam(base_lr), "rho": adam(rho_lr)}, _rho_labels))
-    if cfg.agent.max_grad_norm > 0:
-        return optax.chain(optax.clip_by_global_norm(cfg.agent.max_grad_norm), step)
+    clip = cfg.agent.max_grad_norm if clip is None else clip
+    if clip > 0:
+        return optax.chain(optax.clip_by_global_norm(clip), step)
     return step
 
 
@@ -185,14 +194,20 @@ def make_actor_objective(cfg: Config, actor):
     """
     a = cfg.agent
     zero = jnp.float32(0.0)
-    if a.kind == "det":
+    if a.kind == "det" and a.loss == "nll":
+        def score(params, probs, cov, action, adv, coefs):
+            loss, aux = losses.det_nll_actor_loss(probs, action, adv, entropy_coef=coefs[1])
+            return loss, {"nll": aux["nll"], "kl": zero, "kl_term": zero,
+                          "entropy": aux["entropy"]}
+    elif a.kind == "det":
         def score(params, probs, cov, action, adv, coefs):
             loss, aux = losses.det_actor_loss(probs, action, adv, entropy_coef=coefs[1])
             nll = -jnp.mean(losses.log_prob(probs, action))
             return loss, {"nll": nll, "kl": zero, "kl_term": zero, "entropy": aux["entropy"]}
     else:
-        terms = (functools.partial(losses.bayes_actor_loss, kl_mode=a.kl_mode)
-                 if a.loss == "paper" else losses.authors_actor_loss)
+        terms = {"paper": functools.partial(losses.bayes_actor_loss, kl_mode=a.kl_mode),
+                 "authors": losses.authors_actor_loss,
+                 "pg": losses.bayes_pg_actor_loss}[a.loss]
         kl_of = functools.partial(variational.kl, form=a.kl_form)
 
         def score(params, probs, cov, action, adv, coefs):
@@ -306,7 +321,8 @@ def posterior_metrics(old_params, new_params, prefix: str) -> dict:
 
 
 def update_metrics(steps_per_update: int, new: TrainState, traj: rollout.Transition,
-                   out: Losses, old: TrainState | None = None) -> dict:
+                   out: Losses, old: TrainState | None = None,
+                   actor_clip_norm: float = 0.0) -> dict:
     """{name: float32 scalar} logged per update (metrics.csv columns).
 
     With ``old`` (the state before the update) and Bayesian networks, also the posterior's
@@ -331,6 +347,10 @@ def update_metrics(steps_per_update: int, new: TrainState, traj: rollout.Transit
         "collision_rate": jnp.mean(traj.collision.astype(jnp.float32)),
         "value_mean": jnp.mean(out.values), "advantage_mean": jnp.mean(out.advantages),
         "actor_grad_norm": optax.tree.norm(out.actor_grads),
+        # 1 when this update's actor gradient was clipped (its mean over updates is the
+        # clip fraction); 0 when the actor has no clip
+        "actor_clipped": ((actor_clip_norm > 0) & (optax.tree.norm(out.actor_grads)
+                                                   > actor_clip_norm)).astype(jnp.float32),
         "critic_grad_norm": optax.tree.norm(out.critic_grads),
     }
     for name, term in traj.reward_terms.items():
@@ -391,7 +411,8 @@ def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx, bootstrap=
                          actor_opt=actor_opt, critic_opt=critic_opt, env_state=env_state,
                          obs=obs, key=key, update=ts.update + 1, stats=stats)
         out = Losses(a_loss, c_loss, aux, kl_coef, values, adv, a_grads, c_grads)
-        return new, update_metrics(cfg.steps_per_update, new, traj, out, ts), \
+        return new, update_metrics(cfg.steps_per_update, new, traj, out, ts,
+                                   actor_clip(cfg)), \
             rollout.trace(env, traj, env_state)
 
     return update
@@ -416,7 +437,7 @@ def make_init(cfg: Config, env, actor, critic, actor_tx, critic_tx):
 def make_train(cfg: Config, env, actor, critic) -> Trainer:
     """All pure functions of a run (see module docstring)."""
     rho_lr = cfg.agent.rho_learning_rate if cfg.agent.kind == "bayes" else 0.0
-    actor_tx = make_optimizer(cfg.agent.learning_rate, cfg, rho_lr)
+    actor_tx = make_optimizer(cfg.agent.learning_rate, cfg, rho_lr, actor_clip(cfg))
     critic_tx = make_optimizer(cfg.agent.critic_learning_rate, cfg)
     init = make_init(cfg, env, actor, critic, actor_tx, critic_tx)
     update = make_update(cfg, env, actor, critic, actor_tx, critic_tx)

@@ -164,6 +164,40 @@ def authors_actor_loss(probs_mean, probs_cov, actions, advantages, kl, *, kl_wei
     return loss, aux
 
 
+def bayes_pg_actor_loss(probs_mean, probs_cov, actions, advantages, kl, *, kl_weight=1e-3):
+    """The standard A2C surrogate on the Bayes actor: mean_t(−A_t log p̄(a_t)) + kl_weight·KL.
+
+    p̄ are the propagated mean probabilities; the covariance is unused (so with σ² → 0 this is
+    ``det_actor_loss`` of the posterior-mean network, entropy aside). The ablation's "pg" arm:
+    the Bayesian network and its KL, with DET's policy-gradient surrogate.
+    """
+    del probs_cov
+    adv = lax.stop_gradient(advantages)
+    logp = log_prob(probs_mean, actions)
+    pg = jnp.mean(-adv * logp)
+    loss = pg + kl_weight * kl
+    aux = {"loss": loss, "nll": -jnp.mean(logp), "kl": kl, "kl_term": kl_weight * kl,
+           "pg": pg, "advantage": jnp.mean(adv), "entropy": jnp.mean(entropy(probs_mean))}
+    return loss, aux
+
+
+def det_nll_actor_loss(probs, actions, advantages, *, entropy_coef=0.01, jitter=1e-3):
+    """The Bayes surrogate on a deterministic actor: mean_t(A_t·NLL_t) − entropy_coef·H.
+
+    NLL_t is the Gaussian NLL of the one-hot action under N(π_t, jitter·I), i.e.
+    0.5·[‖y − π‖² / jitter + n·log jitter]: the paper's loss with no Bayesian part (its
+    covariance is the jitter alone). The ablation's "det, loss nll" arm.
+    """
+    adv = lax.stop_gradient(advantages)
+    zero_cov = jnp.zeros(probs.shape + probs.shape[-1:], probs.dtype)
+    nll = action_nll(probs, zero_cov, actions, jitter)
+    pg = jnp.mean(nll * adv)
+    ent = jnp.mean(entropy(probs))
+    loss = pg - entropy_coef * ent
+    return loss, {"loss": loss, "pg": pg, "nll": jnp.mean(nll), "entropy": ent,
+                  "advantage": jnp.mean(adv)}
+
+
 def det_actor_loss(probs, actions, advantages, *, entropy_coef=0.01):
     """DET A2C actor loss: mean_t(−A_t log π(a_t)) − entropy_coef · mean entropy."""
     adv = lax.stop_gradient(advantages)
