@@ -489,18 +489,24 @@ def test_verdict_checks_in_order():
           _fake_run("bayes", 0.5, base - 1, change=0.5), _fake_run("det", 0.5, base - 8, 0.5),
           const]
     text = _verdict_of(ok)
-    assert text.index("Check 1") < text.index("Check 2") < text.index("Bayes degrades less")
-    assert "FAILS" not in text and "no claim" not in text
-    # det no better than the constant action: check 1 fails, no robustness claim either way
+    assert text.startswith("Both agents pass the competence gate. Bayes degrades less")
+    assert "FAILS" not in text and "no claim" not in text and "\n" not in text
+    # det no better than the constant action: part 1 fails, no robustness claim either way
     bad1 = [*ok[:4], _fake_run("constant", 0.0, base + 0.1)]
     text = _verdict_of(bad1)
-    assert "det FAILS" in text and "bayes FAILS" in text and "no claim about robustness" in text
-    assert "degrades" not in text
-    # det's greedy action never changes at the largest sigma (0.5% of steps): check 2 fails
+    assert ("bayes: beats the best fixed action; det: beats the best fixed action" in text
+            and "no claim about robustness" in text and "degrades" not in text)
+    # det's greedy action never changes at the largest sigma (0.5% of steps): part 5 fails
     bad2 = [*ok[:3], _fake_run("det", 0.5, base - 8, change=0.005), const]
     text = _verdict_of(bad2)
-    assert text.index("Check 2") < text.index("det FAILS") and "bayes FAILS" not in text
+    assert "(det: reacts to the noise)" in text and "bayes:" not in text
     assert "no claim about robustness" in text and "degrades less" not in text
+    # too few episodes: the gate says so instead of failing anyone
+    rows = ev.summarise(bad2)
+    text = ev.verdict(rows, ev.compare_models(bad2), ev.sanity_checks(rows, bad2),
+                      too_few="too few episodes for the gate (eval.episodes = 4 < 20)")
+    assert text.startswith("Too few episodes for the gate (eval.episodes = 4 < 20), so these")
+    assert "FAILS" not in text and "det:" not in text
 
 
 def test_seed_is_the_unit():
@@ -641,8 +647,13 @@ def test_cli_writes_every_output(tiny_eval):
     assert [(g["model"], g["train_seed"]) for g in gate_rows] == [("bayes", "0"), ("det", "0")]
     md = (out / "results.md").read_text()
     assert "Bayes" in md and "| model |" in md and "## Competence gate" in md
-    verdict = md.splitlines()[2]
-    assert verdict.startswith("Check 1") and "Check 2" in verdict
+    # one line, the verdict: 4 episodes of 12 steps are too few for the gate to judge
+    lines = md.splitlines()
+    assert lines[2].startswith("**Verdict:** Too few episodes for the gate (eval.episodes = 4")
+    assert "eval.max_steps = 12 < 100" in lines[2] and lines[3] == ""
+    assert lines[4].startswith("## Competence gate") and "| model | seed |" in lines[6]
+    assert "1. **beats the best fixed action**" in md and "5. **reacts to the noise**" in md
+    assert "Too few episodes" in proc.stderr and "Check 1" not in md
     assert "training variance is NOT covered" in md and "| constant |" in md
     json.loads((out / "timing.json").read_text())
     _check_mcap(out / "eval-000.mcap")

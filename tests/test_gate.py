@@ -126,3 +126,35 @@ def test_beats_fixed_one_sided_t():
     assert got["mean_minus_fixed"] == pytest.approx(12.0)
     assert got["p"] == pytest.approx(0.004565, rel=1e-3) and got["beats"]
     assert not gate.beats_fixed(np.array([4.0, 6.0, 5.5]), 5.0)["beats"]
+
+
+def test_too_few_episodes_for_the_gate():
+    assert gate.too_few(gate.MIN_EPISODES, gate.MIN_STEPS) is None
+    assert gate.too_few(4, 20) == ("too few episodes for the gate (eval.episodes = 4 < 20, "
+                                   "eval.max_steps = 20 < 100)")
+    assert gate.too_few(50, 20).endswith("(eval.max_steps = 20 < 100)")
+
+
+def test_one_list_of_part_names():
+    from bac.eval.verdict import sanity_checks  # noqa: F401 - parts 1 and 5 live there
+
+    assert len(gate.PARTS) == len(set(gate.PARTS)) == 5 and set(gate.PART_TITLES) == set(
+        gate.PARTS)
+    checks = [gate.Check(gate.PARTS[4], "det", False, "x"), gate.Check(gate.PARTS[0], "det",
+                                                                       True, "y")]
+    lines = gate.part_lines(checks)
+    assert lines[0].startswith("1. **beats the best fixed action**") and "det passes (y)" in \
+        lines[0]
+    assert lines[1].startswith("5. **reacts to the noise**") and "det FAILS (x)" in lines[1]
+    assert gate.failing(checks) == ["det: reacts to the noise"]
+
+
+def test_too_few_episodes_for_the_seeds_names_eval_seeds():
+    from bac.base.errors import UserError
+    from bac.eval.settings import settings_from
+
+    with pytest.raises(UserError, match=r"eval.episodes \(2\) must be >= the number of "
+                                        r"eval.seeds \(5\)"):
+        settings_from({"episodes": 2, "seeds": 5})
+    with pytest.raises(UserError, match=r"multiple of the number of eval.seeds \(2\)"):
+        settings_from({"episodes": 3, "seeds": 2})

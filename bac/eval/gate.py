@@ -12,12 +12,16 @@ keys) under an action rule and measures, per episode and per state:
   greedy action changes when their image is replaced by another visited state's image.
 
 ``gate_row`` condenses one seed's episodes into the gate's columns; ``GATE_DEFAULTS`` are the
-thresholds (config keys ``eval.gate_*``). Pure JAX inside, numpy out.
+thresholds (config keys ``eval.gate_*``). ``PARTS`` names the gate's five parts, the one list
+results.md, the log and docs/evaluation.md use; ``gate_checks`` judges parts 2-4 per model
+(``bac.eval.verdict.sanity_checks`` parts 1 and 5) and ``too_few`` says when the episodes are
+too few or too short for the gate to mean anything. Pure JAX inside, numpy out.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -33,6 +37,49 @@ RULES = ("greedy", "sample")
 GATE_DEFAULTS = {"min_swap_change": 0.10, "max_forward_clone": 0.20, "max_action_share": 0.95}
 # Key family of the gate's own episodes (apart from training's and the noise sweep's).
 GATE_SALT = 0x6A7E_0001 % (2**31)
+# The gate's parts, in order: one name each, everywhere (results.md, the log, the docs).
+PARTS = ("beats the best fixed action", "uses its eyes", "not a straight-line driver",
+         "not collapsed", "reacts to the noise")
+# Part 5: the smallest share of steps whose greedy action the largest Gaussian level changes.
+MIN_ACTION_CHANGE = 0.01
+PART_TITLES = {
+    "beats the best fixed action": "clean greedy reward above the best constant action's "
+                                   "(one-sided t-test over training seeds; over paired "
+                                   "episodes with one seed)",
+    "uses its eyes": "the greedy action changes when a state's image is swapped for another "
+                     "visited state's (image_swap_change >= eval.gate_min_swap_change)",
+    "not a straight-line driver": "few clean episodes take only 'forward' (forward_clone_rate "
+                                  "<= eval.gate_max_forward_clone)",
+    "not collapsed": "no more than eval.gate_max_action_share of the steps on one action "
+                     "(max_action_share)",
+    "reacts to the noise": f"the largest Gaussian level changes the greedy action at more than "
+                           f"{MIN_ACTION_CHANGE:.0%} of steps (action_change_rate)",
+}
+# Below these the gate's rates are too coarse to mean anything (one straight episode of 4 is a
+# forward-clone rate of 0.25, and a 20-step episode is straight in a corridor anyway):
+# eval.episodes (per level and training seed) and eval.max_steps (step calls per episode).
+MIN_EPISODES = 20
+MIN_STEPS = 100
+
+
+class Check(NamedTuple):
+    """One gate part of one agent (name: one of ``PARTS``)."""
+
+    name: str
+    model: str
+    passed: bool
+    text: str  # the numbers behind it
+
+
+def too_few(episodes: int, max_steps: int) -> str | None:
+    """Why the gate cannot judge ``episodes`` episodes of at most ``max_steps`` steps per
+    training seed (None when it can): "too few episodes for the gate (...)"."""
+    short = []
+    if episodes < MIN_EPISODES:
+        short.append(f"eval.episodes = {episodes} < {MIN_EPISODES}")
+    if max_steps < MIN_STEPS:
+        short.append(f"eval.max_steps = {max_steps} < {MIN_STEPS}")
+    return f"too few episodes for the gate ({', '.join(short)})" if short else None
 
 
 class GateEpisodes(NamedTuple):
@@ -222,3 +269,60 @@ def seed_rows(env: Any, model: Any, seed_params: list, clean: list, *, episodes:
             "swap_states": int(len(greedy_eps.snapshots)),
         })
     return rows
+
+
+def gate_thresholds(settings) -> dict:
+    """The gate's thresholds from the eval settings (eval.gate_* keys)."""
+    return {"min_swap_change": settings.gate_min_swap_change,
+            "max_forward_clone": settings.gate_max_forward_clone,
+            "max_action_share": settings.gate_max_action_share,
+            "min_seed_share": settings.gate_min_seed_share}
+
+
+def gate_checks(gate_rows: Sequence[dict], thresholds: dict,
+                models: Sequence[str] = ("bayes", "det")) -> list[Check]:
+    """Gate parts 2-4 per model, from its per-seed rows (``seed_rows``): a part passes when at
+    least ``min_seed_share`` of the training seeds meet it; the text gives every seed's value
+    and names the seeds that fail. thresholds: min_swap_change, max_forward_clone,
+    max_action_share, min_seed_share."""
+    tests = ((PARTS[1], "image_swap_change",
+              lambda v: v >= thresholds["min_swap_change"], "≥", "min_swap_change"),
+             (PARTS[2], "forward_clone_rate",
+              lambda v: v <= thresholds["max_forward_clone"], "≤", "max_forward_clone"),
+             (PARTS[3], "max_action_share",
+              lambda v: v <= thresholds["max_action_share"], "≤", "max_action_share"))
+    checks = []
+    for m in models:
+        rows = [r for r in gate_rows if r["model"] == m]
+        if not rows:
+            continue
+        for name, col, ok, sym, key in tests:
+            good = [bool(ok(r[col])) for r in rows]
+            need = math.ceil(thresholds["min_seed_share"] * len(rows) - 1e-9)
+            failing = [f"seed {r['train_seed']}" for r, g in zip(rows, good, strict=True)
+                       if not g]
+            values = ", ".join(f"{r[col]:.2f}" for r in rows)
+            text = (f"{col} per seed {values} (need {sym} {thresholds[key]:g} on {need} of "
+                    f"{len(rows)} seeds)" + (f"; failing: {', '.join(failing)}"
+                                             if failing else ""))
+            checks.append(Check(name, m, sum(good) >= need, text))
+    return checks
+
+
+def part_lines(checks: Sequence[Check]) -> list[str]:
+    """One markdown line per gate part, in ``PARTS`` order: its number, name, what it tests and
+    each agent's outcome with the numbers behind it (parts no check covers are left out)."""
+    lines = []
+    for i, name in enumerate(PARTS, 1):
+        mine = [c for c in checks if c.name == name]
+        if mine:
+            lines.append(f"{i}. **{name}**: {PART_TITLES[name]}. " + "; ".join(
+                f"{c.model} {'passes' if c.passed else 'FAILS'} ({c.text})" for c in mine) + ".")
+    return lines
+
+
+def failing(checks: Sequence[Check]) -> list[str]:
+    """"model: part" of every failed check, in ``PARTS`` order."""
+    order = {n: i for i, n in enumerate(PARTS)}
+    return [f"{c.model}: {c.name}" for c in sorted(checks, key=lambda c: order.get(c.name, 99))
+            if not c.passed]

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from bac.eval.gate import part_lines, too_few
 from bac.eval.levels import LevelResult
 from bac.eval.settings import (
     CORRUPTION_UNITS,
@@ -113,17 +114,19 @@ def write_gate_csv(gate_rows: Sequence[dict], path: Path) -> None:
             w.writerow({k: r.get(k, "") for k in GATE_COLUMNS})
 
 
-def _gate_lines(gate_rows: Sequence[dict], checks: Sequence[Check]) -> list[str]:
-    """results.md's competence-gate section: one row per model and training seed, then the
-    mean ± t-CI over seeds per model, then which parts each model passed."""
-    if not gate_rows:
+def _gate_lines(gate_rows: Sequence[dict], checks: Sequence[Check],
+                few: str | None = None) -> list[str]:
+    """results.md's competence-gate section: one row per model and training seed, the mean ±
+    t-CI over seeds per model, then each part (``gate.PARTS``) with every agent's outcome."""
+    if not gate_rows and not checks:
         return []
     cols = ("reward", "survival", "forward_clone_rate", "image_swap_change", "max_action_share",
             "sampled_reward", "sampled_survival")
-    lines = ["## Competence gate (clean images; greedy unless named sampled)", "",
-             "| model | seed | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
-    lines += [f"| {r['model']} | {r['train_seed']} | "
-              + " | ".join(fmt(r[c]) for c in cols) + " |" for r in gate_rows]
+    lines = ["## Competence gate (clean images; greedy unless named sampled)", ""]
+    if gate_rows:
+        lines += ["| model | seed | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+        lines += [f"| {r['model']} | {r['train_seed']} | "
+                  + " | ".join(fmt(r[c]) for c in cols) + " |" for r in gate_rows]
     for m in MODELS:
         mine = [r for r in gate_rows if r["model"] == m]
         if len(mine) >= 2:
@@ -132,10 +135,10 @@ def _gate_lines(gate_rows: Sequence[dict], checks: Sequence[Check]) -> list[str]
                 mean, ci = mean_ci95_t(np.asarray([r[c] for r in mine], np.float64))
                 cells.append(f"{fmt(mean)} ± {fmt(ci)}")
             lines.append(f"| {m} | mean ± t-CI | " + " | ".join(cells) + " |")
-    lines.append("")
-    for c in checks:
-        lines.append(f"- {c.model}, {c.name}: {'pass' if c.passed else 'FAIL'} ({c.text})")
-    return [*lines, ""]
+    if few is not None:
+        lines += ["", f"{few[0].upper()}{few[1:]}: the parts below are shown, not "
+                      "judged."]
+    return [*lines, "", *part_lines(checks), ""]
 
 
 SUMMARY_COLUMNS = ("model", "perturbation", "level", "mean_reward", "drop", "survival_rate",
@@ -235,14 +238,15 @@ def write_markdown(
     checks: Sequence[Check] | None = None, notes: Sequence[str] = (),
     gate_rows: Sequence[dict] = (),
 ) -> str:
-    """results.md: the verdict (checks first, see sanity_checks / verdict), the table, the
-    model comparison and how the numbers were made; returns the verdict."""
+    """results.md: one line, the verdict (``verdict``); the competence gate's table and parts;
+    the tables, the model comparison and how the numbers were made. Returns the verdict."""
     override = (", with the authors' least-uncertain override (eval.uncertainty_override)"
                 if settings.uncertainty_override else ", no override")
-    sentence = verdict(rows, comparisons, checks)
+    few = too_few(settings.episodes, settings.max_steps) if checks is not None else None
+    sentence = verdict(rows, comparisons, checks, few)
     cols = MD_COLUMNS
-    lines = ["# Bayes vs DET under observation noise", "", sentence, "",
-             *_gate_lines(gate_rows, [c for c in checks or ()]),
+    lines = ["# Bayes vs DET under observation noise", "", f"**Verdict:** {sentence}", "",
+             *_gate_lines(gate_rows, [c for c in checks or ()], few),
              *_summary_lines(rows), *_control_lines(rows), "## Full table", "",
              "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(_md_cell(r[c]) for c in cols) + " |" for r in rows]

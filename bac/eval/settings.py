@@ -80,13 +80,13 @@ class EvalSettings(EvalConfig):
             raise UserError("eval.seeds must name at least one seed")
         if len(self.seeds) > self.episodes:
             raise UserError(
-                f"eval.episodes ({self.episodes}) must be >= the number of seeds "
-                f"({len(self.seeds)})"
+                f"eval.episodes ({self.episodes}) must be >= the number of eval.seeds "
+                f"({len(self.seeds)}): every evaluation seed plays at least one episode"
             )
         if self.episodes % len(self.seeds):
             raise UserError(
-                f"eval.episodes ({self.episodes}) must be a multiple of the number of seeds "
-                f"({len(self.seeds)})"
+                f"eval.episodes ({self.episodes}) must be a multiple of the number of "
+                f"eval.seeds ({len(self.seeds)}): the episodes are split evenly over them"
             )
 
     @property

@@ -1,27 +1,32 @@
 """Statistics of the sweep and the verdict: summary rows per model x perturbation x level,
-paired Bayes-vs-DET comparisons, the sanity checks and the one-paragraph verdict.
+paired Bayes-vs-DET comparisons, gate parts 1 and 5 and the one-line verdict.
 
-Training seeds are the statistical unit (``summarise`` / ``compare_models``); the ``constant``
-baseline gates the verdict (``sanity_checks``). Pure host-side numpy (``bac.eval.stats``).
+Training seeds are the statistical unit (``summarise`` / ``compare_models``); the competence
+gate (``bac.eval.gate.PARTS``: ``sanity_checks`` here, ``gate.gate_checks``) gates the
+verdict. Pure host-side numpy (``bac.eval.stats``).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import NamedTuple
 
 import numpy as np
 
 from bac.eval import stats
+from bac.eval.gate import (  # noqa: F401 - gate_checks, gate_thresholds: re-exported
+    MIN_ACTION_CHANGE,
+    PARTS,
+    Check,
+    failing,
+    gate_checks,
+    gate_thresholds,
+)
 from bac.eval.levels import LevelResult
 from bac.eval.settings import LEVEL_UNITS, MAP_COLUMNS, MODELS
 
 # Statistical tests of the verdict (one-sided / family-wise level).
 ALPHA = 0.05
-# Check 2: the smallest action-change rate at the largest Gaussian level that counts as
-# "the policy uses its input".
-MIN_ACTION_CHANGE = 0.01
 
 
 def _paired_drop(noisy: LevelResult, clean: LevelResult) -> np.ndarray:
@@ -266,28 +271,20 @@ def compare_models(results: Sequence[LevelResult], alpha: float = ALPHA) -> list
     return out
 
 
-class Check(NamedTuple):
-    """One verdict check of one agent."""
-
-    name: str  # "beats constant" / "uses its input"
-    model: str
-    passed: bool
-    text: str  # the numbers behind it
-
-
 def sanity_checks(rows: Sequence[dict], results: Sequence[LevelResult],
                   alpha: float = ALPHA) -> list[Check]:
-    """The two checks made before any robustness statement, in order, per agent:
+    """Gate parts 1 and 5 (``gate.PARTS``) per agent; parts 2-4 are ``gate.gate_checks``:
 
-    1. beats constant: the agent's clean mean reward exceeds the constant baseline's (the best
-       fixed action, same episodes). With >= 2 training seeds: one-sided one-sample t-test on
-       the per-seed differences (seed mean - constant mean; the constant's episodes are the
-       same for every seed); with one seed: one-sided t-test on the per-episode differences,
-       paired by env key. Passes when p < alpha. (Every agent must pass, an intersection-union
-       test, so no multiplicity correction is needed.)
-    2. uses its input: action_change_rate at the largest Gaussian level > MIN_ACTION_CHANGE.
+    1. beats the best fixed action: the agent's clean mean reward exceeds the constant
+       baseline's (the best fixed action, same episodes). With >= 2 training seeds: one-sided
+       one-sample t-test on the per-seed differences (seed mean - constant mean; the
+       constant's episodes are the same for every seed); with one seed: one-sided t-test on
+       the per-episode differences, paired by env key. Passes when p < alpha. (Every agent
+       must pass, an intersection-union test, so no multiplicity correction is needed.)
+    5. reacts to the noise: action_change_rate at the largest Gaussian level >
+       MIN_ACTION_CHANGE.
 
-    Without a constant row, check 1 fails ("no constant baseline evaluated").
+    Without a constant row, part 1 fails ("no constant baseline evaluated").
     """
     groups = _groups(results)
     constant = groups.get(("constant", "gaussian", 0.0))
@@ -298,7 +295,7 @@ def sanity_checks(rows: Sequence[dict], results: Sequence[LevelResult],
     for m in agents:
         runs = groups[(m, "gaussian", 0.0)]
         if constant is None:
-            checks.append(Check("beats constant", m, False, "no constant baseline evaluated"))
+            checks.append(Check(PARTS[0], m, False, "no constant baseline evaluated"))
         else:
             c_ret = constant[0].episode_return.astype(np.float64)
             if len(runs) >= 2:
@@ -309,15 +306,15 @@ def sanity_checks(rows: Sequence[dict], results: Sequence[LevelResult],
                 how = f"one-sided paired t-test over {d.size} episodes, one training seed"
             p = stats.one_sided_p(d)
             ok = bool(p < alpha)
-            checks.append(Check("beats constant", m, ok,
+            checks.append(Check(PARTS[0], m, ok,
                                 f"{fmt2(float(np.mean([r.episode_return.mean() for r in runs])))}"
                                 f" vs {fmt2(float(c_ret.mean()))}, p = {fmt_p(p)}, {how}"))
         top = sigmas[-1] if sigmas else None
         rate = row.get((m, "gaussian", top), {}).get("action_change_rate") if top else None
         if top is None or top == 0.0 or rate is None:
-            checks.append(Check("uses its input", m, False, "no perturbed Gaussian level"))
+            checks.append(Check(PARTS[4], m, False, "no perturbed Gaussian level"))
         else:
-            checks.append(Check("uses its input", m, rate > MIN_ACTION_CHANGE,
+            checks.append(Check(PARTS[4], m, rate > MIN_ACTION_CHANGE,
                                 f"action_change_rate {rate:.2%} at σ = {fmt_level(top)}"))
     return checks
 
@@ -326,84 +323,23 @@ def fmt_p(p: float) -> str:
     return "nan" if math.isnan(p) else f"{p:.2g}" if p >= 1e-4 else "< 1e-4"
 
 
-GATE_TITLES = {
-    "uses its eyes": "changes its greedy action when a state's image is swapped for another "
-                     "state's (image_swap_change >= eval.gate_min_swap_change)",
-    "not a straight-line driver": "drives other than straight ahead (forward_clone_rate <= "
-                                  "eval.gate_max_forward_clone)",
-    "not collapsed": "gives no more than eval.gate_max_action_share of its steps to one action",
-}
-
-
-def gate_thresholds(settings) -> dict:
-    """The gate's thresholds from the eval settings (eval.gate_* keys)."""
-    return {"min_swap_change": settings.gate_min_swap_change,
-            "max_forward_clone": settings.gate_max_forward_clone,
-            "max_action_share": settings.gate_max_action_share,
-            "min_seed_share": settings.gate_min_seed_share}
-
-
-def gate_checks(gate_rows: Sequence[dict], thresholds: dict) -> list[Check]:
-    """The competence gate's parts 2-4 per model, from its per-seed rows (``bac.eval.gate``):
-    a part passes when at least ``min_seed_share`` of the training seeds meet it; the text gives
-    every seed's value and names the seeds that fail. thresholds: min_swap_change,
-    max_forward_clone, max_action_share, min_seed_share."""
-    tests = (("uses its eyes", "image_swap_change",
-              lambda v: v >= thresholds["min_swap_change"], "≥", "min_swap_change"),
-             ("not a straight-line driver", "forward_clone_rate",
-              lambda v: v <= thresholds["max_forward_clone"], "≤", "max_forward_clone"),
-             ("not collapsed", "max_action_share",
-              lambda v: v <= thresholds["max_action_share"], "≤", "max_action_share"))
-    checks = []
-    for m in MODELS:
-        rows = [r for r in gate_rows if r["model"] == m]
-        if not rows:
-            continue
-        for name, col, ok, sym, key in tests:
-            good = [bool(ok(r[col])) for r in rows]
-            need = math.ceil(thresholds["min_seed_share"] * len(rows) - 1e-9)
-            failing = [f"seed {r['train_seed']}" for r, g in zip(rows, good, strict=True)
-                       if not g]
-            values = ", ".join(f"{r[col]:.2f}" for r in rows)
-            text = (f"{col} per seed {values} (need {sym} {thresholds[key]:g} on {need} of "
-                    f"{len(rows)} seeds)" + (f"; failing: {', '.join(failing)}"
-                                             if failing else ""))
-            checks.append(Check(name, m, sum(good) >= need, text))
-    return checks
-
-
-def checks_text(checks: Sequence[Check]) -> tuple[bool, str]:
-    """(all passed, the check sentences in order)."""
-    parts = []
-    titled = (("beats constant", "beats the best constant action"),
-              ("uses its input", f"changes its greedy action at the largest Gaussian level at "
-                                 f"more than {MIN_ACTION_CHANGE:.0%} of steps"),
-              *GATE_TITLES.items())
-    names = {c.name for c in checks}
-    titled = [t for i, t in enumerate(titled) if i < 2 or t[0] in names]
-    for i, (name, title) in enumerate(titled, 1):
-        mine = [c for c in checks if c.name == name]
-        verdicts = "; ".join(f"{c.model} {'passes' if c.passed else 'FAILS'} ({c.text})"
-                             for c in mine) or "no agent evaluated"
-        parts.append(f"Check {i}, each agent {title}: {verdicts}.")
-    ok = bool(checks) and all(c.passed for c in checks)
-    return ok, " ".join(parts)
-
-
 def verdict(rows: Sequence[dict], comparisons: Sequence[dict],
-            checks: Sequence[Check] | None = None) -> str:
-    """The verdict, computed from the numbers: the two sanity checks first (when given), then,
-    only if both pass, whether Bayes degrades less than DET (Holm-corrected across levels).
-    checks=None: the robustness sentence alone."""
-    prefix = ""
-    if checks is not None:
-        ok, text = checks_text(checks)
-        if not ok:
-            return (f"{text} A check failed, so these results make no claim about robustness "
-                    f"either way: an agent that does not beat a fixed action, or does not react "
-                    f"to its input, shows no drop under noise whatever its design.")
-        prefix = text + " "
-    return prefix + _robustness(rows, comparisons)
+            checks: Sequence[Check] | None = None, too_few: str | None = None) -> str:
+    """The verdict in one line, computed from the numbers: with ``checks`` (the gate's parts)
+    it first says whether both agents pass the gate, and only then whether Bayes degrades less
+    than DET (Holm-corrected across levels); ``too_few`` (``gate.too_few``'s reason) means the
+    gate cannot judge, and nothing is claimed. checks=None: the robustness sentence alone."""
+    none = "so these results make no claim about robustness either way"
+    if too_few is not None:
+        return f"{too_few[0].upper()}{too_few[1:]}, {none}."
+    if checks is None:
+        return _robustness(rows, comparisons)
+    bad = failing(checks)
+    if bad or not checks:
+        return (f"The competence gate fails ({'; '.join(bad) or 'no agent evaluated'}), {none}:"
+                " an agent that does not drive, or does not react to its input, shows no drop "
+                "under noise whatever its design.")
+    return f"Both agents pass the competence gate. {_robustness(rows, comparisons)}"
 
 
 def _robustness(rows: Sequence[dict], comparisons: Sequence[dict]) -> str:
