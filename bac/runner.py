@@ -62,10 +62,6 @@ def over_seeds(fn, loop: str):
 
 
 # --------------------------------------------------------------------------------------------
-# run directory checks (before anything is written)
-
-
-# --------------------------------------------------------------------------------------------
 # signals
 
 
@@ -191,8 +187,9 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
             return out
         for reason in found[3]:
             _say(f"skipping unreadable checkpoint: {reason}")
-        if found[3]:
-            _say(f"resuming from the newest intact checkpoint, update {found[0]}")
+    newest = "the newest intact checkpoint, " if found is not None and found[3] else ""
+    start = (f"training {cfg.num_updates} updates; run directory {out}" if found is None else
+             f"resuming {out} from {newest}update {found[0]} of {cfg.num_updates}")
     missing = [p for p in (out, *out.parents) if not p.exists()]  # what a fresh run creates
     mesh = parallel.make_mesh(t.devices, t.num_envs)
     comp = components or build(cfg)  # validates env overrides before anything is written
@@ -209,6 +206,7 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
         step = int(old["step"])
     if parallel.is_main_process():
         prep.write(cfg, dirs, meta["config_toml"], step)
+    _say(start)  # after every input check: a bad input stays a one-line error
     chunks = Chunks(trainer, shardings, parallel.replicated(mesh), seeds_loop(cfg))
     trip = Trip(cfg, comp, chunks, dirs, meta,
                 quiet, resume, stop_after_updates, out, t_start)

@@ -253,14 +253,15 @@ def test_sigterm_then_extend_past_a_corrupt_checkpoint(toy_long, tmp_path, monke
     assert checkpoint.list_steps(run / "checkpoints") == [5, 10]
     assert signal.getsignal(signal.SIGTERM) is handler  # the caller's handler is back
     monkeypatch.setattr(Progress, "advance", real)
-    capsys.readouterr()
+    # the run says where it writes before it starts
+    assert f"bac: training 20 updates; run directory {run}" in capsys.readouterr().err
 
     truncate(run / "checkpoints" / "ckpt-00000010.npz")  # the newest is corrupt: use update 5
     extended = rundir.resume_config(run, ["train.total_env_steps=600"])
     runner.train(extended, run, resume=True, components=comp, quiet=True)
     err = capsys.readouterr().err
     assert "skipping unreadable checkpoint" in err and "ckpt-00000010.npz" in err
-    assert "resuming from the newest intact checkpoint, update 5" in err
+    assert f"resuming {run} from the newest intact checkpoint, update 5 of 30" in err
     assert "done: 30 updates, 600 env-steps" in err.strip().splitlines()[-1]
     assert config.load(run / "config.toml") == long
     a = dict(np.load(run / "checkpoints" / "ckpt-00000030.npz"))
@@ -306,6 +307,13 @@ def test_progress_compiling_then_eta_after_the_first_chunk():
     assert lines[-3].startswith("compiled in ") and lines[-3].endswith("s")
     assert lines[-2].endswith("eta …")  # nothing to extrapolate from yet
     assert lines[-1].startswith("update 4/6") and lines[-1].split("eta ")[1].endswith("s")
+    p.advance(2, 100.0, 1.0)  # the last line estimates nothing
+    last = out.getvalue().splitlines()[-1]
+    assert last.startswith("update 6/6") and "eta" not in last and last.endswith("1.000")
+    one = io.StringIO()  # a run of one chunk: its only line has no "eta …" either
+    Progress(total=2, initial=0, steps_per_update=8, quiet=True, stream=one).advance(2, 9.0, 0.5)
+    assert one.getvalue().splitlines() == [
+        "update 2/2  env_steps 16  env-steps/s 9  reward 0.500"]
 
 
 def test_missing_warp_notices_are_dropped_and_nothing_else():

@@ -33,7 +33,7 @@ from bac.eval.report import (
     write_markdown,
     write_mcap,
 )
-from bac.eval.settings import MODELS, settings_from
+from bac.eval.settings import MODELS, PERTURBATIONS, settings_from
 from bac.eval.sweep import Model
 from bac.eval.verdict import (
     compare_models,
@@ -207,6 +207,16 @@ def load_model(flag: str, run_dir: Path, override: bool = False, moments: str = 
     return Model.from_agent(flag, agent, override, moments, mc_samples), agent
 
 
+def sweep_eta(settings, n_runs: int):
+    """The overall ETA of every sweep call of ``n_runs`` training seeds (all models), each
+    call weighted by its forward / backward passes per step (as ``batch_levels`` weighs them)."""
+    from bac.io.progress import WorkEta
+
+    calls = {p: n_runs * -(-len(settings.levels(p)) // settings.batch_levels)
+             for p in PERTURBATIONS}
+    return WorkEta(calls, {"fgsm": 2.0, "pgd": settings.pgd_steps + 2.0})
+
+
 def _same_env(cfgs) -> bool:
     return len({(c.env.name, c.env.overrides) for c in cfgs}) == 1
 
@@ -269,13 +279,18 @@ def run(args) -> int:
 
     compiled = threading.Event()  # set when every model has said "compiled in"
     left = [len(loaded)]
+    eta = sweep_eta(settings, sum(len(runs) for runs in loaded.values()))
 
     def say_compiled(msg: str) -> None:
+        if " compiled in " not in msg:  # one sweep call done: the overall ETA
+            kind = next((p for p in PERTURBATIONS if f" {p} [" in msg), None)
+            say(f"{msg}; sweeps {eta.tick(kind)}")
+            return
         say(msg)
-        if " compiled in " in msg:
-            left[0] -= 1
-            if left[0] <= 0:
-                compiled.set()
+        eta.start()
+        left[0] -= 1
+        if left[0] <= 0:
+            compiled.set()
 
     def sweep(name, runs):
         t0 = time.perf_counter()

@@ -112,13 +112,15 @@ class Progress:
                 and self.done != self._start:
             return
         self._last_print = now
-        if self.done > self._start:
+        if self.done >= self.total:
+            eta = ""  # the last line: nothing left to estimate
+        elif self.done > self._start:
             per = (now - self._t0) / (self.done - self._start)
-            eta = f"{per * (self.total - self.done):.0f}s"
+            eta = f"  eta {per * (self.total - self.done):.0f}s"
         else:
-            eta = "…"  # known after the second chunk
+            eta = "  eta …"  # known after the second chunk
         print(f"update {self.done}/{self.total}  env_steps {self.done * self.steps_per_update}"
-              f"  env-steps/s {_fmt_rate(rate)}  reward {reward:.3f}  eta {eta}",
+              f"  env-steps/s {_fmt_rate(rate)}  reward {reward:.3f}{eta}",
               file=self.stream, flush=True)
 
     def write(self, line: str) -> None:
@@ -152,3 +154,39 @@ def start_ticker(what: str, stop: threading.Event, every_s: float = 10.0, stream
             print(f"{what} ({time.monotonic() - t0:.0f}s)", file=stream, flush=True)
 
     threading.Thread(target=show, daemon=True, name="bac-ticker").start()
+
+
+class WorkEta:
+    """The overall ETA of work split into calls of several kinds, each kind of a known relative
+    cost, made by several threads (eval-noise's sweeps). ``calls``: the number of calls of each
+    kind; ``cost``: each kind's cost (default 1). ``start()`` when the first call can run
+    (after a compile); ``tick(kind)`` after each call returns "k/N calls, eta …"."""
+
+    def __init__(self, calls: dict[str, int], cost: dict[str, float] | None = None):
+        self.unit = dict(cost or {})
+        self.total_calls = sum(calls.values())
+        self.total_cost = sum(n * self.unit.get(k, 1.0) for k, n in calls.items())
+        self.calls, self.cost, self.t0 = 0, 0.0, None
+        self._lock = threading.Lock()
+
+    def start(self) -> None:
+        with self._lock:
+            if self.t0 is None:
+                self.t0 = time.monotonic()
+
+    def tick(self, kind: str | None = None) -> str:
+        with self._lock:
+            self.calls += 1
+            self.cost = min(self.total_cost, self.cost + self.unit.get(kind, 1.0))
+            if self.t0 is None:
+                self.t0 = time.monotonic()
+            left = self.total_cost - self.cost
+            eta = (time.monotonic() - self.t0) / self.cost * left if self.cost else 0.0
+            what = f"{min(self.calls, self.total_calls)}/{self.total_calls} calls"
+            return f"{what}, eta {_fmt_s(eta)}" if left > 1e-9 else f"{what}, done"
+
+
+def _fmt_s(s: float) -> str:
+    """Seconds as "45s" or "3 min 20s"."""
+    s = int(round(s))
+    return f"{s}s" if s < 60 else f"{s // 60} min {s % 60:02d}s"
