@@ -208,6 +208,12 @@ class EvalConfig:
                          "replaced by a random other one at each Gaussian level's measured "
                          "action-change rate (a reward change it reproduces is no robustness "
                          "effect)")
+    dither_rule: str = _spec("flip_matrix", choices=("flip_matrix", "uniform"),
+                             doc="how the dither replaces an action: flip_matrix draws the new "
+                             "action from the training seed's own flip matrix measured at that "
+                             "Gaussian level (P(noisy greedy = b | clean greedy = a): as often "
+                             "and towards the same actions as the noise); uniform: a uniformly "
+                             "drawn other action at the measured change rate")
     gate_min_swap_change: float = _spec(0.10, lo=0.0, hi=1.0,
                                         doc="competence gate: least image_swap_change (share "
                                         "of states whose greedy action changes when their "

@@ -24,6 +24,7 @@ from bac.base.config import load as config_load
 from bac.base.errors import UserError
 from bac.eval import gate
 from bac.eval.levels import clean_variance_quantile, evaluate_constant, evaluate_model
+from bac.eval.mechanism import write_mechanism_csv
 from bac.eval.report import (
     write_csv,
     write_episodes_csv,
@@ -60,7 +61,7 @@ examples:
 --set keys of the [eval] section steer the sweep; with no run directories the other sections
 (and --train-config) configure the two training runs (see `python -m bac train --help`).
 --out must be new or empty (nothing is overwritten); outputs there: results.csv,
-episodes.csv, results.md, fig3_moving_average.png, fig3_cumulative.png,
+episodes.csv, mechanism.csv (margins, flip matrices), results.md, fig3_moving_average.png, fig3_cumulative.png,
 robustness_vs_level.png, uncertainty_vs_level.png, eval-000.mcap, timing.json, config.toml
 (the [eval] settings) and run-bayes.toml / run-det.toml (each evaluated run's own resolved
 config, with its directory, checkpoint step and config hash; run-bayes-<i>.toml, i = 0, 1,
@@ -338,6 +339,7 @@ def run(args) -> int:
     write_csv(rows, out / "results.csv")
     write_gate_csv(gate_rows, out / "gate.csv")
     write_episodes_csv([*results, constant], out / "episodes.csv")
+    write_mechanism_csv(results, out / "mechanism.csv")
     fixed_means = ", ".join(f"action {i}: {fmt2(float(np.mean(r.episode_return)))}"
                             for i, r in enumerate(fixed))
     notes = [f"constant = fixed action {best_action} (mean reward of each fixed action: "

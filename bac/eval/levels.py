@@ -70,6 +70,12 @@ class LevelResult:
     dither_rate: float | None = None
     ent_steps: np.ndarray | None = None  # [E, T] entropy of the mean probabilities, NaN: unscored
     clean_ent_steps: np.ndarray | None = None  # [E, T] the same on the clean images
+    margin_steps: np.ndarray | None = None  # [E, T] clean p_max - p_second per step, NaN
+    gap_steps: np.ndarray | None = None  # [E, T] clean log p_max - log p_second per step, NaN
+    change_steps: np.ndarray | None = None  # [E, T] 1: greedy action changed, 0, NaN: unscored
+    flip_counts: np.ndarray | None = None  # [E, A, A] steps with clean greedy a, new choice b
+    # the dither's flip matrix P(b | a) (eval.dither_rule "flip_matrix"), None otherwise
+    dither_matrix: np.ndarray | None = None
     train_seed: int = 0  # index of the training run (seed directory) the model came from
     level_space: str = "normalised"  # units of `level`: "metres" or "normalised"
     # env 0 of eval seed 0, its first episode step by step (see Recording): pose [n, 3],
@@ -108,6 +114,18 @@ def evaluate_model(
         padded = list(chunk) + [chunk[-1]] * (c - len(chunk))
         return jnp.repeat(jnp.asarray(padded, jnp.float32), n_seeds)
 
+    num_actions = int(env.num_actions)
+    by_matrix = settings.dither_rule == "flip_matrix"
+
+    def transitions_array(mats):
+        """[G, A, A]: each level's matrix repeated over the eval seeds (padded like levels);
+        None for the uniform dither (the level is then its rate)."""
+        if not by_matrix:
+            return None
+        mats = list(mats) + [mats[-1]] * (c - len(mats))
+        return jnp.repeat(jnp.asarray(np.stack(mats), jnp.float32), n_seeds, axis=0)
+
+    identity = [np.eye(num_actions)] * c
     t0 = time.perf_counter()
     first = settings.levels("gaussian")[:c] or (0.0,)
     seed_params = [model.params] if seed_params is None else list(seed_params)
@@ -119,8 +137,8 @@ def evaluate_model(
             raise UserError(f"{model.name}: training seed {i} has a different architecture "
                               "from the first seed")
     evaluate = make_evaluator(env, model, settings).lower(
-        model.params, jnp.int32(0), levels_array(first), all_env_keys, all_group_keys
-    ).compile()
+        model.params, jnp.int32(0), levels_array(first), all_env_keys, all_group_keys,
+        transitions_array(identity)).compile()
     timing["compile_s"] = time.perf_counter() - t0
     if progress:
         progress(f"{model.name}: compiled in {timing['compile_s']:.1f}s "
@@ -135,17 +153,22 @@ def evaluate_model(
             # the dither control's levels are this seed's measured Gaussian change rates
             values = (_change_rates(results, train_seed, levels) if name == "dither"
                       else levels)
+            mats = (flip_matrices(results, train_seed, levels, num_actions)
+                    if name == "dither" and by_matrix else [np.eye(num_actions)] * len(levels))
             for start in range(0, len(levels), c):
                 chunk = levels[start : start + c]
                 t0 = time.perf_counter()
                 out = evaluate(params, jnp.int32(kind), levels_array(values[start : start + c]),
-                               all_env_keys, all_group_keys)
+                               all_env_keys, all_group_keys,
+                               transitions_array(mats[start : start + c]))
                 out = jax.tree.map(np.asarray, out)
                 for i, level in enumerate(chunk):
                     r = _level_result(out, i, n_seeds, model.name, name, level, seed_index,
                                       train_seed, settings.level_space(name))
                     if name == "dither":
-                        r = dataclasses.replace(r, dither_rate=float(values[start + i]))
+                        r = dataclasses.replace(
+                            r, dither_rate=float(values[start + i]),
+                            dither_matrix=mats[start + i] if by_matrix else None)
                     results.append(r)
                 if progress:
                     steps = int(out.length.max()) if out.length.size else 0
@@ -188,6 +211,23 @@ def _change_rates(results: Sequence[LevelResult], train_seed: int,
     return rates
 
 
+def flip_matrices(results: Sequence[LevelResult], train_seed: int, sigmas: Sequence[float],
+                  num_actions: int) -> list[np.ndarray]:
+    """Per Gaussian sigma: the row-stochastic flip matrix P(noisy greedy = b | clean greedy = a)
+    that training seed ``train_seed`` showed at that level, from its scored steps (a row of a
+    clean action never seen there is the identity's: no change; identity where the level was
+    not evaluated)."""
+    mats = []
+    for sigma in sigmas:
+        r = [x for x in results if x.perturbation == "gaussian" and x.level == sigma
+             and x.train_seed == train_seed and x.flip_counts is not None]
+        counts = (r[0].flip_counts.sum(0).astype(np.float64) if r
+                  else np.zeros((num_actions, num_actions)))
+        rows = counts.sum(1, keepdims=True)
+        mats.append(np.where(rows > 0, counts / np.maximum(rows, 1.0), np.eye(num_actions)))
+    return mats
+
+
 def _level_result(out: EpisodeStats, i: int, n_seeds: int, model: str, perturbation: str,
                   level: float, seed_index: np.ndarray, train_seed: int,
                   level_space: str) -> LevelResult:
@@ -199,7 +239,8 @@ def _level_result(out: EpisodeStats, i: int, n_seeds: int, model: str, perturbat
         if f in ("first_frame", "recording") or x is None:
             continue
         x = x[sl]
-        per[f] = (x.reshape(-1, x.shape[-1]) if f.endswith("_steps") or f == "action_counts"
+        per[f] = (x.reshape(-1, *x.shape[-2:]) if f == "flip_counts"
+                  else x.reshape(-1, x.shape[-1]) if f.endswith("_steps") or f == "action_counts"
                   else x.reshape(-1))
     frame = out.first_frame[i * n_seeds, 0, :, :, 0]
     rec = None

@@ -106,6 +106,10 @@ class StepOut(NamedTuple):
     prob_shift: jax.Array  # [B] total-variation distance of the two action distributions
     entropy: jax.Array  # [B] entropy (nats) of the mean action probabilities, perturbed image
     clean_entropy: jax.Array  # [B] the same on the clean image
+    clean_margin: jax.Array  # [B] p_max - p_second of the clean mean probabilities
+    clean_gap: jax.Array  # [B] log p_max - log p_second (the logit gap of a softmax)
+    clean_greedy: jax.Array  # [B] int32 argmax of the clean mean probabilities
+    new_choice: jax.Array  # [B] int32 the perturbed greedy action (dither: the dithered one)
 
 
 def dither(key, action, num_actions: int, rate):
@@ -115,6 +119,22 @@ def dither(key, action, num_actions: int, rate):
     flip = jax.random.uniform(k_flip, action.shape) < rate
     other = (action + jax.random.randint(k_other, action.shape, 1, num_actions)) % num_actions
     return jnp.where(flip, other, action).astype(jnp.int32)
+
+
+def dither_matrix(key, action, transition):
+    """action [B] replaced by a draw from row ``action`` of the row-stochastic ``transition``
+    [A, A] (P(new = b | old = a)): the flip-matrix dither, which changes actions as often and
+    towards the same actions as a measured flip matrix does."""
+    logits = jnp.log(jnp.maximum(transition[action], 0.0))
+    return jax.random.categorical(key, logits).astype(jnp.int32)
+
+
+def greedy_margin(probs):
+    """(p_max - p_second, log p_max - log p_second) of each row of probs [B, A]."""
+    top2 = jax.lax.top_k(probs, 2)[0]
+    tiny = jnp.float32(1e-12)
+    gap = jnp.log(jnp.maximum(top2[..., 0], tiny)) - jnp.log(jnp.maximum(top2[..., 1], tiny))
+    return top2[..., 0] - top2[..., 1], gap
 
 
 def make_policy_step(
@@ -216,7 +236,9 @@ def make_policy_step(
     branch_of_kind = jnp.asarray([0, 1, 1, 2] + [3] * len(corrupt.FAMILIES), jnp.int32)
     assert len(branch_of_kind) == len(PERTURBATIONS)
 
-    def policy_step(params, key, obs, level, kind):
+    def policy_step(params, key, obs, level, kind, transition=None):
+        """transition: [A, A] row-stochastic flip matrix of the dither (None: the uniform
+        dither at rate ``level``)."""
         noise_key, sel_key = jax.random.split(key)
         clean_action, clean_overridden, clean_pm, clean_pc = select(params, sel_key, obs)
         observed, noise = jax.lax.switch(branch_of_kind[kind], branches, params, kind,
@@ -229,14 +251,18 @@ def make_policy_step(
             lambda p, c: jnp.where(same, c, p), (action, overridden, pm, pc),
             (clean_action, clean_overridden, clean_pm, clean_pc))
         # the dither control: the clean image's outputs, its action replaced at rate `level`
-        dithered = dither(noise_key, clean_action, pm.shape[-1], level)
-        action = jnp.where(kind == is_dither_kind, dithered, action)
-        changed = jnp.where(kind == is_dither_kind, action != clean_action,
-                            jnp.argmax(pm, -1) != jnp.argmax(clean_pm, -1))
+        dithered = (dither(noise_key, clean_action, pm.shape[-1], level) if transition is None
+                    else dither_matrix(noise_key, clean_action, transition))
+        is_dither = kind == is_dither_kind
+        action = jnp.where(is_dither, dithered, action)
+        clean_greedy = jnp.argmax(clean_pm, -1).astype(jnp.int32)
+        new_choice = jnp.where(is_dither, action, jnp.argmax(pm, -1)).astype(jnp.int32)
+        changed = jnp.where(is_dither, action != clean_action, new_choice != clean_greedy)
         shift = 0.5 * jnp.sum(jnp.abs(pm - clean_pm), -1)
+        margin, gap = greedy_margin(clean_pm)
         return StepOut(action.astype(jnp.int32), chosen_variance(pc, action), overridden,
                        observed, noise, chosen_variance(clean_pc, clean_action), changed, shift,
-                       _entropy(pm), _entropy(clean_pm))
+                       _entropy(pm), _entropy(clean_pm), margin, gap, clean_greedy, new_choice)
 
     return policy_step
 
@@ -248,24 +274,26 @@ def _entropy(probs: jax.Array) -> jax.Array:
 
 
 def _group_policy(policy_step: Callable, batch_stats: str) -> Callable:
-    """policy(params, keys, obs [G, M, ...], levels [G], kind) -> StepOut with dims [G, M].
+    """policy(params, keys, obs [G, M, ...], levels [G], kind, transitions [G, A, A] | None)
+    -> StepOut with dims [G, M].
 
     "across_envs": the M envs of a group are one batch (one key per group, keys [G]);
     "per_env": every env is its own batch of one (one key per env, keys [G, M]).
     """
     if batch_stats == "across_envs":
 
-        def group(params, key, obs, level, kind):
-            return policy_step(params, key, obs, jnp.full(obs.shape[:1], level), kind)
+        def group(params, key, obs, level, kind, transition):
+            return policy_step(params, key, obs, jnp.full(obs.shape[:1], level), kind,
+                               transition)
 
-        return jax.vmap(group, in_axes=(None, 0, 0, 0, None))
+        return jax.vmap(group, in_axes=(None, 0, 0, 0, None, 0))
 
-    def one_env(params, key, obs, level, kind):
-        out = policy_step(params, key, obs[None], level[None], kind)
+    def one_env(params, key, obs, level, kind, transition):
+        out = policy_step(params, key, obs[None], level[None], kind, transition)
         return jax.tree.map(lambda x: x[0], out)
 
-    per_group = jax.vmap(one_env, in_axes=(None, 0, 0, None, None))
-    return jax.vmap(per_group, in_axes=(None, 0, 0, 0, None))
+    per_group = jax.vmap(one_env, in_axes=(None, 0, 0, None, None, None))
+    return jax.vmap(per_group, in_axes=(None, 0, 0, 0, None, 0))
 
 
 class EpisodeStats(NamedTuple):
@@ -292,6 +320,10 @@ class EpisodeStats(NamedTuple):
     clean_var_steps: jax.Array  # [G, M, max_steps] the same on the clean image
     ent_steps: jax.Array  # [G, M, max_steps] entropy of the mean probabilities per step (NaN)
     clean_ent_steps: jax.Array  # [G, M, max_steps] the same on the clean image
+    margin_steps: jax.Array  # [G, M, max_steps] clean p_max - p_second per step (NaN: unscored)
+    gap_steps: jax.Array  # [G, M, max_steps] clean log p_max - log p_second per step (NaN)
+    change_steps: jax.Array  # [G, M, max_steps] 1 where the greedy action changed, 0, NaN
+    flip_counts: jax.Array  # [G, M, A, A] scored steps with clean greedy a and new choice b
     explored_fraction: jax.Array | None = None
     map_accuracy: jax.Array | None = None
     recording: Any = None  # a Recording of env 0 of each group ([G, ...]), None: no poses
@@ -411,7 +443,11 @@ def level_keys(group_keys: jax.Array, run_keys: jax.Array, kind: jax.Array,
 
 
 def make_evaluator(env: EnvContract, model: Model, settings: EvalSettings) -> Callable:
-    """Jitted evaluate(params, kind, levels [G], env_keys [G, M], group_keys [G]) -> EpisodeStats.
+    """Jitted evaluate(params, kind, levels [G], env_keys [G, M], group_keys [G],
+    transitions [G, A, A] | None) -> EpisodeStats.
+
+    transitions: each group's row-stochastic flip matrix for the dither kind (eval.dither_rule
+    "flip_matrix"); None: the uniform dither at rate ``levels`` (a separate compilation).
 
     G groups of M envs; a group is one (level, seed) pair and, with batch_stats "across_envs",
     one batch-norm batch. kind: int32 scalar index into PERTURBATIONS (traced: all kinds share
@@ -428,7 +464,7 @@ def make_evaluator(env: EnvContract, model: Model, settings: EvalSettings) -> Ca
     fold = jax.vmap(jax.random.fold_in, in_axes=(0, None))
     num_actions = int(env.num_actions)
 
-    def evaluate(params, kind, levels, env_keys, group_keys):
+    def evaluate(params, kind, levels, env_keys, group_keys, transitions=None):
         split = _vmap2(jax.random.split)(env_keys)  # [G, M, 2, key]
         reset_keys, run_keys = split[:, :, 0], split[:, :, 1]
         # the same episodes (reset keys) at every level, but each level's own noise draws
@@ -440,8 +476,9 @@ def make_evaluator(env: EnvContract, model: Model, settings: EvalSettings) -> Ca
         zm = zf if _has_map(env_step, state, shape) else None
         trace = jnp.full((*shape, settings.max_steps), jnp.nan, jnp.float32)
         za = jnp.zeros((*shape, num_actions), jnp.int32)
+        zflip = jnp.zeros((*shape, num_actions, num_actions), jnp.int32)
         acc0 = EpisodeStats(zf, zi, zb, zb, zf, zi, zf, zf, jnp.zeros_like(obs), zi, zf, za,
-                            trace, trace, trace, trace, zm, zm,
+                            trace, trace, trace, trace, trace, trace, trace, zflip, zm, zm,
                             _recording0(state, obs, settings.max_steps))
         init = (jnp.int32(0), state, obs, jnp.ones(shape, bool), acc0)
 
@@ -453,7 +490,7 @@ def make_evaluator(env: EnvContract, model: Model, settings: EvalSettings) -> Ca
             t, state, obs, alive, acc = carry
             keys = jax.vmap(fold, in_axes=(0, None))(run_keys, t) if per_env_keys else fold(
                 group_keys, t)
-            out = policy(params, keys, obs, levels, kind)
+            out = policy(params, keys, obs, levels, kind, transitions)
             recording = acc.recording
             if recording is not None:  # env 0's pose before the step, what it saw and did
                 recording = _record_step(recording, t, state, out, None)
@@ -483,6 +520,13 @@ def make_evaluator(env: EnvContract, model: Model, settings: EvalSettings) -> Ca
                 acc.clean_var_steps.at[:, :, t].set(jnp.where(alive, out.clean_var, nan)),
                 acc.ent_steps.at[:, :, t].set(jnp.where(alive, out.entropy, nan)),
                 acc.clean_ent_steps.at[:, :, t].set(jnp.where(alive, out.clean_entropy, nan)),
+                acc.margin_steps.at[:, :, t].set(jnp.where(alive, out.clean_margin, nan)),
+                acc.gap_steps.at[:, :, t].set(jnp.where(alive, out.clean_gap, nan)),
+                acc.change_steps.at[:, :, t].set(
+                    jnp.where(alive, out.changed.astype(jnp.float32), nan)),
+                acc.flip_counts + alive[..., None, None] * (
+                    jax.nn.one_hot(out.clean_greedy, num_actions, dtype=jnp.int32)[..., :, None]
+                    * jax.nn.one_hot(out.new_choice, num_actions, dtype=jnp.int32)[..., None, :]),
                 # info at a done step describes the step just ended (before auto-reset)
                 _end_value(acc.explored_fraction, info, "explored_fraction", alive),
                 _end_value(acc.map_accuracy, info, "map_accuracy", alive),
