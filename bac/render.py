@@ -1,14 +1,17 @@
 """`python -m bac render RUN --out video.mp4`: one evaluation episode of a trained agent as a video.
 
 The agent of RUN (its latest checkpoint) drives one episode in the env it was trained on, from
-an evaluation start (bac.eval.sweep.make_eval_reset, seeded by --seed). ``--action greedy``
-(the default) acts as the evaluation does (argmax of the mean probabilities, the paper's rule,
-eval.uncertainty_override = false); ``--action sample`` draws from them, as training does.
-The command says which rule and which checkpoint it used. Every step is drawn by
-MuJoCo's renderer (envs.Env.render: top-down or chase camera, headless through EGL/OSMesa) with
-the depth image the policy saw inset in the top-right corner (colour-mapped: violet = 0 m,
-yellow = max_depth), and written with imageio's ffmpeg plugin (the optional extra 'render':
-imageio, imageio-ffmpeg).
+an evaluation start (bac.eval.sweep.make_eval_reset, seeded by --seed). Without --seed the
+episode is a representative one: of the starts of seeds 0..4 (``CANDIDATE_SEEDS``), the one
+whose return is the median (a single start is often an 11-step crash or a best case). The
+command names the seed, the rule and the checkpoint it used, and the episode's return.
+``--action greedy`` (the default) acts as the evaluation does (argmax of the mean
+probabilities, the paper's rule, eval.uncertainty_override = false); ``--action sample`` draws
+from them, as training does. Every step is drawn by MuJoCo's renderer (headless through
+EGL/OSMesa): ``--camera topdown`` frames the whole world from above, with an arrow on the robot
+for its heading; ``chase`` follows it (envs.Env.render). The depth image the policy saw is
+inset in the top-right corner (colour-mapped: violet = 0 m, yellow = max_depth). Written with
+imageio (the optional extra 'render': imageio, imageio-ffmpeg) in one of ``FORMATS``.
 """
 
 from __future__ import annotations
@@ -20,16 +23,22 @@ from pathlib import Path
 import numpy as np
 
 ACTION_RULES = ("greedy", "sample")
+# --seed omitted: the start of these seeds whose return is the median
+CANDIDATE_SEEDS = tuple(range(5))
+# what imageio writes here: ffmpeg for the videos, pillow for .gif
+VIDEO_FORMATS = (".mp4", ".mkv", ".avi", ".mov", ".webm")
+FORMATS = (*VIDEO_FORMATS, ".gif")
 RULE_TEXT = {"greedy": "greedy (argmax of the mean probabilities, as eval-noise)",
              "sample": "sample (a draw from the mean probabilities, as in training)"}
 
 EPILOG = """\
 examples:
-  python -m bac render runs/bayes --out bayes.mp4
+  python -m bac render runs/bayes --out bayes.mp4   # the median-return start of seeds 0-4
   python -m bac render runs/bayes --out chase.mp4 --camera chase --max-steps 300 --seed 3
   python -m bac render runs/bayes --out sampled.mp4 --action sample   # training's rule
 
---action greedy (default) is the evaluation's rule: the argmax of the mean action
+Without --seed the episode is representative: of the starts of seeds 0-4, the one whose return
+is the median. --action greedy (default) is the evaluation's rule: the argmax of the mean action
 probabilities; --action sample draws from them, as training does.
 
 Needs the 'render' extra (pip install -e '.[render]') and a headless OpenGL library (libEGL, or
@@ -46,12 +55,15 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("run", metavar="RUN", help="run directory (with checkpoints/)")
     p.add_argument("--out", metavar="FILE", required=True,
-                   help="video file to write (.mp4, .gif, ...); must not exist")
+                   help=f"video file to write ({', '.join(FORMATS)}); must not exist")
     p.add_argument("--camera", choices=("topdown", "chase"), default="topdown",
-                   help="view (default topdown)")
+                   help="view: topdown frames the whole world, an arrow on the robot for its "
+                        "heading; chase follows the robot (default topdown)")
     p.add_argument("--max-steps", type=int, default=None, metavar="N",
                    help="stop after N steps (default: the env's max_steps)")
-    p.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="episode seed (default: of seeds 0-4, the one whose return is the "
+                        "median)")
     p.add_argument("--action", choices=ACTION_RULES, default="greedy",
                    help="how actions are chosen: greedy = argmax of the mean probabilities, as "
                         "eval-noise does (default); sample = a draw from them, as in training")
@@ -83,11 +95,13 @@ def inset_depth(frame: np.ndarray, obs: np.ndarray, scale: int | None = None,
     return out
 
 
-def episode_frames(agent, env, camera: str, max_steps: int, seed: int, size,
-                   action: str = "greedy"):
-    """(frames [T, H, W, 3] uint8, episode return, steps, collided) of one episode, actions
-    chosen by ``action``: "greedy" (argmax of the mean probabilities, no uncertainty override:
-    the evaluation's default rule) or "sample" (a draw from them)."""
+def make_player(agent, env, action: str = "greedy"):
+    """play(seed, max_steps, on_step=None) -> (episode return, steps, collided): one episode
+    from the evaluation start of ``seed``, actions chosen by ``action``: "greedy" (argmax of
+    the mean probabilities, no uncertainty override: the evaluation's default rule) or
+    "sample" (a draw from them). ``on_step(state, obs)`` sees every state before its action.
+    The jitted functions are made once, so every episode reuses their compiles, and an episode
+    played twice is the same episode."""
     import jax
 
     from bac.eval.settings import EVAL_SALT
@@ -97,22 +111,97 @@ def episode_frames(agent, env, camera: str, max_steps: int, seed: int, size,
     def act(key, obs):
         return agent.act(key, obs[None], mode=action, uncertainty_override=False)[0][0]
 
-    step = jax.jit(env.step)
-    key = jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_SALT)
-    k_reset, key = jax.random.split(key)
-    state, obs = jax.jit(make_eval_reset(env))(k_reset)
-    frames, ret, collided = [], 0.0, False
+    step, reset = jax.jit(env.step), jax.jit(make_eval_reset(env))
+
+    def play(seed: int, max_steps: int, on_step=None):
+        key = jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_SALT)
+        k_reset, key = jax.random.split(key)
+        state, obs = reset(k_reset)
+        ret, steps, collided = 0.0, 0, False
+        for steps in range(1, max_steps + 1):  # noqa: B007 - steps is the episode's length
+            if on_step is not None:
+                on_step(state, obs)
+            key, k_act = jax.random.split(key)
+            state, obs, reward, done, info = step(state, act(k_act, obs))
+            ret += float(reward)
+            if bool(done):
+                collided = bool(info["collision"])
+                break
+        return ret, steps, collided
+
+    return play
+
+
+def representative_seed(play, max_steps: int, seeds=CANDIDATE_SEEDS) -> tuple[int, dict]:
+    """(the seed whose episode return is the median of ``seeds``' (the lower median for an
+    even count), {seed: return})."""
+    returns = {s: play(s, max_steps)[0] for s in seeds}
+    order = sorted(returns, key=lambda s: (returns[s], s))
+    return order[(len(order) - 1) // 2], returns
+
+
+def world_view(env) -> dict:
+    """The top-down camera's frame of the whole world: its centre and extent in metres."""
+    x0, x1, y0, y1 = (float(v) for v in env.world_extent)
+    return {"centre": ((x0 + x1) / 2, (y0 + y1) / 2), "extent": (x1 - x0, y1 - y0)}
+
+
+def topdown_frame(env, state, width: int, height: int, reserve_right: int = 0,
+                  margin: float = 0.3) -> np.ndarray:
+    """RGB frame [height, width, 3] uint8 of ``state`` seen from straight above, framed so the
+    world (env.world_extent plus ``margin`` m, at the walls' 1 m height) fills the frame left of
+    ``reserve_right`` pixels (kept for the depth inset), with an arrow from the robot along its
+    heading. +x is to the right, +y up."""
+    import mujoco
+
+    from envs.render import _renderer
+
+    d = env.to_mujoco(state)
+    renderer = _renderer(env, width, height)
+    view = world_view(env)
+    usable = max(16, width - reserve_right)
+    f = (height / 2) / np.tan(np.radians(float(env.mj_model.vis.global_.fovy)) / 2)
+    ex, ey = (e + 2 * margin for e in view["extent"])
+    wall_h = 1.0
+    dist = f * max(ex / usable, ey / height) + wall_h
+    ppm = f / dist  # pixels per metre on the floor
+    cam = mujoco.MjvCamera()
+    cam.type = mujoco.mjtCamera.mjCAMERA_FREE
+    cx, cy = view["centre"]
+    cam.lookat[:] = (cx + (width - usable) / 2 / ppm, cy, 0.0)
+    cam.distance, cam.elevation, cam.azimuth = dist, -90.0, 90.0
+    renderer.update_scene(d, camera=cam)
+    x, y, yaw = (float(v) for v in d.qpos[:3])
+    scene = renderer.scene
+    if scene.ngeom < scene.maxgeom:  # the heading: an arrow from the robot's centre
+        g = scene.geoms[scene.ngeom]
+        mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_ARROW, np.zeros(3), np.zeros(3),
+                            np.eye(3).ravel(), np.array([1.0, 0.35, 0.1, 1.0], np.float32))
+        z = 0.45  # above the chassis
+        length = max(0.6, 0.08 * max(view["extent"]))  # about 1/12 of the frame
+        mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_ARROW, 0.15 * length,
+                             np.array([x, y, z]),
+                             np.array([x + length * np.cos(yaw), y + length * np.sin(yaw), z]))
+        scene.ngeom += 1
+    return renderer.render().copy()
+
+
+def episode_frames(play, env, camera: str, max_steps: int, seed: int, size):
+    """(frames [T, H, W, 3] uint8, episode return, steps, collided) of ``play``'s episode of
+    ``seed`` (``make_player``), each step drawn by ``camera`` with the depth inset."""
     width, height = size
-    for _ in range(max_steps):
-        frames.append(inset_depth(env.render(state, width, height, camera=camera),
-                                  np.asarray(obs)))
-        key, k_act = jax.random.split(key)
-        state, obs, reward, done, info = step(state, act(k_act, obs))
-        ret += float(reward)
-        if bool(done):
-            collided = bool(info["collision"])
-            break
-    return np.stack(frames), ret, len(frames), collided
+    inset_w = 32 * max(1, height // (3 * 32)) + 8
+    frames = []
+
+    def draw(state, obs):
+        if camera == "topdown":
+            img = topdown_frame(env, state, width, height, reserve_right=inset_w)
+        else:
+            img = env.render(state, width, height, camera=camera)
+        frames.append(inset_depth(img, np.asarray(obs)))
+
+    ret, steps, collided = play(seed, max_steps, draw)
+    return np.stack(frames), ret, steps, collided
 
 
 def write_video(path: Path, frames: np.ndarray, fps: float) -> None:
@@ -140,6 +229,11 @@ def run(args) -> int:
             raise UserError(f"--out {out}: exists (choose a new file; nothing is overwritten)")
         if not out.parent.is_dir():
             raise UserError(f"--out {out}: no such directory {out.parent}")
+        if out.suffix.lower() not in FORMATS:
+            raise UserError(f"--out {out}: cannot write a {out.suffix or 'suffix-less'!r} "
+                            f"video; name a file ending in one of {', '.join(FORMATS)}")
+        if args.seed is not None and args.seed < 0:
+            raise UserError(f"--seed must be >= 0, got {args.seed}")
         if args.max_steps is not None and args.max_steps < 1:
             raise UserError(f"--max-steps must be >= 1, got {args.max_steps}")
         if min(args.size) < 16 or max(args.size) > 4096:
@@ -160,21 +254,34 @@ def run(args) -> int:
         if not args.quiet:
             print(f"bac render: {run_dir}, checkpoint at update {agent.step}; actions: "
                   f"{RULE_TEXT[args.action]}", file=sys.stderr)
-        max_steps = args.max_steps or int(env.config.max_steps)
+        max_steps = args.max_steps or int(getattr(env, "max_steps", env.config.max_steps))
         try:
-            frames, ret, steps, collided = episode_frames(agent, env, args.camera, max_steps,
-                                                          args.seed, tuple(args.size),
-                                                          args.action)
+            play = make_player(agent, env, args.action)
+            seed = args.seed
+            if seed is None:
+                seed, returns = representative_seed(play, max_steps)
+                if not args.quiet:
+                    print(f"bac render: seed {seed}, the median return of seeds "
+                          f"{CANDIDATE_SEEDS[0]}-{CANDIDATE_SEEDS[-1]} ("
+                          + ", ".join(f"{s}: {r:.1f}" for s, r in returns.items())
+                          + "; --seed S picks another)", file=sys.stderr)
+            frames, ret, steps, collided = episode_frames(play, env, args.camera, max_steps,
+                                                          seed, tuple(args.size))
         except RuntimeError as e:  # the renderer's one-line backend error
-            raise UserError(str(e)) from None
+            raise UserError(str(e).splitlines()[0] if str(e) else repr(e)) from None
+        tmp = out.with_name(out.stem + ".partial" + out.suffix)
+        try:
+            write_video(tmp, frames, fps=1.0 / float(env.control_dt))
+        except (OSError, ValueError, RuntimeError) as e:
+            tmp.unlink(missing_ok=True)
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise UserError(f"--out {out}: could not write the video ({first})") from None
+        tmp.replace(out)
     except UserError as e:
         print(f"bac: error: {e}", file=sys.stderr)
         return 2
-    tmp = out.with_name(out.stem + ".partial" + out.suffix)
-    write_video(tmp, frames, fps=1.0 / float(env.control_dt))
-    tmp.replace(out)
     if not args.quiet:
         end = "collision" if collided else "no collision"
-        print(f"bac render: wrote {out} ({steps} steps, {len(frames)} frames at "
-              f"{1.0 / env.control_dt:g} fps, return {ret:.2f}, {end})", file=sys.stderr)
+        print(f"bac render: wrote {out}: seed {seed}, return {ret:.2f}, {steps} steps, {end} "
+              f"({len(frames)} frames at {1.0 / env.control_dt:g} fps)", file=sys.stderr)
     return 0
