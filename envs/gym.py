@@ -32,6 +32,12 @@ presents that as Gymnasium documents:
 env, as Gymnasium's vector info is laid out). Seeding: ``reset(seed=s)`` seeds the env's
 ``np_random``; every reset draws the JAX PRNG key of the new episodes from it, so a seed gives
 the same episodes. This module imports gymnasium; ``envs`` itself does not.
+
+Registered ids (``IDS``, on import of this module): ``bac/Circuit2-v0``, ``bac/Empty-v0`` and
+``bac/Maze-v0``, so ``gymnasium.make("envs.gym:bac/Circuit2-v0")`` (the module part imports
+this module first; after ``import envs.gym`` the bare id does) gives a ``GymEnv`` with a spec,
+and ``gymnasium.make_vec(id, num_envs=N, vectorization_mode="vector_entry_point")`` a
+``GymVectorEnv``. Keywords are ``make``'s (``envs.make`` overrides, ``render_size``, ...).
 """
 
 from __future__ import annotations
@@ -248,3 +254,39 @@ def make(name: str, num_envs: int = 1, *, render_mode: str | None = "rgb_array",
     if num_envs == 1:
         return GymEnv(env, render_mode, render_size)
     return GymVectorEnv(env, num_envs, render_mode, autoreset_mode, render_size)
+
+
+# gymnasium ids of the worlds: gymnasium.make("envs.gym:bac/Circuit2-v0")
+IDS = {"bac/Circuit2-v0": "circuit2", "bac/Empty-v0": "empty", "bac/Maze-v0": "maze"}
+
+
+def make_single(name: str, render_mode: str | None = "rgb_array",
+                render_size: tuple[int, int] = (320, 240), **overrides) -> GymEnv:
+    """The registered ids' entry point: ``make(name, num_envs=1, ...)``."""
+    return make(name, 1, render_mode=render_mode, render_size=render_size, **overrides)
+
+
+def make_vector(name: str, num_envs: int = 1, render_mode: str | None = "rgb_array",
+                autoreset_mode: str = "next_step", render_size: tuple[int, int] = (320, 240),
+                **overrides) -> GymVectorEnv:
+    """The registered ids' vector entry point (``gymnasium.make_vec``): always a
+    ``GymVectorEnv``, of ``num_envs`` envs."""
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+    return GymVectorEnv(make_functional(name, **overrides), num_envs, render_mode,
+                        autoreset_mode, render_size)
+
+
+make_single.metadata = METADATA  # what gymnasium.make reads for the render modes
+make_vector.metadata = METADATA
+
+
+def register() -> None:
+    """Register ``IDS`` with gymnasium (done on import; again is a no-op)."""
+    for env_id, name in IDS.items():
+        if env_id not in gymnasium.registry:
+            gymnasium.register(env_id, entry_point=make_single, vector_entry_point=make_vector,
+                               kwargs={"name": name})
+
+
+register()

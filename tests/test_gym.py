@@ -27,17 +27,19 @@ def _can_render(env) -> bool:
 
 
 def test_single_env_passes_gymnasiums_checker():
-    env = egym.make("empty", num_envs=1, render_size=(64, 48), **SMALL)
+    # a registered id: the "module:" part imports envs.gym, which registers bac/*-v0
+    env = gymnasium.make("envs.gym:bac/Empty-v0", render_size=(64, 48), **SMALL)
+    assert env.spec.id == "bac/Empty-v0" and env.unwrapped.spec.kwargs["name"] == "empty"
+    assert isinstance(env.unwrapped, egym.GymEnv)
     assert isinstance(env, gymnasium.Env) and not isinstance(env, gymnasium.vector.VectorEnv)
     assert env.observation_space == gymnasium.spaces.Box(0.0, 1.0, (32, 32, 1), np.float32)
     assert env.action_space == gymnasium.spaces.Discrete(3)
     env.reset(seed=0)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        check_env(env, skip_render_check=not _can_render(env))
-    gym_warnings = [str(w.message) for w in caught if "gymnasium" in w.filename
-                    and "not having a spec" not in str(w.message)]  # made without gymnasium.make
-    assert not gym_warnings, gym_warnings
+        check_env(env.unwrapped, skip_render_check=not _can_render(env))
+    gym_warnings = [str(w.message) for w in caught if "gymnasium" in w.filename]
+    assert not gym_warnings, gym_warnings  # the "no spec" warning included
     frame = env.render() if _can_render(env) else np.zeros((48, 64, 3), np.uint8)
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8
     # no autoreset: the step that ends the episode returns its last observation, not a new one
@@ -51,6 +53,19 @@ def test_single_env_passes_gymnasiums_checker():
     assert truncated == (t == SMALL["max_steps"] and not terminated)
     with pytest.raises(ValueError, match="in \\{0, ..., 2\\}"):
         env.step(3)
+
+
+def test_every_world_is_registered_with_a_vector_entry_point():
+    assert set(egym.IDS) == {"bac/Circuit2-v0", "bac/Empty-v0", "bac/Maze-v0"}
+    egym.register()  # again: a no-op
+    for env_id, name in egym.IDS.items():
+        spec = gymnasium.spec(env_id)
+        assert spec.kwargs == {"name": name} and spec.vector_entry_point is egym.make_vector
+    venv = gymnasium.make_vec("bac/Empty-v0", num_envs=3, vectorization_mode="vector_entry_point",
+                              **SMALL)  # built, not stepped: nothing compiles
+    assert isinstance(venv, egym.GymVectorEnv) and venv.num_envs == 3
+    assert venv.spec.id == "bac/Empty-v0" and venv.metadata["autoreset_mode"] == \
+        AutoresetMode.NEXT_STEP
 
 
 def test_vector_env_1000_random_steps_next_step_autoreset():
