@@ -14,7 +14,7 @@ SET    ?=
 PYTEST_ARGS ?=
 WORKERS ?= 3
 
-.PHONY: venv .venv test check lint bench-env bench-networks bench-train train eval-noise benchmark reproduce clean
+.PHONY: venv .venv test check lint bench-env bench-networks bench-train train demo eval-noise benchmark reproduce clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -49,6 +49,12 @@ bench-train: $(STAMP)
 
 train: $(STAMP)
 	$(PY) -m bac train --config $(CONFIG) $(if $(OUT),--out $(OUT),) $(foreach s,$(SET),--set $(s))
+
+# a small training MCAP to open in Foxglove (docs/foxglove.md): 16 updates of default.toml in a
+# new runs/demo-<time>/ (about a minute on 2 cores the first time, ~25 s with the compile cache)
+demo: $(STAMP)
+	$(PY) -m bac train --config $(CONFIG) --out $(or $(OUT),runs/demo-$(shell date +%Y%m%d-%H%M%S)) \
+	  --set train.total_env_steps=2048 --set log.every_updates=4 $(foreach s,$(SET),--set $(s))
 
 eval-noise: $(STAMP)
 	$(PY) -m bac eval-noise $(if $(OUT),--out $(OUT),) $(if $(BAYES),--bayes $(BAYES),) \

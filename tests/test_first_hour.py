@@ -27,3 +27,16 @@ def test_sweep_eta_counts_every_call_of_every_run():
                        "pgd_epsilons": [], "levels_per_batch": 2, "dither": True})
     eta = sweep_eta(s, n_runs=3)  # per run: gaussian 2 calls, fgsm 1, dither 1 (2 levels)
     assert eta.total_calls == 3 * 4 and eta.total_cost == 3 * (2 + 2.0 + 1)
+
+
+def test_make_demo_trains_a_small_run_into_a_new_folder():
+    import subprocess
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    out = subprocess.run(["make", "-n", "demo"], cwd=repo, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    cmd = " ".join(out.stdout.replace("\\\n", " ").split())
+    assert "-m bac train --config experiments/default.toml --out runs/demo-" in cmd
+    assert "--set train.total_env_steps=2048" in cmd  # 16 updates: about a minute cold

@@ -16,10 +16,10 @@ from bac.io import mcap_log
 SCHEMA_DIR = Path(__file__).parent / "schemas"
 PUBLISHED = {f"foxglove.{n}": json.loads((SCHEMA_DIR / f"{n}.json").read_text())
              for n in ("RawImage", "FrameTransform", "SceneUpdate", "Grid", "Log", "LaserScan",
-                       "CameraCalibration")}
+                       "CameraCalibration", "PoseInFrame")}
 REQUIRED_TOPICS = {"/train/metrics", "/robot/depth", "/tf", "/world/walls",
                    "/robot/trajectory", "/policy/action", "/log", "/robot/lidar",
-                   "/robot/camera_info", "/map/stats"}
+                   "/robot/camera_info", "/map/stats", "/robot/depth_metres", "/robot/pose"}
 
 
 def _no_nan(obj, where=""):
@@ -89,7 +89,8 @@ def test_channels_have_json_schemas_and_messages_validate(segments):
                 assert not errors, (topic, errors[0].message)
                 seen.add(sname)
     assert {"foxglove.RawImage", "foxglove.FrameTransform", "foxglove.SceneUpdate",
-            "foxglove.Log", "foxglove.LaserScan", "foxglove.CameraCalibration"} <= seen
+            "foxglove.Log", "foxglove.LaserScan", "foxglove.CameraCalibration",
+            "foxglove.PoseInFrame"} <= seen
 
 
 def test_schemas_in_file_are_json_schemas(segments):
@@ -119,6 +120,46 @@ def test_depth_image_is_colour_mapped_rgb8(segments):
     px = np.frombuffer(base64.b64decode(img["data"]), np.uint8)
     assert px.size == img["height"] * img["step"]
     assert len(np.unique(px.reshape(-1, 3), axis=0)) > 1  # not a blank frame
+
+
+def test_raw_depth_in_metres_and_the_pose_topic(segments):
+    """/robot/depth_metres is the coloured frame's image in metres (32FC1), /robot/pose the
+    /tf pose of the same instant as a foxglove.PoseInFrame."""
+    import base64
+
+    _, _, msgs = segments[0]
+    at = {(m[0], m[3]): m[4] for m in msgs}
+    raw = [(t, m) for (topic, t), m in at.items() if topic == "/robot/depth_metres"]
+    assert raw and all(("/robot/depth", t) in at for t, _ in raw)
+    img = raw[0][1]
+    assert img["encoding"] == "32FC1" and img["step"] == 4 * img["width"]
+    metres = np.frombuffer(base64.b64decode(img["data"]), "<f4")
+    assert metres.size == img["height"] * img["width"] and 0.0 < metres.max() <= 8.0 + 1e-4
+    for (topic, t), m in at.items():
+        if topic == "/robot/pose":
+            tf = next(msg for (tp, tt), msg in at.items() if tp == "/tf" and tt == t
+                      and msg["child_frame_id"] == "base_link")
+            assert m["frame_id"] == "world"
+            assert np.isclose(m["pose"]["position"]["x"], tf["translation"]["x"])
+            assert m["pose"]["orientation"] == tf["rotation"]
+
+
+def test_depth_metres_and_pose_builders():
+    import base64
+
+    depth = np.array([[0.5, 8.0], [np.nan, 3.25]], np.float32)[..., None]
+    img = mcap_log.depth_metres_msg(7, depth)
+    jsonschema.validate(img, PUBLISHED["foxglove.RawImage"])
+    back = np.frombuffer(base64.b64decode(img["data"]), "<f4").reshape(2, 2)
+    assert back.tolist() == [[0.5, 8.0], [0.0, 3.25]] and img["encoding"] == "32FC1"
+    pose = mcap_log.pose_msg(7, np.array([1.0, -2.0, np.pi / 2]))
+    jsonschema.validate(pose, PUBLISHED["foxglove.PoseInFrame"])
+    assert pose["pose"]["position"] == {"x": 1.0, "y": -2.0, "z": 0.0}
+    q = pose["pose"]["orientation"]
+    assert np.isclose(q["z"], np.sin(np.pi / 4)) and np.isclose(q["w"], np.cos(np.pi / 4))
+    # the writer re-exported beside the builders (runlog and the eval report use it there)
+    from bac.io import mcap_writer
+    assert mcap_log.SegmentedMcapWriter is mcap_writer.SegmentedMcapWriter
 
 
 def test_colormap_has_a_fixed_range():

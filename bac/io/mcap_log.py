@@ -12,13 +12,15 @@ base64 strings, times ``{sec, nsec}``; NaN/Inf are replaced (Foxglove rejects th
 from __future__ import annotations
 
 import base64
-import json
 import math
-from pathlib import Path
 
 import numpy as np
-from mcap.reader import make_reader
-from mcap.writer import CompressionType, Writer
+
+from bac.io.mcap_writer import (  # noqa: F401 - the writer, re-exported with the messages
+    SegmentedMcapWriter,
+    is_finished,
+    next_segment_index,
+)
 
 # --------------------------------------------------------------------------------------------
 # schemas
@@ -104,6 +106,7 @@ SCHEMAS: dict[str, dict] = {
 
 
 SCHEMAS["bac.MapStats"] = _obj(env_steps=_num(), map_entropy=_num(), explored_fraction=_num())
+SCHEMAS["foxglove.PoseInFrame"] = _obj(timestamp=_TIME, frame_id={"type": "string"}, pose=_POSE)
 
 
 def metrics_schema(names) -> dict:
@@ -114,7 +117,9 @@ def metrics_schema(names) -> dict:
 # topic -> schema name; /train/metrics gets its schema from the metric names at open time.
 TOPICS: dict[str, str] = {
     "/train/metrics": "bac.TrainMetrics",
-    "/robot/depth": "foxglove.RawImage",
+    "/robot/depth": "foxglove.RawImage",  # colour-mapped (rgb8): violet 0 m .. yellow max_depth
+    "/robot/depth_metres": "foxglove.RawImage",  # the same image in metres (32FC1)
+    "/robot/pose": "foxglove.PoseInFrame",  # env 0's pose in the world (also in /tf)
     "/tf": "foxglove.FrameTransform",
     "/world/walls": "foxglove.SceneUpdate",
     "/robot/trajectory": "foxglove.SceneUpdate",
@@ -186,6 +191,25 @@ def depth_image_msg(ns: int, depth01: np.ndarray, frame_id: str = "camera",
     return {"timestamp": stamp(ns), "frame_id": frame_id, "width": int(w), "height": int(h),
             "encoding": encoding, "step": int(step),
             "data": base64.b64encode(np.ascontiguousarray(px).tobytes()).decode("ascii")}
+
+
+def depth_metres_msg(ns: int, depth_m: np.ndarray, frame_id: str = "camera") -> dict:
+    """Image of a depth map in metres ([H, W] or [H, W, 1]) as ``32FC1``: little-endian
+    float32, one per pixel (NaN sent as 0). Foxglove draws 32FC1 as value x 255 without a
+    colour map, so read it as data; ``/robot/depth`` is the one to look at."""
+    img = np.asarray(depth_m, np.float32)
+    img = np.nan_to_num(img.squeeze(-1) if img.ndim == 3 else img, nan=0.0, posinf=0.0,
+                        neginf=0.0)
+    h, w = img.shape
+    return {"timestamp": stamp(ns), "frame_id": frame_id, "width": int(w), "height": int(h),
+            "encoding": "32FC1", "step": int(4 * w),
+            "data": base64.b64encode(np.ascontiguousarray(img, "<f4").tobytes()).decode("ascii")}
+
+
+def pose_msg(ns: int, pose: np.ndarray, frame_id: str = "world") -> dict:
+    """foxglove.PoseInFrame of pose [x, y, yaw] (metres, rad) in ``frame_id``."""
+    x, y, yaw = (float(v) for v in pose)
+    return {"timestamp": stamp(ns), "frame_id": frame_id, "pose": _pose(x, y, 0.0, yaw)}
 
 
 # Camera optical frame (Foxglove / ROS: +z forward, +x right, +y down) in the robot frame,
@@ -296,99 +320,3 @@ LOG_LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4}
 def log_msg(ns: int, message: str, level: str = "info", name: str = "bac.train") -> dict:
     return {"timestamp": stamp(ns), "level": LOG_LEVELS[level], "message": message,
             "name": name, "file": "", "line": 0}
-
-
-# --------------------------------------------------------------------------------------------
-# writer
-
-
-class SegmentedMcapWriter:
-    """Writes ``<dir>/<prefix>-<NNN>.mcap`` files, each a complete, finished MCAP.
-
-    ``rotate()`` finishes the current segment and starts the next; ``close()`` finishes the last.
-    ``on_new_segment(writer)`` is called after each segment opens (to re-send static topics).
-    Log times are forced monotonic per channel (a later time never precedes an earlier one).
-    """
-
-    def __init__(self, directory, prefix: str, schemas: dict[str, dict],
-                 topics: dict[str, str], first_index: int = 0, on_new_segment=None):
-        self.dir = Path(directory)
-        self.prefix = prefix
-        self.schemas = schemas
-        self.topics = topics
-        self.index = first_index
-        self.on_new_segment = on_new_segment
-        self._file = self._writer = None
-        self._channels: dict[str, int] = {}
-        self._last_ns: dict[str, int] = {}
-        self.paths: list[Path] = []
-
-    @property
-    def path(self) -> Path:
-        return self.dir / f"{self.prefix}-{self.index:03d}.mcap"
-
-    def _open(self) -> None:
-        self.dir.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")
-        w = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=256 * 1024)
-        w.start(profile="", library="bac")
-        schema_ids = {}
-        for topic, sname in self.topics.items():
-            if sname not in schema_ids:
-                schema_ids[sname] = w.register_schema(
-                    name=sname, encoding="jsonschema",
-                    data=json.dumps(self.schemas[sname]).encode())
-            self._channels[topic] = w.register_channel(
-                topic=topic, message_encoding="json", schema_id=schema_ids[sname])
-        self._writer = w
-        self.paths.append(self.path)
-        if self.on_new_segment is not None:
-            self.on_new_segment(self)
-
-    def write(self, topic: str, msg: dict, log_time_ns: int) -> None:
-        if self._writer is None:
-            self._open()
-        t = max(int(log_time_ns), self._last_ns.get(topic, 0))
-        self._last_ns[topic] = t
-        data = json.dumps(msg, allow_nan=False, separators=(",", ":")).encode()
-        self._writer.add_message(channel_id=self._channels[topic], log_time=t, publish_time=t,
-                                 data=data)
-
-    def rotate(self) -> None:
-        if self._writer is not None:
-            self.close()
-            self.index += 1
-
-    def close(self) -> None:
-        """Finish the current segment (idempotent)."""
-        w, f = self._writer, self._file
-        self._writer = self._file = None
-        if w is not None:
-            try:
-                w.finish()
-            finally:
-                f.close()
-
-
-def is_finished(path: str | Path) -> bool:
-    """True when the MCAP at ``path`` has a readable summary (a finished segment)."""
-    try:
-        with open(path, "rb") as f:
-            return make_reader(f).get_summary() is not None
-    except Exception:  # noqa: BLE001 - any parse failure means unfinished
-        return False
-
-
-def next_segment_index(directory, prefix: str) -> int:
-    """Index after the highest existing segment; unfinished ones are renamed ``*.incomplete``."""
-    d = Path(directory)
-    best = -1
-    for p in sorted(d.glob(f"{prefix}-*.mcap")):
-        try:
-            idx = int(p.stem.rsplit("-", 1)[1])
-        except ValueError:
-            continue
-        if not is_finished(p):
-            p.rename(p.with_name(p.name + ".incomplete"))
-        best = max(best, idx)
-    return best + 1

@@ -55,7 +55,7 @@ class RunLog:
     def __init__(self, run_dir: Path, metric_names, *, steps_per_update: int, rollout_steps: int,
                  t0_ns: int, mcap: bool, trajectory_points: int, segment_updates: int,
                  dt_s: float = 0.1, map_geometry: dict | None = None, image_every: int = 1,
-                 sensor_geometry: SensorGeometry | None = None):
+                 sensor_geometry: SensorGeometry | None = None, max_depth: float | None = None):
         self.dir = Path(run_dir)
         self.columns = csv_columns(metric_names)
         self.rollout_steps = rollout_steps
@@ -66,6 +66,7 @@ class RunLog:
         self.image_every = image_every
         self.map_geometry = map_geometry  # origin, cell_size, log_odds_step of trace["map_grid"]
         self.sensors = sensor_geometry  # the env's camera and lidar (None: neither is drawn)
+        self.max_depth = max_depth  # metres an observation of 1.0 stands for (/robot/depth_metres)
         self.traj = deque(maxlen=trajectory_points)
         self._walls = None
         self._last_tf = None
@@ -100,7 +101,8 @@ class RunLog:
                      dt_s=getattr(env, "control_dt", 0.1),
                      map_geometry=None if mapper is None else mapper.geometry,
                      image_every=cfg.log.image_every_updates,
-                     sensor_geometry=getattr(env, "sensor_geometry", None))
+                     sensor_geometry=getattr(env, "sensor_geometry", None),
+                     max_depth=getattr(env, "max_depth", None))
             lg.log(done, ("resumed" if resume else "started") + f" at update {done}: "
                    f"{cfg.agent.kind} on {cfg.env.name}, {cfg.train.num_envs} envs")
             logs.append(lg)
@@ -195,6 +197,7 @@ class RunLog:
         tf = mcap_log.frame_transform_msg(ns, poses[-1])
         self._last_tf = (ns, tf)
         self.mcap.write("/tf", tf, ns)
+        self.mcap.write("/robot/pose", mcap_log.pose_msg(ns, poses[-1]), ns)
         self.mcap.write("/policy/action", mcap_log.policy_action_msg(
             update, env_steps, int(trace["action"][i]), trace["probs"][i],
             trace["cov"][i]), ns)
@@ -211,6 +214,9 @@ class RunLog:
         if update % self.image_every == 0:
             self.mcap.write("/robot/depth",
                             mcap_log.depth_image_msg(ns, trace["depth"][i], color=True), ns)
+            if self.max_depth is not None:  # the observation is depth / max_depth
+                self.mcap.write("/robot/depth_metres", mcap_log.depth_metres_msg(
+                    ns, np.asarray(trace["depth"][i], np.float32) * self.max_depth), ns)
             if self.traj:
                 self.mcap.write("/robot/trajectory",
                                 mcap_log.trajectory_msg(ns, np.asarray(self.traj)), ns)
