@@ -1,6 +1,10 @@
-"""The real client: a short run's MCAP and a tiny evaluation's MCAP opened in Foxglove Studio
-(headless Chromium) with the shipped layouts; every panel must show data. Skips only when the
-checker cannot be set up."""
+"""The shipped Foxglove layouts name only logged topics; and, where a Foxglove Studio checker is
+at hand, the real client: a short run's MCAP and a tiny evaluation's MCAP opened in Foxglove
+Studio (headless Chromium) with the shipped layouts, every panel showing data.
+
+The checker is not part of this project: ``BAC_FOXGLOVE_CHECK`` names its ``run.sh`` (called as
+``run.sh --mcap FILE --layout FILE --out DIR``; exit 0 pass, 1 fail, 2 setup error). Without it
+the Studio tests skip; docs/foxglove.md describes the same check done by hand."""
 
 from __future__ import annotations
 
@@ -12,9 +16,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-# the checker lives beside the repository; BAC_FOXGLOVE_CHECK points elsewhere (a worktree)
-CHECK = Path(os.environ.get("BAC_FOXGLOVE_CHECK",
-                            REPO / ".." / "shared" / "foxglove-check" / "run.sh")).resolve()
+# an external checker's run.sh (module docstring); unset: the Studio tests skip
+CHECK = os.environ.get("BAC_FOXGLOVE_CHECK", "")
 LAYOUT = REPO / "experiments" / "foxglove_layout.json"
 EVAL_LAYOUT = REPO / "experiments" / "foxglove_eval_layout.json"
 
@@ -49,8 +52,11 @@ def test_layout_names_only_logged_topics(layout_path):
 
 
 def _check(mcap: Path, layout: Path, out: Path) -> None:
-    if not CHECK.is_file():
-        pytest.skip(f"foxglove-check not found at {CHECK}")
+    if not CHECK:
+        pytest.skip("BAC_FOXGLOVE_CHECK is unset (a Foxglove Studio checker's run.sh); "
+                    "docs/foxglove.md has the check by hand")
+    if not Path(CHECK).is_file():
+        pytest.skip(f"BAC_FOXGLOVE_CHECK={CHECK}: no such file")
     r = subprocess.run([str(CHECK), "--mcap", str(mcap), "--layout", str(layout),
                         "--out", str(out)], capture_output=True, text=True, timeout=900)
     if r.returncode == 2:
