@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # issue 24 measurements on the CPU, one after another (after the test suite ends)
-cd /work/main
+cd "$(dirname "$0")/../../../.."  # the repository root
 while pgrep -f "pytest -q -n 2" >/dev/null; do sleep 20; done
 PY=.venv/bin/python
 Q=runs/q

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-cd /work/main
+cd "$(dirname "$0")/../../../.."  # the repository root
 while [ ! -f runs/q/done ]; do sleep 15; done
 EV="--set eval.gaussian_sigmas=[0.0,0.5,1.0,2.0] --set eval.fgsm_epsilons=[] --set eval.dither=false"
 .venv/bin/python -m bac eval-noise --config experiments/results/cpu-5seeds-envs8-anneal/config.toml --bayes runs/c5/train-bayes \
