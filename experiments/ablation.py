@@ -18,8 +18,6 @@ by calling it again.
 from __future__ import annotations
 
 import argparse
-import csv
-import gzip
 import json
 import os
 import shlex
@@ -27,8 +25,6 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-
-import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -59,11 +55,47 @@ ARMS: dict[str, tuple[list[str], str]] = {
                    "the clipping (clip matched to DET's clip fraction)"),
     "bayes-ent": (["agent.kind=bayes", f"agent.entropy_coef={ENTROPY_MATCHED}"],
                   "the relative weight of the entropy bonus"),
+    # added after the first 20-seed set (experiments/results/ablation/README.md): the paper
+    # loss with its predictive covariance held constant in the gradient
+    "bayes-nocov": (["agent.kind=bayes", "agent.nll_cov_gradient=false"],
+                    "the gradient through the NLL's covariance (its advantage-weighted log det)"),
 }
+# The paper's networks (the authors' 32-128-channel batch-norm actor, their critic, the paper's
+# env) with the default recipe's stabilisers (entropy bonus annealed, standardised advantages),
+# 64 envs x 1000 updates per seed, with and without action repeat 4.
+PAPER_BASE = {"bayes": REPO / "experiments/paper_bayes.toml",
+              "det": REPO / "experiments/paper_det.toml"}
+PAPER_UPDATES, PAPER_ENVS = 1000, 64
+_PAPER_COMMON = ["agent.entropy_coef=0.05", "agent.entropy_anneal=linear",
+                 "agent.normalize_advantages=true", "agent.actor_microbatches=1",
+                 f"train.num_envs={PAPER_ENVS}",
+                 f"train.total_env_steps={PAPER_UPDATES * PAPER_ENVS * 16}",
+                 "train.checkpoint_every_updates=500", "log.every_updates=50",
+                 "log.segment_updates=1000"]
+PAPER_ARMS: dict[str, tuple[list[str], str]] = {}
+for _ar, _tag in ((1, ""), (4, "-ar4")):
+    _more = [*_PAPER_COMMON, f"env.action_repeat={_ar}"]
+    PAPER_ARMS.update({
+        f"paper-det{_tag}": (["agent.kind=det", *_more], "baseline, paper networks"),
+        f"paper-bayes{_tag}": (["agent.kind=bayes", *_more], "the paper's Bayes arm"),
+        f"paper-bayes-nocov{_tag}": (["agent.kind=bayes", "agent.nll_cov_gradient=false",
+                                      *_more], "no gradient through the NLL's covariance"),
+        f"paper-bayes-pg{_tag}": (["agent.kind=bayes", "agent.loss=pg", *_more],
+                                  "the Bayesian network with DET's surrogate"),
+    })
+SUITES = {"default": ARMS, "paper": PAPER_ARMS}
+
+
+def arm_sets(arm: str) -> list[str]:
+    return {**ARMS, **PAPER_ARMS}[arm][0]
 
 
 def kind_of(arm: str) -> str:
-    return "det" if "agent.kind=det" in ARMS[arm][0] else "bayes"
+    return "det" if "agent.kind=det" in arm_sets(arm) else "bayes"
+
+
+def base_of(arm: str) -> Path:
+    return PAPER_BASE[kind_of(arm)] if arm in PAPER_ARMS else BASE
 
 
 def _env() -> dict:
@@ -75,13 +107,17 @@ def _env() -> dict:
 
 
 def train_cmd(arm: str, seeds: int, first_seed: int, scale: float, out: Path) -> list[str]:
-    keys = [*ARMS[arm][0], f"train.seed={first_seed}", f"train.seeds={seeds}",
+    keys = [*arm_sets(arm), f"train.seed={first_seed}", f"train.seeds={seeds}",
             "log.mcap=false"]
     if scale != 1.0:  # a toy rehearsal: fewer updates, same recipe otherwise
-        n = max(2, round(600 * scale))
-        keys += [f"train.total_env_steps={n * 8 * 16}", f"train.checkpoint_every_updates={n}",
+        paper = arm in PAPER_ARMS
+        n = max(2, round((PAPER_UPDATES if paper else 600) * scale))
+        envs = PAPER_ENVS if paper else 8
+        keys += [f"train.total_env_steps={n * envs * 16}", f"train.checkpoint_every_updates={n}",
                  f"log.every_updates={max(1, n // 2)}", f"log.segment_updates={n}"]
-    return [sys.executable, "-m", "bac", "train", "--quiet", "--config", str(BASE),
+        if paper:
+            keys += ["env.max_steps=60", "agent.actor_channels=[4,4,4,4,4,4,4,8,8,8]"]
+    return [sys.executable, "-m", "bac", "train", "--quiet", "--config", str(base_of(arm)),
             "--out", str(out), *[a for k in keys for a in ("--set", k)]]
 
 
@@ -124,11 +160,13 @@ def run_queue(jobs: list[tuple[str, list[str], Path, Path]], parallel: int) -> i
     return 1 if failed else 0
 
 
-def _arms(text: str | None) -> list[str]:
-    arms = list(ARMS) if not text else text.split(",")
-    bad = [a for a in arms if a not in ARMS]
+def _arms(text: str | None, suite: str = "default") -> list[str]:
+    known = SUITES[suite]
+    arms = list(known) if not text else text.split(",")
+    bad = [a for a in arms if a not in known]
     if bad:
-        raise SystemExit(f"ablation: unknown arm {bad[0]!r} (known: {', '.join(ARMS)})")
+        raise SystemExit(f"ablation: unknown arm {bad[0]!r} of suite {suite} "
+                         f"(known: {', '.join(known)})")
     return arms
 
 
@@ -157,14 +195,14 @@ def cmd_train(args) -> int:
     jobs = [(f"train {arm}", train_cmd(arm, args.seeds, args.first_seed, args.updates_scale,
                                       out / f"train-{arm}"),
              out / f"train-{arm}.log", out / f"train-{arm}.done")
-            for arm in _arms(args.arms) if arm not in reuse]
+            for arm in _arms(args.arms, args.suite) if arm not in reuse]
     return run_queue(jobs, args.parallel)
 
 
 def cmd_eval(args) -> int:
     out: Path = args.out
     jobs = []
-    for arm in _arms(args.arms):
+    for arm in _arms(args.arms, args.suite):
         run = train_dir(out, arm)
         if not run.is_dir():
             print(f"ablation: {arm}: no training in {run}; skipped", file=sys.stderr)
@@ -188,10 +226,13 @@ def cmd_report(args) -> int:
     from bac.eval import arms as arms_mod
     from bac.eval.gate import GATE_DEFAULTS
 
-    rows = arms_mod.report(args.out, ARMS, lambda arm: train_dir(args.out, arm), ENDPOINT_SIGMAS,
-                           _clip_of, {**GATE_DEFAULTS, "min_seed_share": 0.8})
+    arms = SUITES[args.suite]
+    rows = arms_mod.report(args.out, arms, lambda arm: train_dir(args.out, arm), ENDPOINT_SIGMAS,
+                           _clip_of, {**GATE_DEFAULTS, "min_seed_share": 0.8},
+                           baseline=next(iter(arms)))
     cols = ["arm", "seeds", "clean_reward", "clean_survival", "gate", "endpoint",
-            "endpoint_ci95", "diff_vs_det", "p_vs_det", "holm_significant", "margin_median",
+            "endpoint_ci95", f"diff_vs_{next(iter(arms))}", f"p_vs_{next(iter(arms))}",
+            "holm_significant", "margin_median",
             "flip_rate_1m", "gaussian_drop_1m", "dither_drop_1m", "final_entropy",
             "clip_fraction", "sigma2_first", "sigma2_last"]
     print("\t".join(cols))
@@ -208,6 +249,7 @@ def main(argv=None) -> int:
     sub = p.add_subparsers(dest="stage", required=True)
     t = sub.add_parser("train", help="train every arm's seeds")
     t.add_argument("--out", type=Path, required=True)
+    t.add_argument("--suite", choices=tuple(SUITES), default="default")
     t.add_argument("--seeds", type=int, default=5)
     t.add_argument("--first-seed", type=int, default=0)
     t.add_argument("--parallel", type=int, default=2)
@@ -218,12 +260,14 @@ def main(argv=None) -> int:
                    help="multiply the 600 updates (a toy rehearsal uses 0.01)")
     e = sub.add_parser("eval", help="sweep every trained arm")
     e.add_argument("--out", type=Path, required=True)
+    e.add_argument("--suite", choices=tuple(SUITES), default="default")
     e.add_argument("--config", type=Path, default=EVAL_CONFIG)
     e.add_argument("--parallel", type=int, default=1)
     e.add_argument("--arms", default=None)
     e.add_argument("--set", action="append", default=[], dest="overrides", metavar="KEY=VALUE")
     r = sub.add_parser("report", help="the table, the endpoint and the figure")
     r.add_argument("out", type=Path)
+    r.add_argument("--suite", choices=tuple(SUITES), default="default")
     args = p.parse_args(argv)
     return {"train": cmd_train, "eval": cmd_eval, "report": cmd_report}[args.stage](args)
 

@@ -157,3 +157,34 @@ def test_loss_of_the_other_kind_is_one_line_error(kind, loss):
 def test_actor_clip_between_minus_one_and_zero_is_an_error():
     with pytest.raises(UserError, match="agent.actor_max_grad_norm"):
         _cfg("bayes", "paper", "agent.actor_max_grad_norm=-0.5")
+
+
+def test_nll_without_covariance_gradient_treats_s_as_a_constant():
+    """agent.nll_cov_gradient=false: the loss value is the paper loss's, and its gradient is
+    that of A·0.5·[(y − p)ᵀ S₀⁻¹ (y − p) + log det S₀] with S₀ the forward pass's covariance
+    fed in as a numpy constant (so no gradient reaches it); with the gradient on, the
+    gradients differ (the covariance carries one)."""
+    bayes_actor, _ = _actors(rho=-3.0)  # σ² ≈ 0.05: a covariance that matters
+    params = bayes_actor.init(jax.random.PRNGKey(8))
+    obs, action, adv = _batch(seed=9)
+    coefs = (jnp.float32(0.0), jnp.float32(0.0))
+    on = a2c.make_actor_objective(_cfg("bayes", "paper"), bayes_actor)
+    off = a2c.make_actor_objective(_cfg("bayes", "paper", "agent.nll_cov_gradient=false"),
+                                   bayes_actor)
+    (l_on, _), g_on = jax.value_and_grad(on, has_aux=True)(params, obs, action, adv, coefs)
+    (l_off, _), g_off = jax.value_and_grad(off, has_aux=True)(params, obs, action, adv, coefs)
+    np.testing.assert_allclose(float(l_off), float(l_on), rtol=1e-6)
+    cov0 = np.asarray(jax.vmap(lambda o: bayes_actor.apply(params, o)[1])(obs))
+
+    def reference(prm):
+        p = jax.vmap(lambda o: bayes_actor.apply(prm, o)[0])(obs).reshape(-1, 3)
+        nll = losses.action_nll(p, jnp.asarray(cov0.reshape(-1, 3, 3)), action.reshape(-1))
+        return jnp.mean(nll * adv.reshape(-1))
+
+    g_ref = jax.grad(reference)(params)
+    for a, b in zip(jax.tree.leaves(g_off), jax.tree.leaves(g_ref), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4,
+                                   atol=1e-6 * (float(np.max(np.abs(b))) + 1e-12))
+    diff = max(float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+               for a, b in zip(jax.tree.leaves(g_on), jax.tree.leaves(g_off), strict=True))
+    assert diff > 1e-3 * float(optax.tree.norm(g_on))

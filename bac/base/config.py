@@ -96,6 +96,10 @@ class AgentConfig:
                           doc="KL term: KL / transitions seen so far (per-datum ELBO) or "
                           "the authors' 1e-3 * KL; either times kl_weight")
     kl_weight: float = _spec(1.0, lo=0.0, doc="extra factor on the scaled KL term (Bayes)")
+    nll_cov_gradient: bool = _spec(True, doc="Bayes paper loss: let the gradient flow through "
+                                   "the predictive covariance S in the NLL (its log det and "
+                                   "S^-1); false holds S constant there (an ablation: the "
+                                   "advantage-weighted log det S then cannot shape the policy)")
     kl_mode: str = _spec("once", choices=("once", "literal"),
                          doc="paper loss: KL once, or inside the advantage weight (Eq. 2)")
     kl_form: str = _spec("closed", choices=("closed", "authors"),

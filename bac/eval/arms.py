@@ -116,6 +116,30 @@ def metrics_summary(run_dir: Path, clip: float) -> dict:
             "sigma2_last": float(np.mean(s2_last)) if s2_last else nan}
 
 
+def training_rows(arm: str, run_dir: Path, clip: float) -> list[dict]:
+    """One row per training seed: its final training entropy and moving-average reward, the
+    median actor gradient norm, the clip fraction, and per Bayes layer the median σ² after the
+    first and after the last update (metrics.csv's sigma2_<layer>_median)."""
+    rows = []
+    for d in sorted(run_dir.glob("seed-*")) or [run_dir]:
+        m = read_csv(d / "metrics.csv")
+        if not m:
+            continue
+        g = np.array([_f(r, "actor_grad_norm") for r in m])
+        row = {"arm": arm, "seed": d.name.removeprefix("seed-"), "updates": len(m),
+               "final_entropy": _f(m[-1], "entropy"),
+               "final_moving_average_reward": _f(m[-1], "moving_average_reward"),
+               "actor_grad_norm_median": float(np.median(g)),
+               "clip_fraction": float(np.mean(g > clip)) if clip > 0 else 0.0}
+        for k in m[0]:
+            if k.startswith("sigma2_") and k.endswith("_median"):
+                layer = k.removeprefix("sigma2_").removesuffix("_median")
+                row[f"sigma2_{layer}_first"] = _f(m[0], k)
+                row[f"sigma2_{layer}_last"] = _f(m[-1], k)
+        rows.append(row)
+    return rows
+
+
 def arm_row(name: str, eval_dir: Path, run_dir: Path, sigmas: Sequence[float], clip: float,
             thresholds: dict) -> dict:
     """One arm's table row (its seeds' endpoint values are under "_endpoint")."""
@@ -226,8 +250,8 @@ def report(out: Path, arms: dict[str, str], run_dir_of: Callable[[str], Path],
            sigmas: Sequence[float], clip_of: Callable[[Path], float], thresholds: dict,
            baseline: str = "det") -> list[dict]:
     """Rows of every arm with an eval folder (out/eval-<arm>), compared with ``baseline``;
-    writes ablation.csv, endpoint.csv and flip_vs_margin.png into ``out``."""
-    rows, mech_of = [], {}
+    writes ablation.csv, endpoint.csv, training.csv and flip_vs_margin.png into ``out``."""
+    rows, mech_of, train_rows = [], {}, []
     for arm in arms:
         ev = out / f"eval-{arm}"
         if not (ev / "results.csv").is_file():
@@ -238,8 +262,15 @@ def report(out: Path, arms: dict[str, str], run_dir_of: Callable[[str], Path],
         row["eval_wall_s"] = wall_seconds(out / f"eval-{arm}.done")
         rows.append(row)
         mech_of[arm] = read_csv(ev / "mechanism.csv")
+        train_rows += training_rows(arm, run, clip_of(run))
     if any(r["arm"] == baseline for r in rows):
         compare_with(rows, baseline)
     write_table(rows, out)
+    if train_rows:
+        cols = list(dict.fromkeys(k for r in train_rows for k in r))
+        with open(out / "training.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=cols, restval="")
+            w.writeheader()
+            w.writerows(train_rows)
     flip_figure(mech_of, (0.5, 1.0), out / "flip_vs_margin.png")
     return rows

@@ -205,7 +205,8 @@ def make_actor_objective(cfg: Config, actor):
             nll = -jnp.mean(losses.log_prob(probs, action))
             return loss, {"nll": nll, "kl": zero, "kl_term": zero, "entropy": aux["entropy"]}
     else:
-        terms = {"paper": functools.partial(losses.bayes_actor_loss, kl_mode=a.kl_mode),
+        terms = {"paper": functools.partial(losses.bayes_actor_loss, kl_mode=a.kl_mode,
+                                            cov_gradient=a.nll_cov_gradient),
                  "authors": losses.authors_actor_loss,
                  "pg": losses.bayes_pg_actor_loss}[a.loss]
         kl_of = functools.partial(variational.kl, form=a.kl_form)

@@ -122,12 +122,13 @@ def entropy(probs):
 
 
 def bayes_actor_loss(probs_mean, probs_cov, actions, advantages, kl, *, kl_weight=1e-3,
-                     kl_mode="once", jitter=1e-3):
+                     kl_mode="once", jitter=1e-3, cov_gradient=True):
     """The paper's ELBO-weighted advantage loss (to minimise).
 
     kl_mode="once" (default): mean_t(NLL_t · A_t) + kl_weight · KL.
     kl_mode="literal" (Eq. 2): mean_t((NLL_t + kl_weight · KL) · A_t).
-    See the module docstring for why the default differs. A_t is stop-gradient.
+    See the module docstring for why the default differs. A_t is stop-gradient; so is the
+    covariance when ``cov_gradient`` is False (agent.nll_cov_gradient).
 
     Args:
       probs_mean [T, A], probs_cov [T, A, A], actions [T] int, advantages [T], kl scalar.
@@ -136,7 +137,10 @@ def bayes_actor_loss(probs_mean, probs_cov, actions, advantages, kl, *, kl_weigh
     """
     _check_choice("kl_mode", kl_mode, KL_MODES)
     adv = lax.stop_gradient(advantages)
-    nll = action_nll(probs_mean, probs_cov, actions, jitter)
+    # cov_gradient=False: S enters the value but not the gradient (the ablation of the
+    # advantage-weighted log det S, which otherwise rewards a large covariance where A < 0)
+    cov = probs_cov if cov_gradient else lax.stop_gradient(probs_cov)
+    nll = action_nll(probs_mean, cov, actions, jitter)
     if kl_mode == "once":
         pg = jnp.mean(nll * adv)
         loss = pg + kl_weight * kl
