@@ -1,5 +1,5 @@
-"""The first hour of a new user (issue 39): the CLI's progress lines, render's output check,
-the Gymnasium ids, and the repository standing alone. Fast: no training, no compile."""
+"""The first hour of a new user (issue 39): eval-noise's overall ETA, make demo, and the
+repository standing alone (no file names a path outside it). Fast: no training, no compile."""
 
 from __future__ import annotations
 
@@ -40,3 +40,49 @@ def test_make_demo_trains_a_small_run_into_a_new_folder():
     cmd = " ".join(out.stdout.replace("\\\n", " ").split())
     assert "-m bac train --config experiments/default.toml --out runs/demo-" in cmd
     assert "--set train.total_env_steps=2048" in cmd  # 16 updates: about a minute cold
+
+
+# Spelled in pieces, so that this file does not match itself.
+OUTSIDE = ("../" + "shared", "/" + "shared/", "/" + "work/")
+BINARY = (".gz", ".npz", ".png", ".mp4", ".mcap", ".gif")
+
+
+def _repository_files(repo):
+    """Every file of the checkout that git tracks or would add (not ignored)."""
+    import subprocess
+
+    out = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"],
+                         cwd=repo, capture_output=True, timeout=60)
+    if out.returncode != 0:  # not a git checkout: every file but the ignored folders
+        skip = {".git", ".venv", "runs", ".pytest_cache", ".ruff_cache", "__pycache__"}
+        return [p for p in repo.rglob("*") if p.is_file()
+                and not skip & set(p.relative_to(repo).parts)]
+    return [repo / n for n in out.stdout.decode().split("\0") if n]
+
+
+def test_no_file_refers_to_a_path_outside_the_repository():
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    found = []
+    for path in _repository_files(repo):
+        if path.suffix in BINARY or not path.is_file():
+            continue
+        data = path.read_bytes()
+        if b"\0" in data[:8192]:
+            continue
+        for n, line in enumerate(data.decode("utf-8", "replace").splitlines(), 1):
+            if any(o in line for o in OUTSIDE):
+                found.append(f"{path.relative_to(repo)}:{n}: {line.strip()[:120]}")
+    assert not found, "paths outside the repository:\n" + "\n".join(found)
+
+
+def test_eval_record_names_a_run_inside_the_working_directory_relatively(tmp_path,
+                                                                          monkeypatch):
+    from bac.eval.report import shown_path
+
+    (tmp_path / "runs" / "a").mkdir(parents=True)
+    monkeypatch.chdir(tmp_path)
+    assert shown_path("runs/a") == "runs/a" == shown_path(tmp_path / "runs" / "a")
+    outside = tmp_path.parent
+    assert shown_path(outside) == str(outside.resolve())
