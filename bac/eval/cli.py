@@ -60,12 +60,13 @@ examples:
 
 --set keys of the [eval] section steer the sweep; with no run directories the other sections
 (and --train-config) configure the two training runs (see `python -m bac train --help`).
---out must be new or empty (nothing is overwritten); outputs there: results.csv,
-episodes.csv, mechanism.csv (margins, flip matrices), results.md, fig3_moving_average.png, fig3_cumulative.png,
-robustness_vs_level.png, uncertainty_vs_level.png, eval-000.mcap, timing.json, config.toml
-(the [eval] settings) and run-bayes.toml / run-det.toml (each evaluated run's own resolved
-config, with its directory, checkpoint step and config hash; run-bayes-<i>.toml, i = 0, 1,
-..., when several training seeds are evaluated).
+--out must be new or empty (nothing is overwritten); outputs there: results.md (its first
+line is the verdict), results.csv, episodes.csv, gate.csv, mechanism.csv (margins, flip
+matrices), fig3_moving_average.png, fig3_cumulative.png, robustness_vs_level.png,
+uncertainty_vs_level.png, eval-000.mcap, timing.json, config.toml (the [eval] settings) and
+run-bayes.toml / run-det.toml (each evaluated run's own resolved config, with its directory,
+checkpoint step and config hash; run-bayes-<i>.toml, i = 0, 1, ..., when several training
+seeds are evaluated).
 
 eval-000.mcap replays one recorded episode per model x perturbation x level in real time; open
 it in Foxglove with experiments/foxglove_eval_layout.json.
