@@ -72,7 +72,9 @@ def test_sigkill_then_resume_is_bit_identical(tmp_path, cli_env):
     out, err = p.communicate(timeout=600)
     assert p.returncode == 0, err.decode()[-2000:]
     lines = err.decode().strip().splitlines()
-    assert lines[0].startswith("compiling") and any(ln.startswith("compiled in") for ln in lines)
+    # where it writes first, then the compile, then the chunks
+    assert lines[0] == f"bac: training {TOTAL_UPDATES} updates; run directory {full}"
+    assert lines[1].startswith("compiling") and any(ln.startswith("compiled in") for ln in lines)
     assert lines[-1].startswith(f"done: {TOTAL_UPDATES} updates, 192 env-steps in ")
     assert f"files in {full}" in lines[-1] and "moving-average reward" in lines[-1]
     assert b"Failed to import" not in out + err
@@ -91,6 +93,10 @@ def test_sigkill_then_resume_is_bit_identical(tmp_path, cli_env):
     p = _cli(["--resume", str(killed)], cli_env)
     out, err = p.communicate(timeout=600)
     assert p.returncode == 0, err.decode()[-2000:]
+    # the resume says where it continues from (a SIGKILLed run may have left a newer, torn file)
+    first = err.decode().strip().splitlines()[0]
+    assert first.startswith(f"bac: resuming {killed} from ") and first.endswith(
+        f" of {TOTAL_UPDATES}"), first
 
     a, b = _final_arrays(full), _final_arrays(killed)
     assert set(a) == set(b)
