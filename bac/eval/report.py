@@ -136,9 +136,9 @@ def _gate_lines(gate_rows: Sequence[dict], checks: Sequence[Check],
                 cells.append(f"{fmt(mean)} ± {fmt(ci)}")
             lines.append(f"| {m} | mean ± t-CI | " + " | ".join(cells) + " |")
     if few is not None:
-        lines += ["", f"{few[0].upper()}{few[1:]}: the parts below are shown, not "
-                      "judged."]
-    return [*lines, "", *part_lines(checks), ""]
+        lines += [*([""] if lines[-1] else []),
+                  f"{few[0].upper()}{few[1:]}: the parts below are shown, not judged."]
+    return [*lines, *([""] if lines[-1] else []), *part_lines(checks), ""]
 
 
 SUMMARY_COLUMNS = ("model", "perturbation", "level", "mean_reward", "drop", "survival_rate",
