@@ -132,9 +132,11 @@ def _cpu_seconds() -> float:
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
     outcome = yield
+    report = outcome.get_result()
     start = item.stash.get(_CPU_START, None)
     if start is not None:
-        outcome.get_result().user_properties.append(("cpu_s", _cpu_seconds() - start))
+        report.user_properties.append(("cpu_s", _cpu_seconds() - start))
+    _fail_skip_in_ci(report)
 
 
 def _mark_start(item):
@@ -146,6 +148,7 @@ pytest_runtest_setup = pytest_runtest_call = pytest_runtest_teardown = _mark_sta
 
 
 def pytest_terminal_summary(terminalreporter):
+    _accepted_skips_summary(terminalreporter)
     rows = [(dict(r.user_properties).get("cpu_s", 0.0), r.when, r.nodeid)
             for reports in terminalreporter.stats.values() for r in reports
             if getattr(r, "when", None) and getattr(r, "user_properties", None)]
@@ -156,3 +159,60 @@ def pytest_terminal_summary(terminalreporter):
     tr.write_sep("=", f"most CPU seconds (total {sum(r[0] for r in rows):.0f} s)")
     for cpu, when, nodeid in rows[:25]:
         tr.write_line(f"{cpu:8.1f}s {when:<8} {nodeid}")
+
+
+# --------------------------------------------------------------------------------------------
+# No silent skips in CI. `make test` installs the dev, plot and render extras and .ci/run sets
+# BAC_CI=1, so there a test that skips for a missing dependency means a broken install, not a
+# pass: under BAC_CI=1 every skip (at collection, setup or call) is reported as a failure,
+# except the skips that `_accepted_in_ci` names, each for a dependency that neither the extras
+# nor .ci/run provide; those are listed at the end of the run. Without BAC_CI (make check on a
+# machine without the extras) skips stay skips.
+
+CI = os.environ.get("BAC_CI") == "1"
+
+
+def _skip_reason(report) -> str:
+    longrepr = report.longrepr
+    text = str(longrepr[2]) if isinstance(longrepr, tuple) else str(longrepr)
+    return text.removeprefix("Skipped: ")
+
+
+def _accepted_in_ci(reason: str) -> str | None:
+    """Why CI accepts a skip with this reason, or None: it fails."""
+    no_egl = os.environ.get("BAC_CI_NO_EGL")
+    if no_egl and "MUJOCO_GL" in reason:  # the renderer's own one-line error
+        return f"no headless GL, and .ci/run could not install it: {no_egl}"
+    if reason.startswith("BAC_FOXGLOVE_CHECK is unset"):
+        return ("the Foxglove Studio checker is not part of the project (CONTRIBUTING.md); "
+                "CI runs it where BAC_FOXGLOVE_CHECK names one, and fails if it is missing or "
+                "cannot be set up")
+    return None
+
+
+def _fail_skip_in_ci(report) -> None:
+    if not (CI and report.skipped) or hasattr(report, "wasxfail"):
+        return
+    reason = _skip_reason(report)
+    if _accepted_in_ci(reason) is None:
+        report.outcome = "failed"
+        report.longrepr = (f"BAC_CI=1: a skip fails in CI ({reason}). `make test` installs the "
+                           f"dev, plot and render extras, so what this test needs should be "
+                           f"there; tests/conftest.py lists the skips CI accepts.")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    _fail_skip_in_ci(outcome.get_result())  # a module-level importorskip
+
+
+def _accepted_skips_summary(tr) -> None:
+    if not CI:
+        return
+    skipped = [r for r in tr.stats.get("skipped", []) if getattr(r, "longrepr", None)]
+    if skipped:
+        tr.write_sep("=", "skips CI accepted (BAC_CI=1)")
+        for r in skipped:
+            reason = _skip_reason(r)
+            tr.write_line(f"{r.nodeid}: {reason} -- {_accepted_in_ci(reason)}")

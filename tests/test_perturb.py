@@ -143,11 +143,11 @@ def test_fgsm_matches_closed_form_on_linear_softmax():
 # ------------------------------------------------------------------ attacks on the real actors
 
 
-@pytest.mark.parametrize("loss_kind", ["ce", "nll"])
+# the NLL attack is meant for the Bayesian actor: DET gets the cross-entropy one only
+@pytest.mark.parametrize("actor,loss_kind", [("bayes", "ce"), ("bayes", "nll"), ("det", "ce")],
+                         indirect=["actor"])
 def test_fgsm_raises_loss_within_eps(actor, loss_kind):
     kind, apply, params, fns = actor
-    if loss_kind not in fns:
-        pytest.skip("the NLL attack is meant for the Bayesian actor")
     loss, fgsm, _ = fns[loss_kind]
     obs = _obs(jax.random.PRNGKey(4))
     action = jnp.argmax(apply(params, obs)[0], axis=-1)

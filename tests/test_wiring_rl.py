@@ -1,0 +1,336 @@
+"""The wiring of training and of the sweep's perturbations, against independent references
+(issue 42): counts over 1e5 dithered actions, the actor objective of the Bayes arm written
+out in numpy, the critic's bootstrap values from hand-known observations, and the metres
+noise's moments through the evaluator."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from bac import eval as ev
+from bac.base import config
+from bac.core import variational
+from bac.eval import sweep
+from bac.eval.levels import episode_keys
+from bac.eval.settings import PERTURBATIONS
+from bac.rl import a2c, networks, rollout
+from envs.contract import EnvContract
+
+LOG_EPS = 1e-8
+NARROW = [4, 4, 4, 4, 4, 4, 4, 8, 8, 8]
+
+# ----------------------------------------------------------------------------- the dither
+
+
+def _within(count, n, p, k=4.0):
+    """count of n Bernoulli(p) trials within k standard errors of n p."""
+    return abs(count - n * p) <= k * np.sqrt(n * p * (1 - p)) + 1e-9
+
+
+@pytest.mark.parametrize("num_actions,rate", [(3, 0.3), (5, 0.05)])
+def test_dither_changes_at_its_rate_to_a_uniform_other_action(num_actions, rate):
+    n = 100_000
+    k_act, k_dither = jax.random.split(jax.random.PRNGKey(num_actions))
+    action = jax.random.randint(k_act, (n,), 0, num_actions).astype(jnp.int32)
+    out = np.asarray(sweep.dither(k_dither, action, num_actions, rate))
+    a = np.asarray(action)
+    assert out.dtype == np.int32 and out.shape == (n,)
+    assert out.min() >= 0 and out.max() < num_actions
+    changed = out != a
+    assert _within(changed.sum(), n, rate), changed.mean()
+    # a replaced action is never itself, and each of the other actions equally often
+    p = 1.0 / (num_actions - 1)
+    for k in range(num_actions):
+        new = np.bincount(out[changed & (a == k)], minlength=num_actions)
+        assert new[k] == 0
+        m = new.sum()
+        for j in range(num_actions):
+            if j != k:
+                assert _within(new[j], m, p), (k, new)
+    # entries not changed keep their action: the unchanged share is 1 - rate exactly
+    assert np.array_equal(out[~changed], a[~changed])
+
+
+def test_dither_rate_per_entry_and_its_ends():
+    n = 40_000
+    action = jnp.zeros((n,), jnp.int32)
+    rate = jnp.concatenate([jnp.zeros(n // 2), jnp.full(n // 2, 0.5)])  # per entry
+    out = np.asarray(sweep.dither(jax.random.PRNGKey(7), action, 3, rate))
+    assert (out[: n // 2] == 0).all()
+    assert _within((out[n // 2:] != 0).sum(), n // 2, 0.5)
+    every = np.asarray(sweep.dither(jax.random.PRNGKey(8), action, 3, 1.0))
+    assert (every != 0).all() and _within((every == 1).sum(), n, 0.5)
+    assert (np.asarray(sweep.dither(jax.random.PRNGKey(9), action, 3, 0.0)) == 0).all()
+
+
+# --------------------------------------------------------------------- the actor objective
+
+
+def _np_kl(params) -> float:
+    """Closed-form KL of every mean-field layer to N(0, 1), written out in numpy."""
+    total = 0.0
+    for lay in variational.layers(params):
+        mean = np.asarray(lay["mean"], np.float64)
+        var = np.broadcast_to(np.log1p(np.exp(np.asarray(lay["rho"], np.float64))), mean.shape)
+        total += 0.5 * np.sum(var - 1.0 - np.log(var) + mean**2)
+    return float(total)
+
+
+def _np_nll(p, cov, a, jitter=1e-3):
+    """0.5 [(y - p)^T (S + jI)^-1 (y - p) + log det (S + jI)] of the one-hot action, float64."""
+    y = np.eye(p.shape[-1])[a]
+    s = cov + jitter * np.eye(p.shape[-1])
+    r = (y - p)[..., None]
+    maha = (np.swapaxes(r, -1, -2) @ np.linalg.solve(s, r))[:, 0, 0]
+    return 0.5 * (maha + np.linalg.slogdet(s)[1])
+
+
+@pytest.fixture(scope="module")
+def objective_batch():
+    k_obs, k_act, k_adv = jax.random.split(jax.random.PRNGKey(11), 3)
+    obs = jax.random.uniform(k_obs, (2, 5, 32, 32, 1))
+    action = jax.random.randint(k_act, (2, 5), 0, 3).astype(jnp.int32)
+    adv = jax.random.normal(k_adv, (2, 5))
+    return obs, action, adv
+
+
+@pytest.mark.parametrize("kl_mode", ["once", "literal"])
+def test_bayes_paper_objective_against_numpy(objective_batch, kl_mode):
+    """The Bayes arm's objective (agent.loss = "paper") on a fixed batch: mean(A NLL) plus the
+    KL once (or inside the advantage weight), minus the entropy bonus, against numpy."""
+    obs, action, adv = objective_batch
+    actor = networks.make_actor("bayes", "authors", channels=NARROW, batch_norm=False,
+                                mean_std=0.3, rho_init=-5.0)
+    params = actor.init(jax.random.PRNGKey(2))
+    cfg = config.load(None, ["agent.kind=bayes", "agent.loss=paper", f"agent.kl_mode={kl_mode}"])
+    f = jax.jit(a2c.make_actor_objective(cfg, actor))
+    # the moments the objective scores: the actor on each rollout step's batch
+    probs, cov = (np.asarray(x, np.float64).reshape(10, *x.shape[2:])
+                  for x in jax.vmap(lambda o: actor.apply(params, o))(obs))
+    assert np.abs(cov @ np.ones(3)).max() < 1e-5 * np.abs(cov).max()  # simplex: cov 1 = 0
+    assert np.median(np.trace(cov, axis1=-2, axis2=-1)) > 1e-3  # as large as the jitter
+    a, A = np.asarray(action).reshape(-1), np.asarray(adv, np.float64).reshape(-1)
+    nll = _np_nll(probs, cov, a)
+    ent = -np.sum(probs * np.log(np.maximum(probs, LOG_EPS)), -1).mean()
+    kl = _np_kl(params)
+    kappa, beta = 2e-4, 0.05
+    for kl_coef, entropy_coef in ((0.0, 0.0), (kappa, 0.0), (0.0, beta), (kappa, beta)):
+        loss, aux = f(params, obs, action, adv, (jnp.float32(kl_coef), jnp.float32(entropy_coef)))
+        if kl_mode == "once":
+            want = np.mean(nll * A) + kl_coef * kl
+        else:
+            want = np.mean((nll + kl_coef * kl) * A)
+        want -= entropy_coef * ent  # a bonus: more entropy, lower loss
+        np.testing.assert_allclose(float(loss), want, rtol=2e-4, atol=1e-5,
+                                   err_msg=f"kl_coef {kl_coef}, entropy_coef {entropy_coef}")
+        np.testing.assert_allclose(float(aux["entropy"]), ent, rtol=1e-4)
+        np.testing.assert_allclose(float(aux["nll"]), nll.mean(), rtol=2e-4)
+        np.testing.assert_allclose(float(aux["kl"]), kl, rtol=1e-4)
+        np.testing.assert_allclose(float(aux["kl_term"]), kl_coef * kl, rtol=1e-4, atol=1e-9)
+    # with no advantage the policy term vanishes: the entropy term alone, its sign included,
+    # and the KL (once: added; literal: weighted by the advantages, so gone too)
+    zero = jnp.zeros_like(adv)
+    l_ent, _ = f(params, obs, action, zero, (jnp.float32(0.0), jnp.float32(beta)))
+    np.testing.assert_allclose(float(l_ent), -beta * ent, rtol=1e-4)
+    l_kl, _ = f(params, obs, action, zero, (jnp.float32(kappa), jnp.float32(0.0)))
+    np.testing.assert_allclose(float(l_kl), kappa * kl if kl_mode == "once" else 0.0,
+                               rtol=1e-4, atol=1e-9)
+
+
+def test_det_objective_entropy_is_a_bonus(objective_batch):
+    """The DET arm: mean(-A log pi) - beta H, the entropy term's sign against numpy."""
+    obs, action, adv = objective_batch
+    actor = networks.make_actor("det", "authors", channels=NARROW, batch_norm=False,
+                                mean_std=0.3)
+    params = actor.init(jax.random.PRNGKey(3))
+    f = jax.jit(a2c.make_actor_objective(config.load(None, ["agent.kind=det"]), actor))
+    p = np.asarray(jax.vmap(lambda o: actor.apply(params, o)[0])(obs), np.float64).reshape(-1, 3)
+    a, A = np.asarray(action).reshape(-1), np.asarray(adv, np.float64).reshape(-1)
+    logp = np.log(np.maximum(p[np.arange(a.size), a], LOG_EPS))
+    ent = -np.sum(p * np.log(np.maximum(p, LOG_EPS)), -1).mean()
+    for beta in (0.0, 0.3):
+        loss, aux = f(params, obs, action, adv, (jnp.float32(1.0), jnp.float32(beta)))
+        np.testing.assert_allclose(float(loss), np.mean(-A * logp) - beta * ent, rtol=1e-4)
+        assert float(aux["kl"]) == 0.0 and float(aux["kl_term"]) == 0.0
+        np.testing.assert_allclose(float(aux["nll"]), -logp.mean(), rtol=1e-4)
+
+
+# ------------------------------------------------------------------ the critic's bootstrap
+
+LIMIT = 4  # steps of an episode of TruncEnv
+W, B = 2.0, 0.5  # the critic: V(obs) = W * mean(obs) + B, so V(reset obs) = B
+
+
+def obs_at(t):
+    return jnp.full((32, 32, 1), t / LIMIT, jnp.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class TruncEnv(EnvContract):
+    """The image shows t / LIMIT; an episode is cut (truncated) at its LIMIT-th step. The
+    auto-reset observation is the zero image, the final one the all-ones image."""
+
+    num_actions: int = 3
+    observation_shape: tuple = (32, 32, 1)
+    max_steps: int | None = LIMIT
+    end: int = LIMIT  # the step of the episode's end
+    terminal: bool = False  # the end is a termination (collision), not a truncation
+
+    def reset(self, key, pose=None):
+        return {"t": jnp.int32(0)}, obs_at(0)
+
+    def step(self, state, action):
+        t = state["t"] + 1
+        done = t >= self.end
+        reward = jnp.float32(1.0)
+        info = {"pose": jnp.zeros(3), "collision": done & self.terminal, "final_obs": obs_at(t),
+                "terminated": done & self.terminal, "truncated": done & (not self.terminal),
+                "episode_return": reward, "reward_terms": {"r": reward}}
+        return {"t": jnp.where(done, 0, t)}, jnp.where(done, obs_at(0), obs_at(t)), reward, \
+            done, info
+
+
+@dataclasses.dataclass(frozen=True)
+class MeanNet:
+    """Linear in the mean pixel: a softmax actor, or the critic W * mean + B."""
+
+    out: int
+
+    def init(self, key):
+        return {"w": jnp.full((1, self.out), W), "b": jnp.full((self.out,), B)}
+
+    def apply(self, params, obs, *, key=None, train=False):
+        y = jnp.mean(obs, axis=(1, 2, 3))[:, None] @ params["w"] + params["b"]
+        if self.out == 1:
+            return y[:, 0], jnp.zeros(y.shape[0])
+        p = jax.nn.softmax(y)
+        return p, jnp.zeros(p.shape + p.shape[-1:])
+
+
+@pytest.mark.parametrize("bootstrap", ["needed", "every_step"])
+@pytest.mark.parametrize("terminal", [False, True], ids=["truncation", "termination"])
+def test_next_value_is_the_critic_on_final_obs(bootstrap, terminal):
+    """At every step the rollout reads (wherever the targets need it) V of the observation the
+    step produced before the auto-reset, V(final_obs): at an episode's end V(all ones) =
+    W + B, not V(reset image) = B. Four envs start at t = 0..3, so they end at different
+    steps of the 4-step rollout."""
+    env = TruncEnv(end=3 if terminal else LIMIT, terminal=terminal,
+                   max_steps=None if terminal else LIMIT)
+    cfg = config.load(None, ["agent.kind=det", "train.num_envs=4", "agent.rollout_steps=4"])
+    actor, critic = MeanNet(3), MeanNet(1)
+    roll = jax.jit(rollout.make_rollout(cfg, env, actor, critic, bootstrap))
+    t0 = np.array([0, 1, 2, 0]) if terminal else np.arange(4)
+    state = {"t": jnp.asarray(t0, jnp.int32)}
+    obs = jax.vmap(obs_at)(jnp.asarray(t0))
+    params = actor.init(None), critic.init(None)
+    _, _, traj = roll(*params, state, obs, jax.random.PRNGKey(0))
+    # by hand: after step k env n has t = (t0 + k) % end + 1, its final observation's value
+    k = np.arange(4)[:, None]
+    t_after = (t0[None] + k) % env.end + 1
+    done = t_after == env.end
+    v_final = W * t_after / LIMIT + B
+    np.testing.assert_array_equal(np.asarray(traj.done), done)
+    assert done[:-1].any()  # episodes end inside the rollout, not only at its last step
+    got = np.asarray(traj.next_value)
+    if bootstrap == "every_step" or terminal:  # no step limit: the critic at every step
+        read = np.ones_like(done)
+    else:  # the n-step targets read it at truncations and at the rollout's last step
+        read = done.copy()
+        read[-1] = True
+    np.testing.assert_allclose(got[read], v_final[read], rtol=1e-6)
+    assert not got[~read].any()
+    assert np.all(np.abs(got[done] - B) > 0.5)  # V(reset image) would be B
+
+
+# ------------------------------------------------------------ metres noise in the evaluator
+
+MAX_DEPTH = 8.0
+SIGMA_M = 0.4  # metres: sigma / max_depth = 0.05 normalised
+
+
+def clean_image():
+    """Left half 0.01 (0.08 m), right half 0.99 (7.92 m): where a clip would bite."""
+    return jnp.concatenate([jnp.full((16, 8, 1), 0.01), jnp.full((16, 8, 1), 0.99)], axis=1)
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthEnv(EnvContract):
+    """A still image near both ends of the depth range; episodes of 4 steps."""
+
+    num_actions: int = 3
+    observation_shape: tuple = (16, 16, 1)
+    max_depth: float = MAX_DEPTH
+
+    def reset(self, key, pose=None):
+        return jnp.int32(0), clean_image()
+
+    def step(self, state, action):
+        t = state + 1
+        done = t >= 4
+        return jnp.where(done, 0, t), clean_image(), jnp.float32(1.0), done, \
+            {"collision": jnp.bool_(False)}
+
+
+def flat_apply(params, obs, input_var=None):
+    """Uniform probabilities; the chosen action's variance reports the known input variance."""
+    b = obs.shape[0]
+    p = jnp.full((b, 3), 1 / 3)
+    var = jnp.zeros((b,)) if input_var is None else jnp.broadcast_to(input_var, (b,))
+    return p, var[:, None, None] * jnp.eye(3)
+
+
+def greedy(key, pm, pc):
+    return jnp.argmax(pm, -1).astype(jnp.int32), jnp.zeros(pm.shape[:1], bool)
+
+
+def test_metres_noise_through_the_evaluator_is_unclipped_zero_mean_and_rescaled():
+    """eval.noise_space = "metres": N(0, sigma_m^2) on the raw depth, then / max_depth and no
+    clip. On pixels at 0.01 and 0.99 (a clip would move the noise's mean by about +-0.016 and
+    keep the images in [0, 1]) the applied noise has mean 0 and std sigma_m / max_depth."""
+    settings = ev.EvalSettings(episodes=16, max_steps=4, seeds=(0,), gaussian_sigmas=(SIGMA_M,),
+                               fgsm_epsilons=(), pgd_epsilons=(), noise_space="metres",
+                               dither=False)
+    model = ev.Model("det", flat_apply, None, greedy)
+    evaluate = sweep.make_evaluator(DepthEnv(), model, settings)
+    env_keys, group_keys = episode_keys(settings)
+    out = evaluate(None, jnp.int32(PERTURBATIONS.index("gaussian")),
+                   jnp.asarray([SIGMA_M], jnp.float32), env_keys, group_keys)
+    frames = np.asarray(out.first_frame[0], np.float64)  # [16 envs, 16, 16, 1]
+    noise = frames - np.asarray(clean_image(), np.float64)[None]
+    sd = SIGMA_M / MAX_DEPTH
+    for half in (noise[:, :, :8], noise[:, :, 8:]):  # near 0, near 1
+        x = half.reshape(-1)
+        assert abs(x.mean()) < 4 * sd / np.sqrt(x.size), x.mean()
+        assert abs(x.std() - sd) < 4 * sd / np.sqrt(2 * x.size), x.std()
+    assert frames.min() < -0.05 and frames.max() > 1.05  # not clipped to [0, 1]
+    # every step's noise (noise_sq sums them): 4 steps of 256 pixels of variance sd^2
+    per_pixel = np.asarray(out.noise_sq[0]) / (4 * 256)
+    np.testing.assert_allclose(per_pixel.mean(), sd**2, rtol=4 * np.sqrt(2 / (16 * 4 * 256)))
+    np.testing.assert_array_equal(np.asarray(out.length[0]), 4)
+
+
+def test_propagated_input_variance_is_in_normalised_units():
+    """eval.propagate_noise with metres: the actor gets (sigma_m / max_depth)^2 per pixel, the
+    variance of the noise it sees, at Gaussian levels only (0 for the dither control)."""
+    settings = ev.EvalSettings(episodes=2, max_steps=4, seeds=(0,), gaussian_sigmas=(SIGMA_M,),
+                               fgsm_epsilons=(), pgd_epsilons=(), noise_space="metres",
+                               propagate_noise=True)
+    step = jax.jit(sweep.make_policy_step(ev.Model("det", flat_apply, None, greedy), settings,
+                                          MAX_DEPTH))
+    obs = jnp.stack([clean_image()] * 4)
+    level = jnp.full((4,), SIGMA_M, jnp.float32)
+    out = step(None, jax.random.PRNGKey(1), obs, level, jnp.int32(0))
+    np.testing.assert_allclose(np.asarray(out.action_var), (SIGMA_M / MAX_DEPTH) ** 2,
+                               rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(out.clean_var), 0.0)
+    noise = np.asarray(out.noise)
+    assert np.allclose(noise, np.asarray(out.observed) - np.asarray(obs), atol=1e-7)
+    dith = step(None, jax.random.PRNGKey(1), obs, jnp.full((4,), 0.5), jnp.int32(
+        PERTURBATIONS.index("dither")))
+    np.testing.assert_array_equal(np.asarray(dith.action_var), 0.0)
+    np.testing.assert_array_equal(np.asarray(dith.observed), np.asarray(obs))
