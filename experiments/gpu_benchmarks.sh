@@ -1,9 +1,11 @@
 #!/usr/bin/env bash
 # Every GPU measurement of the throughput issue in one device call (the lent machine is scarce).
 # Usage on a GPU machine (from the repo root):  bash experiments/gpu_benchmarks.sh OUTDIR [STAGES]
+# Detached, so that polling calls cannot cut its later stages (each device call replaces the
+# checkout): bash experiments/device_job.sh bench 560 'bash experiments/gpu_benchmarks.sh $JOB_OUT'
 # STAGES: comma list of env,train,profile,networks,mapping,eval
-#   (default env,train,profile,networks,mapping: at most 8 minutes on one H100 — the caps below
-#   sum to 480 s; eval is extra).
+#   (default env,train,profile,networks,mapping: at most 10 minutes on one H100 — the caps below
+#   sum to 570 s, the ENV stage's 16,384 batch included; eval is extra).
 # Each stage has its own time cap so one slow stage cannot starve the rest; each writes
 # OUTDIR/<stage>.json (its numbers; train and networks rewrite it as they go, so a stage cut by
 # its cap keeps what it measured) and OUTDIR/<stage>.log. Ratios are measured side by side in
@@ -25,7 +27,7 @@ stage() {  # stage NAME SECONDS CMD...
   timeout "$secs" "$@" 2>&1 | grep -v -i "warp" | tee "$out/$name.log"
   echo "=== $name done in $((SECONDS - t0))s ==="
 }
-stage env ${CAP_ENV:-60} python3 experiments/bench_env.py --world circuit2 \
+stage env ${CAP_ENV:-150} python3 experiments/bench_env.py --world circuit2 \
   --batches ${ENV_BATCHES:-4096,16384} --steps ${ENV_STEPS:-50} --json "$out/env.json"
 # Bayes float32, Bayes bfloat16, DET float32, DET bfloat16 (in that order: the Bayes pair
 # first), each compiled once (~1 min for Bayes), then 2 timed chunks of 5 updates, taken in turn.
