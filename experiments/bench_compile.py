@@ -1,20 +1,16 @@
-"""Compile seconds of the training and evaluation programs, old path vs new path, side by side.
+"""Compile seconds of the training and evaluation programs, as the code builds them.
 
   python experiments/bench_compile.py --config experiments/default.toml --kinds bayes,det \
-      --json experiments/results/benchmarks/cpu/compile.json
+      --json runs/bench/compile.json
 
-Two compile-time levers are measured against the code they replaced, in one process, each
-program compiled ahead of time (``jit(...).lower(...).compile()``) with the persistent cache off:
+Each program is compiled ahead of time (``jit(...).lower(...).compile()``) with the persistent
+cache off: one rank-4 draw, the env step (16 envs), the trainer's ``init`` and its chunk of
+``log.every_updates`` updates (as ``bac train`` compiles them, vmapped over one seed), and the
+evaluation sweep of the packaged eval_noise.toml (one model).
 
-- draws: rank >= 2 random draws as one flat draw reshaped (``bac.base.draws``) against
-  ``jax.random``'s own shaped draw (the old path: bac.base.draws patched back to jax.random);
-- substeps: the env's physics substeps as a ``fori_loop`` (one ``mjx.step`` in the program)
-  against the unrolled Python loop.
-
-"old" is both levers off, "new" both on (the code as it is). Programs: one rank-4 draw, the
-env step (16 envs), the trainer's ``init`` and its chunk of ``log.every_updates`` updates (as
-``bac train`` compiles them, vmapped over one seed), and the evaluation sweep of the packaged
-eval_noise.toml (one model). Old and new alternate, so a load change hits both alike.
+The committed ``experiments/results/benchmarks/cpu/compile.json`` measured two levers (flat
+draws, the substeps as a ``fori_loop``) against the code they replaced, which this script then
+patched back in; that comparison is in git history with the replaced code.
 """
 
 from __future__ import annotations
@@ -23,7 +19,6 @@ import argparse
 import json
 import sys
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import jax
@@ -39,37 +34,8 @@ from bac.eval import settings as eval_settings  # noqa: E402
 from bac.eval.levels import episode_keys  # noqa: E402
 from bac.eval.sweep import Model, make_evaluator  # noqa: E402
 from bac.rl import a2c, policy  # noqa: E402
-from envs import env as env_module  # noqa: E402
-from envs import robot  # noqa: E402
 
 jax.config.update("jax_enable_compilation_cache", False)
-
-
-def _unrolled_physics(self, qpos, qvel, walls, v, omega):
-    """The env's physics as it was: the substeps unrolled in Python."""
-    from mujoco import mjx
-
-    d = self.mjx_data(qpos, qvel, walls)
-    for _ in range(self.config.substeps):
-        ctrl = robot.joint_velocity_targets(d.qpos[2], v, omega)
-        d = mjx.step(self.mjx_model, d.replace(ctrl=ctrl))
-    return d.qpos, d.qvel, d
-
-
-@contextmanager
-def old_path(on: bool):
-    """Inside: jax.random's shaped draws and the unrolled substeps (when ``on``)."""
-    saved = (draws.normal, draws.uniform, draws.bernoulli, env_module.Env._physics)
-    if on:
-        draws.normal = lambda key, shape, dtype=jnp.float32: jax.random.normal(key, shape, dtype)
-        draws.uniform = (lambda key, shape, dtype=jnp.float32, minval=0.0, maxval=1.0:
-                         jax.random.uniform(key, shape, dtype, minval, maxval))
-        draws.bernoulli = lambda key, p, shape: jax.random.bernoulli(key, p, shape)
-        env_module.Env._physics = _unrolled_physics
-    try:
-        yield
-    finally:
-        draws.normal, draws.uniform, draws.bernoulli, env_module.Env._physics = saved
 
 
 def _compile_s(fn, *args) -> float:
@@ -98,7 +64,7 @@ def lower_sweep(cfg: config.Config, eval_cfg: config.Config):
 
 
 def programs(cfg: config.Config, eval_cfg: config.Config) -> dict:
-    """name -> () -> compile seconds, each built from scratch (so old/new trace anew)."""
+    """name -> () -> compile seconds, each built from scratch."""
     def draw():
         return _compile_s(lambda k: draws.normal(k, (16, 32, 32, 1)), jax.random.PRNGKey(0))
 
@@ -143,7 +109,7 @@ def main() -> int:
         return 2
     eval_toml = REPO / "bac/configs/eval_noise.toml"
     result = {"device": str(jax.devices()[0]), "config": args.config, "jax": jax.__version__,
-              "note": "compile seconds, old path (shaped draws, unrolled substeps) vs new"}
+              "note": "compile seconds of each program, persistent cache off"}
     for kind in args.kinds.split(","):
         try:
             cfg = config.load(args.config, [f"agent.kind={kind}", *args.overrides])
@@ -155,22 +121,11 @@ def main() -> int:
         for name, fn in programs(cfg, eval_cfg).items():
             if name not in args.parts.split(","):
                 continue
-            row = {}
-            for path in ("old", "new"):
-                with old_path(path == "old"):
-                    out = fn()
-                if name == "trainer":
-                    row[f"init_{path}_s"], row[f"chunk_{path}_s"] = out
-                else:
-                    row[f"{path}_s"] = out
+            out = fn()
             if name == "trainer":
-                for part in ("init", "chunk"):
-                    row[f"{part}_ratio"] = row[f"{part}_old_s"] / row[f"{part}_new_s"]
-                row["total_old_s"] = row["init_old_s"] + row["chunk_old_s"]
-                row["total_new_s"] = row["init_new_s"] + row["chunk_new_s"]
-                row["ratio"] = row["total_old_s"] / row["total_new_s"]
+                row = {"init_s": out[0], "chunk_s": out[1], "total_s": out[0] + out[1]}
             else:
-                row["ratio"] = row["old_s"] / row["new_s"]
+                row = {"s": out}
             rows[name] = row
             print(f"{kind:5s} {name:18s} " + "  ".join(
                 f"{k} {v:.2f}" for k, v in row.items()), flush=True)

@@ -1,20 +1,21 @@
-"""Paired AUROC of the entropy of the mean probabilities on the pilot agents: the 64 spawn
-states and noise draws of check_uncertainty.py --run (its keys). Run from the repo root:
-PYTHONPATH=. python experiments/results/pilot-cpu/uncertainty/entropy_check.py"""
+"""Does the entropy of the mean probabilities detect depth noise? Paired AUROC on the pilot
+agents, over the 64 spawn states and noise draws of check_uncertainty.py --run (its keys):
 
-import sys
+    python experiments/entropy_check.py
 
+The table is in experiments/results/pilot-cpu/uncertainty/README.md.
+"""
+
+import _repo_path  # noqa: F401  (the repository root on sys.path)
 import jax
 import jax.numpy as jnp
 import numpy as np
+from check_uncertainty import spawn_observations  # experiments/, beside this script
 
 import bac
 from bac.rl import perturb
 
-sys.path.insert(0, "experiments")
-from check_uncertainty import spawn_observations  # noqa: E402
-
-P = "experiments/results/pilot-cpu/"
+P = str(_repo_path.REPO / "experiments/results/pilot-cpu") + "/"
 
 
 def entropy(p):

@@ -6,9 +6,10 @@ element's row-major index, so ``normal(key, (prod(S),)).reshape(S)`` is bit for 
 ``normal(key, S)`` (tests/test_draws.py checks it against ``jax.random``). XLA:CPU compiles the
 hash's long elementwise chain far more slowly in a rank-4 loop nest than in a flat one, and a
 conv net's initialisation, an image's noise and a dropout mask are rank-4 draws
-(``experiments/bench_compile.py``: the trainer's init compiles about 3x faster with these). Under
-``vmap`` the batch adds one axis, which stays cheap. The non-partitionable Threefry hashes the
-flat index range whatever the shape, so the two draws are equal there too.
+(``experiments/results/benchmarks/cpu/compile.json``: the trainer's init compiles about 3x
+faster with these). Under ``vmap`` the batch adds one axis, which stays cheap. The
+non-partitionable Threefry hashes the flat index range whatever the shape, so the two draws are
+equal there too.
 """
 
 from __future__ import annotations

@@ -47,7 +47,7 @@ from bac.eval.verdict import (
 from bac.io.progress import QUIET_HELP
 from bac.io.rundir import packaged_config, removed_if_left_empty
 
-# Shipped in the package (bac/configs/, the same files as experiments/): found from any folder.
+# Shipped in the package (bac/configs/; experiments/ links to them): found from any folder.
 DEFAULT_CONFIG = packaged_config("eval_noise.toml")
 DEFAULT_TRAIN_CONFIG = packaged_config("default.toml")
 EPILOG = """\

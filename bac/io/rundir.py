@@ -178,8 +178,8 @@ def load_all(cfg: Config, dirs: list[Path], template, found=None):
 
 
 def packaged_config(name: str) -> Path:
-    """A config shipped inside the package (``bac/configs/<name>``, the same files as
-    ``experiments/<name>``), found from any working directory."""
+    """A config shipped inside the package (``bac/configs/<name>``; ``experiments/<name>`` links
+    to it), found from any working directory."""
     return Path(os.fspath(importlib.resources.files("bac") / "configs" / name))
 
 
