@@ -14,7 +14,7 @@ SET    ?=
 PYTEST_ARGS ?=
 WORKERS ?= 3
 
-.PHONY: venv .venv test check lint bench-env bench-networks bench-train train demo eval-noise benchmark reproduce clean
+.PHONY: venv .venv test check lint bench-env bench-networks bench-train train demo eval-noise benchmark reproduce mutants clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -34,6 +34,11 @@ test: $(STAMP)
 # quick: lint, then every test not marked slow
 check: lint
 	$(PY) -m pytest -q -n $(WORKERS) -m "not slow" --durations=10 $(PYTEST_ARGS)
+
+# mutation testing of the modules behind the verdict (about an hour on 2 cores; not in CI):
+# MUTANTS= picks targets (tests/_mutants.py --help), e.g. MUTANTS="stats verdict" or "--issue"
+mutants: $(STAMP)
+	nice -n 10 $(PY) tests/_mutants.py $(MUTANTS)
 
 lint: $(STAMP)
 	$(PY) -m ruff check bac envs experiments tests

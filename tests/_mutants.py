@@ -1,0 +1,342 @@
+"""Mutation testing of the modules behind the verdict (``make mutants``; outside CI: slow).
+
+Each target below is one module (or the named functions of one) with the fast test files that
+exercise it. For each, the source is copied into a work folder of its own (``--work``, default
+``$TMPDIR/bac-mutants``; the repository is never written to), mutmut (the dev extra) is run there
+with that target's tests only, and the outcome of every mutant is read back. The table printed
+at the end gives, per target, the mutants, how many the tests killed, how many are listed in
+``EQUIVALENT`` (mutants no test can kill: the program computes the same thing), and the kill
+rate of the rest; ``--out DIR`` also writes ``DIR/<target>.json`` with the diff of every mutant
+that was not killed. docs/mutation.md is the committed report.
+
+    python tests/_mutants.py                   # every target (about an hour on 2 cores)
+    python tests/_mutants.py stats verdict     # some
+    python tests/_mutants.py --before stats    # with the tests as they were before issue 42
+
+mutmut runs each mutant's tests in a process forked from a server that has imported JAX but
+run nothing (``process_isolation = "forkserver"``): a process that has traced a function once
+would reuse the trace from its jit cache and never run the mutant. Run it under ``nice``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import fnmatch
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# the test files issue 42 added; --before leaves them out (the kill rates before the issue)
+WIRING_VERDICT, WIRING_RL = "tests/test_wiring_verdict.py", "tests/test_wiring_rl.py"
+WIRING_STATS = "tests/test_wiring_stats.py"
+NEW_TESTS = (WIRING_VERDICT, WIRING_RL, WIRING_STATS)
+
+
+@dataclass(frozen=True)
+class Target:
+    files: tuple[str, ...]  # the source files mutated
+    tests: tuple[str, ...]  # the test files run against them
+    names: tuple[str, ...] = ("*",)  # mutmut names (globs) of the mutants kept
+    # (function, nested functions or line keywords): of that function's mutants only those on
+    # the lines of these nested functions, or on its own lines holding one of the keywords
+    lines_of: tuple[tuple[str, tuple[str, ...], tuple[str, ...]], ...] = ()
+    extra_args: tuple[str, ...] = field(default=())
+
+
+_EVAL = "tests/test_evaluate.py"
+TARGETS: dict[str, Target] = {
+    "stats": Target(("bac/eval/stats.py",),
+                    ("tests/test_stats.py", "tests/test_gate.py", _EVAL, WIRING_VERDICT,
+                     WIRING_STATS)),
+    "verdict": Target(("bac/eval/verdict.py",), (_EVAL, "tests/test_gate.py", WIRING_VERDICT)),
+    "gate": Target(("bac/eval/gate.py",), ("tests/test_gate.py", WIRING_VERDICT)),
+    "losses": Target(("bac/rl/losses.py",),
+                     ("tests/test_losses.py", "tests/test_ablation_losses.py", WIRING_RL)),
+    "returns": Target(("bac/rl/returns.py",),
+                      ("tests/test_returns.py", "tests/test_train.py", WIRING_RL)),
+    "rollout": Target(("bac/rl/rollout.py",), ("tests/test_train.py", WIRING_RL)),
+    "a2c_objective": Target(("bac/rl/a2c.py",),
+                            ("tests/test_ablation_losses.py", "tests/test_train.py",
+                             WIRING_RL),
+                            names=("bac.rl.a2c.x_make_actor_objective__mutmut_*",
+                                   "bac.rl.a2c.x_actor_moments__mutmut_*",
+                                   "bac.rl.a2c.x__flat__mutmut_*")),
+    # the sweep's dither and noise: dither(), the Gaussian noise functions it calls, and the
+    # noise / dither lines of make_policy_step (not the attacks or corruptions)
+    "sweep_noise": Target(("bac/eval/sweep.py", "bac/rl/perturb.py"),
+                          (_EVAL, "tests/test_perturb.py", WIRING_RL),
+                          names=("bac.eval.sweep.x_dither__mutmut_*",
+                                 "bac.rl.perturb.x_gaussian__mutmut_*",
+                                 "bac.rl.perturb.x_gaussian_metres__mutmut_*",
+                                 "bac.rl.perturb.x_depth_to_obs__mutmut_*",
+                                 "bac.rl.perturb.x__per_sample__mutmut_*"),
+                          lines_of=(("make_policy_step",
+                                     ("known_var", "gaussian_branch", "dither_branch"),
+                                     ("dither", "same", "noise_space", "max_depth")),)),
+}
+
+# Mutants no test can kill, with the reason (mutmut name -> why it computes the same thing).
+# Checked by hand against the diff (`mutmut show NAME` in the target's work folder); a name
+# is tied to the source it was generated from, so the list is re-read whenever the code moves.
+EQUIVALENT: dict[str, str] = {}
+
+# The one-line bugs of issue 42 (a reviewer's mutation check of the landed code, 10 of 17
+# surviving the whole suite), applied by hand: (what, file, text, replacement, tests that must
+# fail). `--issue` applies each in a work copy and runs those tests, which must fail.
+_V, _R = WIRING_VERDICT, WIRING_RL
+ISSUE_MUTANTS = (
+    ("compare_models: the two arms swapped in the seed Welch test", "bac/eval/verdict.py",
+     "stats.welch([x.mean() for x in b_drops], [x.mean() for x in d_drops])",
+     "stats.welch([x.mean() for x in d_drops], [x.mean() for x in b_drops])", _V),
+    ("compare_models: raw p < alpha instead of Holm", "bac/eval/verdict.py",
+     'stats.holm([c["p_value"] for c in out], alpha)', '[c["p_value"] < alpha for c in out]', _V),
+    ("survival McNemar fed concordant pairs", "bac/eval/verdict.py",
+     "b += int(np.sum(base & ~now))", "b += int(np.sum(base & now))", _V),
+    ("summarise: forward_clone_rate by another rule", "bac/eval/verdict.py",
+     "np.mean(r.action_counts[:, 0] == r.length)",
+     "np.mean(r.action_counts[:, 0] >= r.length - 1)", _V),
+    ("gate_episodes: forward_clone by another rule", "bac/eval/gate.py",
+     "forward_clone=counts[:, 0] == length", "forward_clone=counts[:, 0] >= length - 1", _V),
+    ("seed_rows: forward_clone_rate by another rule", "bac/eval/gate.py",
+     "np.mean(counts[:, 0] == res.length)", "np.mean(counts[:, 0] >= res.length - 1)", _V),
+    ("dither may replace an action by itself", "bac/eval/sweep.py",
+     "jax.random.randint(k_other, action.shape, 1, num_actions)",
+     "jax.random.randint(k_other, action.shape, 0, num_actions)", _R),
+    ("Bayes objective: the entropy bonus's sign", "bac/rl/a2c.py",
+     'return loss - entropy_coef * aux["entropy"], {',
+     'return loss + entropy_coef * aux["entropy"], {', _R),
+    ("rollout: the critic bootstraps from the post-reset observation", "bac/rl/rollout.py",
+     'final_obs = info["final_obs"]', "final_obs = next_obs", _R),
+    ("sweep: Gaussian noise in metres clipped", "bac/eval/sweep.py",
+     "return perturb.gaussian_metres(noise_key, obs, level, max_depth)",
+     "return perturb.gaussian(noise_key, obs, level / max_depth, True)", _R),
+    ("sweep: the propagated input variance in metres not rescaled", "bac/eval/sweep.py",
+     'sigma = level / max_depth if settings.noise_space == "metres" else level',
+     "sigma = level", _R),
+    ("Welch: Student's degrees of freedom", "bac/eval/stats.py",
+     "df = (va + vb) ** 2 / (va**2 / (a.size - 1) + vb**2 / (b.size - 1))",
+     "df = a.size + b.size - 2", _V),
+)
+
+
+def run_issue_mutants(work_root: Path, cache: Path) -> list[tuple[str, bool, str]]:
+    """Each ISSUE_MUTANTS bug in a fresh copy: (what, killed, the first failing test)."""
+    out = []
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache),
+           "PYTHONDONTWRITEBYTECODE": "1"}
+    env.pop("BAC_CI", None)
+    for i, (what, path, old, new, tests) in enumerate(ISSUE_MUTANTS):
+        work = work_root / f"issue-{i:02d}"
+        _copy_tree(work, TARGETS["stats"], before=False)
+        src = (work / path).read_text()
+        if src.count(old) != 1:
+            out.append((what, False, f"the line to mutate is not in {path} (once)"))
+            continue
+        (work / path).write_text(src.replace(old, new))
+        proc = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p",
+                               "no:cacheprovider", tests], cwd=work, env=env, text=True,
+                              capture_output=True)
+        failed = re.findall(r"^FAILED (\S+)", proc.stdout, re.M)
+        out.append((what, proc.returncode == 1, failed[0] if failed else proc.stdout[-300:]))
+        shutil.rmtree(work)
+    return out
+
+
+KILLED = {"killed", "caught by type check", "timeout", "segfault"}
+
+
+def _copy_tree(work: Path, target: Target, before: bool) -> None:
+    """The sources, tests and configs mutmut needs, and a pyproject.toml with its settings."""
+    if work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True)
+    for d in ("bac", "envs", "tests"):
+        shutil.copytree(ROOT / d, work / d, symlinks=True,
+                        ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+    (work / "experiments").mkdir()
+    for f in (ROOT / "experiments").iterdir():  # the configs bac/configs links to, not results
+        if f.is_file():
+            shutil.copy2(f, work / "experiments" / f.name)
+    tests = [t for t in target.tests if not (before and t in NEW_TESTS)]
+    settings = {
+        "source_paths": ["bac"],
+        "only_mutate": list(target.files),
+        "also_copy": ["envs", "experiments"],
+        "pytest_add_cli_args_test_selection": tests,
+        # fast tests only: the slow ones train or evaluate end to end, the CLI ones run
+        # `python -m bac` in a subprocess that never sees the mutant
+        "pytest_add_cli_args": ["-m", "not slow", "-k", "not test_cli", "-p", "no:cacheprovider",
+                                *target.extra_args],
+        "process_isolation": "forkserver",
+        "forkserver_warmup": "import",
+        "preload_modules": ["numpy", "scipy.stats", "jax", "jax.numpy", "optax", "pytest"],
+        "use_git_change_detection": False,
+        "timeout_multiplier": 10.0,
+        "timeout_constant": 30.0,
+    }
+    lines = ["", "[tool.mutmut]"] + [f"{k} = {json.dumps(v)}" for k, v in settings.items()]
+    text = (ROOT / "pyproject.toml").read_text() + "\n".join(lines) + "\n"
+    (work / "pyproject.toml").write_text(text)
+
+
+def _mutmut(work: Path, *args: str, env: dict, log=None) -> str:
+    proc = subprocess.run([sys.executable, "-m", "mutmut", *args], cwd=work, env=env,
+                          text=True, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    if log is not None:
+        log.write(proc.stdout)
+        log.flush()
+    return proc.stdout
+
+
+def _dump(work: Path, env: dict, diffs_of: list[str]) -> dict[str, dict]:
+    """{mutant: {"status", "diff" (for the names matching a glob of diffs_of)}} of the mutmut
+    run in ``work``, read by mutmut's own modules in one subprocess (``--dump``)."""
+    proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--dump", str(work),
+                           *diffs_of], cwd=work, env=env, text=True, capture_output=True,
+                          check=True)
+    return json.loads(proc.stdout)
+
+
+def _dump_here(diffs_of: list[str]) -> None:
+    """Print _dump's JSON for the mutmut run in the current folder."""
+    from mutmut.mutation.data import SourceFileMutationData
+    from mutmut.mutation.diff_apply import get_diff_for_mutant
+    from mutmut.stats import status_by_exit_code
+    from mutmut.utils.file_utils import walk_mutatable_files
+
+    out = {}
+    for path in walk_mutatable_files():
+        m = SourceFileMutationData(path=path)
+        m.load()
+        for key, code in m.exit_code_by_key.items():
+            row = {"status": status_by_exit_code[code]}
+            if any(fnmatch.fnmatch(key, g) for g in diffs_of):
+                row["diff"] = get_diff_for_mutant(key, path=m.path)
+            out[key] = row
+    print(json.dumps(out))
+
+
+def _line_sets(path: Path, spec) -> set[str]:
+    """The stripped source lines of the nested functions / keyword lines of ``spec``."""
+    func, nested, keywords = spec
+    src = path.read_text()
+    lines = src.splitlines()
+    tree = ast.parse(src)
+    (outer,) = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name == func]
+    keep = set()
+    for node in ast.walk(outer):
+        if isinstance(node, ast.FunctionDef) and node.name in nested:
+            keep |= {ln.strip() for ln in lines[node.lineno - 1:node.end_lineno]}
+    inner = {i for n in ast.walk(outer) if isinstance(n, ast.FunctionDef) and n is not outer
+             and n.name not in nested for i in range(n.lineno, n.end_lineno + 1)}
+    for i in range(outer.lineno, outer.end_lineno + 1):
+        text = lines[i - 1]
+        if any(k in text for k in keywords):
+            keep.add(text.strip())
+    # the keyword lines of policy_step (a nested function not listed) count too
+    for i in inner:
+        if any(k in lines[i - 1] for k in keywords):
+            keep.add(lines[i - 1].strip())
+    return {k for k in keep if k and not k.startswith(("#", '"""'))}
+
+
+def _removed_lines(diff: str) -> list[str]:
+    return [ln[1:].strip() for ln in diff.splitlines()
+            if ln.startswith("-") and not ln.startswith("---")]
+
+
+def _matches(name: str, globs) -> bool:
+    return any(fnmatch.fnmatch(name, g) for g in globs)
+
+
+def run_target(name: str, target: Target, work_root: Path, before: bool, children: int,
+               cache: Path) -> dict:
+    work = work_root / name
+    _copy_tree(work, target, before)
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache),
+           "PYTHONDONTWRITEBYTECODE": "1"}
+    env.pop("BAC_CI", None)
+    names = list(target.names)
+    with open(work / "mutmut.log", "w") as log:
+        if target.lines_of:
+            # generate the mutants and the stats once, then keep the lines asked for
+            _mutmut(work, "run", "--max-children", str(children), *names, env=env, log=log)
+            for spec in target.lines_of:
+                (module,) = [f for f in target.files if f"def {spec[0]}(" in (work / f).read_text()]
+                keep = _line_sets(work / module, spec)
+                glob = module[:-3].replace("/", ".") + f".x_{spec[0]}__mutmut_*"
+                for m, row in _dump(work, env, [glob]).items():
+                    if "diff" in row and any(r in keep for r in _removed_lines(row["diff"])):
+                        names.append(m)
+        _mutmut(work, "run", "--max-children", str(children), *names, env=env, log=log)
+    mine = {m: row for m, row in _dump(work, env, names).items() if _matches(m, names)}
+    rows = [{"name": m, "status": row["status"], "equivalent": EQUIVALENT.get(m),
+             "diff": row.get("diff", "")}
+            for m, row in sorted(mine.items()) if row["status"] not in KILLED]
+    killed = sum(row["status"] in KILLED for row in mine.values())
+    equivalent = sum(1 for r in rows if r["equivalent"])
+    live = len(mine) - equivalent
+    return {"target": name, "files": list(target.files), "before": before,
+            "mutants": len(mine), "killed": killed, "equivalent": equivalent,
+            "kill_rate": killed / live if live else 1.0, "not_killed": rows}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("targets", nargs="*", help=f"of {', '.join(TARGETS)} (default: all)")
+    p.add_argument("--before", action="store_true",
+                   help="without the test files issue 42 added: " + ", ".join(NEW_TESTS))
+    p.add_argument("--work", type=Path,
+                   default=Path(os.environ.get("TMPDIR", tempfile.gettempdir())) / "bac-mutants")
+    p.add_argument("--out", type=Path, help="write <target>.json (mutants not killed) here")
+    p.add_argument("--max-children", type=int, default=2)
+    p.add_argument("--issue", action="store_true",
+                   help="apply issue 42's one-line bugs by hand; each must fail its tests")
+    p.add_argument("--dump", type=Path, help=argparse.SUPPRESS)
+    a = p.parse_args(argv)
+    if a.dump:  # (internal) the results of the mutmut run in this folder, as JSON
+        _dump_here(a.targets)
+        return 0
+    unknown = [t for t in a.targets if t not in TARGETS]
+    if unknown:
+        p.error(f"unknown target(s) {', '.join(unknown)}; choose from {', '.join(TARGETS)}")
+    cache = a.work / "jax-cache"
+    cache.mkdir(parents=True, exist_ok=True)
+    if a.issue:
+        rows = run_issue_mutants(a.work, cache)
+        for what, killed, test in rows:
+            print(f"{'killed ' if killed else 'SURVIVED'} {what}: {test}")
+        return 0 if all(k for _, k, _ in rows) else 1
+    results = []
+    for name in a.targets or list(TARGETS):
+        r = run_target(name, TARGETS[name], a.work, a.before, a.max_children, cache)
+        results.append(r)
+        if a.out:
+            a.out.mkdir(parents=True, exist_ok=True)
+            (a.out / f"{name}{'-before' if a.before else ''}.json").write_text(
+                json.dumps(r, indent=1) + "\n")
+        print(f"{name}: {r['killed']}/{r['mutants']} killed, {r['equivalent']} equivalent, "
+              f"kill rate of the rest {r['kill_rate']:.1%}", flush=True)
+    print("\n| target | mutants | killed | equivalent | not killed | kill rate |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for r in results:
+        left = r["mutants"] - r["killed"] - r["equivalent"]
+        print(f"| {r['target']} | {r['mutants']} | {r['killed']} | {r['equivalent']} | {left} "
+              f"| {r['kill_rate']:.1%} |")
+    for r in results:
+        for m in r["not_killed"]:
+            if not m["equivalent"]:
+                print(f"\n{r['target']}: {m['name']} ({m['status']})\n{m['diff'].strip()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
