@@ -30,9 +30,9 @@ sys.path.insert(0, str(REPO))
 from bac import build, runner  # noqa: E402
 from bac.base import config, draws  # noqa: E402
 from bac.base.errors import UserError  # noqa: E402
+from bac.eval import levels  # noqa: E402
 from bac.eval import settings as eval_settings  # noqa: E402
-from bac.eval.levels import episode_keys  # noqa: E402
-from bac.eval.sweep import Model, make_evaluator  # noqa: E402
+from bac.eval.sweep import Model  # noqa: E402
 from bac.rl import a2c, policy  # noqa: E402
 
 jax.config.update("jax_enable_compilation_cache", False)
@@ -46,21 +46,16 @@ def _compile_s(fn, *args) -> float:
 
 def lower_sweep(cfg: config.Config, eval_cfg: config.Config):
     """The evaluation sweep of one greedy model of ``cfg`` under ``eval_cfg``, lowered (the
-    program ``eval-noise`` compiles per model)."""
+    program ``eval-noise`` compiles per model: ``bac.eval.levels.lower_sweep``)."""
     comp = build.build(cfg)
     params = jax.eval_shape(comp.actor.init, jax.random.PRNGKey(0))
-    st = eval_settings.settings_from(eval_cfg.eval)
 
     def select(key, pm, pc):
         return policy.select_action(key, pm, pc, mode="greedy")
 
     model = Model("m", lambda p, o, input_var=None: comp.actor.apply(p, o, train=False),
                   params, select)
-    env_keys, group_keys = episode_keys(st)
-    c = st.batch_levels
-    levels = jnp.zeros(c * env_keys.shape[0], jnp.float32)
-    return make_evaluator(comp.env, model, st).lower(
-        params, jnp.int32(0), levels, jnp.tile(env_keys, (c, 1, 1)), jnp.tile(group_keys, (c, 1)))
+    return levels.lower_sweep(comp.env, model, eval_settings.settings_from(eval_cfg.eval))
 
 
 def programs(cfg: config.Config, eval_cfg: config.Config) -> dict:

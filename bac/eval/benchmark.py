@@ -10,14 +10,9 @@ writes benchmark.csv, benchmark.md, one figure per perturbation, config.toml and
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
 import dataclasses
 import json
-import sys
-import threading
 import time
-from collections.abc import Callable
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -25,26 +20,47 @@ import numpy as np
 from bac.base.config import describe_fields
 from bac.base.config import load as config_load
 from bac.base.errors import UserError
+from bac.eval.harness import (
+    error,
+    eval_env,
+    load_agents,
+    logger,
+    on_cpu,
+    open_output,
+    output_dir,
+    run_sweeps,
+)
 from bac.io.progress import QUIET_HELP
 from bac.io.rundir import packaged_config, removed_if_left_empty
 
 DEFAULT_CONFIG = packaged_config("benchmark.toml")
 # Sweep order on a CPU, slowest first (K forward passes; then the moments; the one-model
 # ensemble has a fifth of the others' parameter sets to sweep).
-SLOWEST_FIRST = ("bayes-sampling", "bayes-moments", "det", "ensemble")
-# Which run each method needs.
-NEEDS = {"det": "det", "ensemble": "det", "bayes-moments": "bayes", "bayes-sampling": "bayes"}
+SLOWEST_FIRST = ("bayes-sampling", "mc-dropout", "bayes-moments", "det", "det-augmented",
+                 "ensemble")
+# Which run each method needs (the CLI flag naming it; bac.eval.methods.NEEDS).
+NEEDS = {"det": "det", "ensemble": "det", "bayes-moments": "bayes", "bayes-sampling": "bayes",
+         "mc-dropout": "dropout", "det-augmented": "augmented"}
+RUN_FLAGS = ("bayes", "det", "dropout", "augmented")
 EPILOG = """\
 examples:
   python -m bac benchmark --bayes runs/c5/train-bayes --det runs/c5/train-det --out runs/bench
   python -m bac benchmark --bayes runs/b --det runs/d --out runs/bench-small \\
       --set eval.episodes=10 --set 'benchmark.methods=["det","ensemble"]'
 
---bayes / --det: run directories, each a train.seeds > 1 run (its seed-<s>/ directories) or
-several runs; the ensemble uses every DET seed together. The methods run the same episodes
+  python -m bac benchmark --dropout runs/mcd --augmented runs/aug --out runs/bench-aug \\
+      --set 'benchmark.methods=["mc-dropout","det-augmented"]'
+
+--bayes / --det / --dropout / --augmented: run directories, each a train.seeds > 1 run (its
+seed-<s>/ directories) or several runs; the ensemble uses every DET seed together; mc-dropout
+reads --dropout (a DET run trained with agent.dropout > 0), det-augmented --augmented (one
+trained with agent.train_noise_sigma_max > 0). Action rules: eval.uncertainty_override with
+eval.override_quantile = q, or eval.fallback_quantile = q, each at the q-quantile of every
+method's own clean chosen-action variance (one q per run; experiments/benchmark_competent.py
+sweeps q). The methods run the same episodes
 (same starts, same noise keys per level). --out must be new or empty (nothing is overwritten);
 outputs there: benchmark.csv, benchmark.md, drop_<perturbation>.png, config.toml (the [eval]
-and [benchmark] sections used), run-<bayes|det>-<i>.toml (each run's own config) and
+and [benchmark] sections used), run-<flag>-<i>.toml (each run's own config) and
 timing.json. The dither control is not run (eval.dither is ignored).
 
 keys (section.key = value in the packaged benchmark.toml  [allowed values]  meaning):
@@ -65,6 +81,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="the Bayesian run: a train.seeds > 1 run or several runs")
     p.add_argument("--det", metavar="RUN_DIR", nargs="+",
                    help="the deterministic run (same forms; >= 2 seeds for the ensemble)")
+    p.add_argument("--dropout", metavar="RUN_DIR", nargs="+", help="mc-dropout: a DET run "
+                   "trained with agent.dropout > 0 (same forms)")
+    p.add_argument("--augmented", metavar="RUN_DIR", nargs="+", help="det-augmented: a DET run "
+                   "trained with agent.train_noise_sigma_max > 0 (same forms)")
     p.add_argument("--out", metavar="DIR", help="output directory, new or empty (default "
                    "runs/benchmark-<timestamp>)")
     p.add_argument("--config", metavar="FILE", default=None,
@@ -76,13 +96,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
     p.set_defaults(func=run)
     return p
-
-
-def _log() -> Callable[[str], None]:
-    def say(msg: str) -> None:
-        print(f"benchmark: {msg}", file=sys.stderr, flush=True)
-
-    return say
 
 
 def stated_levels(bench, settings) -> dict[str, float]:
@@ -117,19 +130,11 @@ def _check(cfg, settings, given: dict) -> None:
     methods = cfg.benchmark.methods
     if not methods:
         raise UserError("benchmark.methods: name at least one method")
-    for flag in ("bayes", "det"):
+    for flag in RUN_FLAGS:
         need = [m for m in methods if NEEDS[m] == flag]
         if need and flag not in given:
             raise UserError(f"--{flag}: required by benchmark.methods {', '.join(need)}")
     stated_levels(cfg.benchmark, settings)
-
-
-def _load(given: dict) -> dict[str, list]:
-    """{flag: [agent per training seed]} (each checked for its actor kind)."""
-    from bac.eval.cli import expand_run_dirs, load_model
-
-    return {flag: [load_model(flag, d)[1] for d in expand_run_dirs(flag, paths)]
-            for flag, paths in given.items()}
 
 
 def time_methods(built: dict, obs, repeats: int) -> dict[str, dict]:
@@ -163,77 +168,64 @@ def _observations(env, n: int):
 def run(args) -> int:
     """benchmark entry point; returns the exit status (2 with a one-line error on bad input)."""
     from bac.base import config as config_mod
-    from bac.eval import bench_report, methods
+    from bac.eval import methods
     from bac.eval.levels import evaluate_model
-    from bac.eval.report import write_eval_record
     from bac.eval.settings import settings_from
-    from bac.io import rundir
-    from bac.io.progress import start_ticker
 
-    say = _log()
+    say = logger("benchmark")
     try:
         cfg = config_mod.load(DEFAULT_CONFIG if args.config is None else args.config,
                               list(args.overrides))
         settings = dataclasses.replace(settings_from(cfg.eval), dither=False)
         given = {k: getattr(args, k) for k in ("bayes", "det") if getattr(args, k)}
-        out = Path(args.out) if args.out else Path("runs") / time.strftime(
-            "benchmark-%Y%m%d-%H%M%S")
-        rundir.check_fresh_out(out, "pick another --out; nothing is overwritten")
+        out = output_dir(args.out, "benchmark")
         _check(cfg, settings, given)
         stated = stated_levels(cfg.benchmark, settings)
         with removed_if_left_empty(out):
-            agents = _load(given)
+            agents = load_agents(given)
             built = {m: methods.build(m, agents.get("bayes", []), agents.get("det", []),
                                       cfg.benchmark.samples) for m in cfg.benchmark.methods}
     except UserError as e:
-        print(f"bac: error: {e}", file=sys.stderr)
-        return 2
-    everyone = [a for runs in agents.values() for a in runs]
-    if len({(a.config.env.name, a.config.env.overrides) for a in everyone}) != 1:
-        say("warning: the runs were trained in different envs; evaluating in the first one's")
-    env = everyone[0].make_env()
-    out.mkdir(parents=True, exist_ok=True)  # only now: a failed input check leaves no folder
-    write_eval_record(out, cfg, agents, sections=("eval", "benchmark"), command="benchmark")
-    timing = {"backend": jax.default_backend(), "device": str(jax.devices()[0])}
+        return error(e)
+    env = eval_env([a for runs in agents.values() for a in runs], say)
+    timing = open_output(out, cfg, agents, sections=("eval", "benchmark"), command="benchmark")
     t_all = time.perf_counter()
-    compiled, left = threading.Event(), [len(built)]
 
-    def progress(msg: str) -> None:
-        say(msg)
-        if " compiled in " in msg:
-            left[0] -= 1
-            if left[0] <= 0:
-                compiled.set()
-
-    def sweep(name):
+    def sweep(name, on_event):
         model, seeds = built[name]
         timing[name] = {}
         t0 = time.perf_counter()
-        res = evaluate_model(env, model, settings, progress=progress, timing=timing[name],
+        res = evaluate_model(env, model, settings, on_event=on_event, timing=timing[name],
                              seed_params=seeds)
         timing[name]["total_s"] = time.perf_counter() - t0
         say(f"{name}: {timing[name]['total_s']:.1f}s ({len(seeds)} parameter set(s))")
         return res
 
-    start_ticker("benchmark: compiling the sweeps (one program per method)…", compiled)
-    workers = 2 if jax.default_backend() == "cpu" else 1  # CPU: two sweeps share the cores
     try:
-        with concurrent.futures.ThreadPoolExecutor(workers) as pool:
-            # the slowest sweeps start first, so the two threads end close together
-            futures = {m: pool.submit(sweep, m) for m in sorted(built, key=SLOWEST_FIRST.index)}
-            swept = [futures[m].result() for m in built]
+        # CPU: two sweeps share the cores; the slowest start first, so the two threads end
+        # close together
+        swept = run_sweeps({m: (lambda ev, m=m: sweep(m, ev)) for m in built},
+                           programs=len(built), workers=2 if on_cpu() else 1,
+                           ticker="benchmark: compiling the sweeps (one program per method)…",
+                           on_event=lambda ev: say(ev.message),
+                           start_order=sorted(built, key=SLOWEST_FIRST.index))
     except UserError as e:
-        print(f"bac: error: {e}", file=sys.stderr)
-        return 2
-    finally:
-        compiled.set()
-    results = [r for rs in swept for r in rs]
+        return error(e)
+    results = [r for rs in swept.values() for r in rs]
     t0 = time.perf_counter()
     cost = time_methods(built, _observations(env, cfg.benchmark.cost_batch),
                         cfg.benchmark.cost_repeats)
     timing["cost"] = cost
     timing["cost_s"] = time.perf_counter() - t0
     timing["total_s"] = time.perf_counter() - t_all
+    _write(out, cfg, settings, built, agents, results, cost, stated, timing, say)
+    return 0
+
+
+def _write(out, cfg, settings, built, agents, results, cost, stated, timing, say) -> None:
+    """benchmark.csv, benchmark.md, the figures and timing.json; the winners said last."""
+    from bac.eval import bench_report, methods
+
     rows = bench_report.benchmark_rows(results, list(built), cost)
     bench_report.write_csv(rows, out / "benchmark.csv")
     runs_note = "Runs: " + "; ".join(
@@ -250,4 +242,3 @@ def run(args) -> int:
     for line in won:
         say(line.removeprefix("- "))
     say(f"wrote {out}")
-    return 0

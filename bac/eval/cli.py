@@ -7,15 +7,11 @@ directories), sweeps them (``bac.eval.levels``), and writes the report (``bac.ev
 from __future__ import annotations
 
 import argparse
-import concurrent.futures
-import functools
-import threading
+import json
+import sys
 import time
-from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
 
-import jax
 import numpy as np
 
 from bac import side_by_side
@@ -23,12 +19,22 @@ from bac.base.config import describe_fields
 from bac.base.config import load as config_load
 from bac.base.errors import UserError
 from bac.eval import gate
+from bac.eval.harness import (  # expand_run_dirs / load_model: re-exported (tests, scripts)
+    error,
+    eval_env,
+    expand_run_dirs,
+    load_model,
+    logger,
+    on_cpu,
+    open_output,
+    output_dir,
+    run_sweeps,
+)
 from bac.eval.levels import clean_variance_quantile, evaluate_constant, evaluate_model
 from bac.eval.mechanism import write_mechanism_csv
 from bac.eval.report import (
     write_csv,
     write_episodes_csv,
-    write_eval_record,
     write_figures,
     write_gate_csv,
     write_markdown,
@@ -107,16 +113,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def _log() -> Callable[[str], None]:
-    """Progress lines on stderr (always plain lines; --quiet only drops training's bar)."""
-    import sys
-
-    def say(msg: str) -> None:
-        print(f"eval-noise: {msg}", file=sys.stderr, flush=True)
-
-    return say
-
-
 def _load_config(args):
     from bac.base import config as config_mod
 
@@ -137,7 +133,7 @@ def _train_both(args, out: Path, say) -> dict[str, Path]:
     cfgs = {kind: config_mod.load(path, [*sets, f"agent.kind={kind}"]) for kind in MODELS}
     for cfg in cfgs.values():
         build.check_env(cfg)  # a bad [env] is one line before anything is trained
-    if _on_cpu() and not any(c.train.num_processes for c in cfgs.values()):
+    if on_cpu() and not any(c.train.num_processes for c in cfgs.values()):
         dirs = {kind: out / f"train-{kind}" for kind in cfgs}
         say(f"no run directories given: training {' and '.join(cfgs)} side by side on the CPU "
             f"({cfgs['bayes'].train.total_env_steps} env steps each; one process each, output "
@@ -151,64 +147,6 @@ def _train_both(args, out: Path, say) -> dict[str, Path]:
     return runs
 
 
-def _on_cpu() -> bool:
-    """Train and sweep the models side by side: on a CPU one of them leaves a core idle much of
-    the time (bac.side_by_side); a GPU runs one program at a time best."""
-    return jax.default_backend() == "cpu"
-
-
-def _check_run_dir(flag: str, path: str) -> Path:
-    d = Path(path)
-    if not d.exists():
-        raise UserError(f"--{flag} {path}: no such run directory")
-    if not d.is_dir():
-        raise UserError(f"--{flag} {path}: not a directory")
-    if not any(d.iterdir()):
-        raise UserError(f"--{flag} {path}: run directory is empty")
-    return d
-
-
-def _seed_number(d: Path) -> int:
-    try:
-        return int(d.name.removeprefix("seed-"))
-    except ValueError:
-        return 1 << 30
-
-
-def expand_run_dirs(flag: str, paths: Sequence[str] | str) -> list[Path]:
-    """The training-seed run directories behind --bayes / --det: each path is a run (it has
-    checkpoints/) or a train.seeds > 1 run (its seed-<s>/ directories, in seed order; see
-    bac.io.rundir.seed_dirs). Every path is checked; duplicates are an error."""
-    paths = [paths] if isinstance(paths, str | Path) else list(paths)
-    out: list[Path] = []
-    for path in paths:
-        d = _check_run_dir(flag, str(path))
-        seeds = sorted((c for c in d.glob("seed-*") if c.is_dir()), key=_seed_number)
-        out += seeds if seeds and not (d / "checkpoints").is_dir() else [d]
-    resolved = [p.resolve() for p in out]
-    if len(set(resolved)) != len(resolved):
-        raise UserError(f"--{flag}: the same run directory is given twice")
-    return out
-
-
-def load_model(flag: str, run_dir: Path, override: bool = False, moments: str = "mean_field",
-               mc_samples: int = 32) -> tuple[Model, Any]:
-    """(Model, agent) from a run directory; the actor must be of kind `flag` (bayes / det).
-    override: eval.uncertainty_override (the authors' least-uncertain-action rule); moments,
-    mc_samples: eval.uncertainty_moments / eval.mc_samples (``bac.eval.moments``): the
-    covariance every uncertainty number reads. Attacks differentiate the actor's own moments."""
-    from bac.agent import load
-
-    try:
-        agent = load(run_dir)
-    except UserError as e:
-        raise UserError(f"--{flag} {run_dir}: {e}") from None
-    kind = agent.config.agent.kind
-    if kind != flag:
-        raise UserError(f"--{flag} {run_dir}: holds a {kind!r} actor, expected {flag!r}")
-    return Model.from_agent(flag, agent, override, moments, mc_samples), agent
-
-
 def sweep_eta(settings, n_runs: int):
     """The overall ETA of every sweep call of ``n_runs`` training seeds (all models), each
     call weighted by its forward / backward passes per step (as ``batch_levels`` weighs them)."""
@@ -219,46 +157,34 @@ def sweep_eta(settings, n_runs: int):
     return WorkEta(calls, {"fgsm": 2.0, "pgd": settings.pgd_steps + 2.0})
 
 
-def _same_env(cfgs) -> bool:
-    return len({(c.env.name, c.env.overrides) for c in cfgs}) == 1
-
-
-def run(args) -> int:
-    """eval-noise entry point; returns the exit status (2 with a one-line error on bad input)."""
-    import json
-    import sys
-
-    from bac.io import rundir
-
-    say = _log()
-    try:
-        cfg = _load_config(args)
-        settings = settings_from(cfg.eval)
-        given = {k: getattr(args, k) for k in MODELS if getattr(args, k) is not None}
-        dirs = {k: expand_run_dirs(k, v) for k, v in given.items()}
-        stamp = time.strftime("eval-noise-%Y%m%d-%H%M%S")
-        out = Path(args.out) if args.out else Path("runs") / stamp
-        rundir.check_fresh_out(out, "pick another --out; nothing is overwritten")
-        with removed_if_left_empty(out):
-            if not dirs:
-                out.mkdir(parents=True, exist_ok=True)
-                try:
-                    trained = _train_both(args, out, say)
-                except side_by_side.RunsStopped as e:
-                    print(f"bac: {'error: ' if e.status == 2 else ''}{e}", file=sys.stderr)
-                    return e.status
+def _load(args, cfg, settings, say):
+    """(output folder, run directories, {model: [(Model, agent) per training seed]}): --bayes /
+    --det, or both trained first (into the output folder) when neither is given; a stopped
+    training returns its RunsStopped in the third place."""
+    given = {k: getattr(args, k) for k in MODELS if getattr(args, k) is not None}
+    dirs = {k: expand_run_dirs(k, v) for k, v in given.items()}
+    out = output_dir(args.out, "eval-noise")
+    with removed_if_left_empty(out):
+        if not dirs:
+            out.mkdir(parents=True, exist_ok=True)
+            try:
+                trained = _train_both(args, out, say)
+            except side_by_side.RunsStopped as e:
+                stopped = e  # raised below, outside: the stopped runs' folder stays
+            else:
+                stopped = None
                 dirs = {k: expand_run_dirs(k, [str(d)]) for k, d in trained.items()}
-            loaded = {k: [load_model(k, d, settings.uncertainty_override,
-                                     settings.uncertainty_moments, settings.mc_samples)
-                          for d in ds]
-                      for k, ds in dirs.items()}
-    except UserError as e:
-        print(f"bac: error: {e}", file=sys.stderr)
-        return 2
-    agents = [agent for runs in loaded.values() for _, agent in runs]
-    if not _same_env([a.config for a in agents]):
-        say("warning: the runs were trained in different envs; evaluating in the first one's")
-    env = agents[0].make_env()
+            if stopped is not None:
+                return out, dirs, stopped
+        loaded = {k: [load_model(k, d, settings.uncertainty_override,
+                                 settings.uncertainty_moments, settings.mc_samples) for d in ds]
+                  for k, ds in dirs.items()}
+    return out, dirs, loaded
+
+
+def _override_thresholds(env, settings, loaded, say) -> dict[str, float]:
+    """eval.override_quantile > 0: each model's threshold from its clean start states (the
+    models in ``loaded`` are rebuilt with it); {} otherwise."""
     thresholds = {}
     if settings.uncertainty_override and settings.override_quantile > 0:
         for name, runs in loaded.items():
@@ -269,70 +195,86 @@ def run(args) -> int:
             loaded[name] = [(Model.from_agent(name, agent, True, settings.uncertainty_moments,
                                               settings.mc_samples, thresholds[name]), agent)
                             for _, agent in runs]
-    out.mkdir(parents=True, exist_ok=True)  # only now: a failed input check leaves no folder
-    write_eval_record(out, cfg, {name: [agent for _, agent in runs]
-                                 for name, runs in loaded.items()})
+    return thresholds
 
-    timing = {"backend": jax.default_backend(), "device": str(jax.devices()[0]),
-              **({"override_thresholds": thresholds} if thresholds else {})}
+
+def run(args) -> int:
+    """eval-noise entry point; returns the exit status (2 with a one-line error on bad input)."""
+    say = logger("eval-noise")
+    try:
+        cfg = _load_config(args)
+        settings = settings_from(cfg.eval)
+        if settings.fallback_quantile > 0:  # bac.eval.uses: the benchmark's action rule
+            raise UserError("eval.fallback_quantile: applied by `bac benchmark` only; leave "
+                            "it at 0 for eval-noise")
+        out, dirs, loaded = _load(args, cfg, settings, say)
+    except UserError as e:
+        return error(e)
+    if isinstance(loaded, side_by_side.RunsStopped):
+        print(f"bac: {'error: ' if loaded.status == 2 else ''}{loaded}", file=sys.stderr)
+        return loaded.status
+    env = eval_env([agent for runs in loaded.values() for _, agent in runs], say)
+    thresholds = _override_thresholds(env, settings, loaded, say)
+    timing = open_output(out, cfg, {name: [agent for _, agent in runs]
+                                    for name, runs in loaded.items()})
+    if thresholds:
+        timing["override_thresholds"] = thresholds
     t_all = time.perf_counter()
-
-    from bac.io.progress import start_ticker
-
-    compiled = threading.Event()  # set when every model has said "compiled in"
-    left = [len(loaded)]
     eta = sweep_eta(settings, sum(len(runs) for runs in loaded.values()))
 
-    def say_compiled(msg: str) -> None:
-        if " compiled in " not in msg:  # one sweep call done: the overall ETA
-            kind = next((p for p in PERTURBATIONS if f" {p} [" in msg), None)
-            say(f"{msg}; sweeps {eta.tick(kind)}")
-            return
-        say(msg)
-        eta.start()
-        left[0] -= 1
-        if left[0] <= 0:
-            compiled.set()
+    def on_event(ev) -> None:
+        if ev.kind == "compiled":
+            say(ev.message)
+            eta.start()
+        else:  # one sweep call done: the overall ETA
+            say(f"{ev.message}; sweeps {eta.tick(ev.perturbation)}")
 
-    def sweep(name, runs):
+    def sweep(name, on_event):
+        runs = loaded[name]
         t0 = time.perf_counter()
         timing[name] = {}
         params = [m.params for m, _ in runs]
-        out = evaluate_model(env, runs[0][0], settings, progress=say_compiled,
-                             timing=timing[name], seed_params=params)
+        res = evaluate_model(env, runs[0][0], settings, on_event=on_event, timing=timing[name],
+                             seed_params=params)
         t_gate = time.perf_counter()
-        clean = sorted((r for r in out if r.perturbation == "gaussian" and r.level == 0.0),
+        clean = sorted((r for r in res if r.perturbation == "gaussian" and r.level == 0.0),
                        key=lambda r: r.train_seed)
         rows = gate.seed_rows(env, runs[0][0], params, clean, episodes=settings.episodes,
                               max_steps=settings.max_steps)
         timing[name]["gate_s"] = time.perf_counter() - t_gate
         timing[name]["total_s"] = time.perf_counter() - t0
         say(f"{name}: {timing[name]['total_s']:.1f}s ({len(runs)} training seed(s))")
-        return out, rows
+        return res, rows
 
-    def constant_sweep():
+    def constant_sweep(_on_event):
         t0 = time.perf_counter()
-        out = evaluate_constant(env, settings)
+        res = evaluate_constant(env, settings)
         timing["constant_s"] = time.perf_counter() - t0
-        return out
+        return res
 
-    jobs = [functools.partial(sweep, name, runs) for name, runs in loaded.items()]
-    start_ticker("eval-noise: compiling the sweeps (one program per model)…", compiled)
+    jobs = {name: (lambda ev, name=name: sweep(name, ev)) for name in loaded}
     try:
         # on a CPU the sweeps run side by side in threads (1.25x less wall time for the two
         # agents and the constant baseline on 2 cores, same numbers); a GPU takes them in turn
-        with concurrent.futures.ThreadPoolExecutor(len(jobs) + 1 if _on_cpu() else 1) as pool:
-            futures = [pool.submit(j) for j in [*jobs, constant_sweep]]
-            *swept, (constant, fixed) = [f.result() for f in futures]
+        done = run_sweeps({**jobs, "constant": constant_sweep}, programs=len(loaded),
+                          ticker="eval-noise: compiling the sweeps (one program per model)…",
+                          workers=len(jobs) + 1 if on_cpu() else 1, on_event=on_event)
     except UserError as e:
-        print(f"bac: error: {e}", file=sys.stderr)
-        return 2
-    finally:
-        compiled.set()  # stops the ticker
+        return error(e)
+    constant, fixed = done.pop("constant")
+    swept = list(done.values())
     results = [r for rs, _ in swept for r in rs]
     gate_rows = [row for _, rows in swept for row in rows]
-    best_action = int(np.argmax([np.mean(r.episode_return) for r in fixed]))
     timing["total_s"] = time.perf_counter() - t_all
+    _write(out, settings, env, results, constant, fixed, gate_rows, thresholds, dirs, timing, say)
+    return 0
+
+
+def _write(out, settings, env, results, constant, fixed, gate_rows, thresholds, dirs, timing,
+           say) -> None:
+    """results.csv / gate.csv / episodes.csv / mechanism.csv / results.md, the figures, the
+    MCAP and timing.json; the verdict sentence said last."""
+    best_action = int(np.argmax([np.mean(r.episode_return) for r in fixed]))
     rows = summarise([*results, constant])
     comparisons = compare_models(results)
     checks = sanity_checks(rows, [*results, constant]) + gate_checks(
@@ -361,4 +303,3 @@ def run(args) -> int:
     (out / "timing.json").write_text(json.dumps(timing, indent=2) + "\n")
     say(sentence)
     say(f"wrote {out}")
-    return 0

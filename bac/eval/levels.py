@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -39,6 +39,38 @@ def episode_keys(settings: EvalSettings) -> tuple[jax.Array, jax.Array]:
     )
     group_keys = jax.vmap(lambda r: jax.random.fold_in(r, 2**31 - 1))(roots)
     return env_keys, group_keys
+
+
+def lower_sweep(env: Any, model: Model, settings: EvalSettings, params: Any = None):
+    """The sweep program of ``model`` under ``settings``, lowered (``jax.jit(...).lower``) at the
+    shapes of every call of ``evaluate_model``: ``batch_levels`` levels x eval seeds groups of
+    episodes / seeds envs, and, with ``eval.dither_rule`` "flip_matrix", one flip matrix per
+    group. params: the actor parameters (default ``model.params``; a ``jax.ShapeDtypeStruct``
+    tree is enough). ``.compile()`` of the result is the one compilation a model's sweep uses.
+    """
+    env_keys, group_keys = episode_keys(settings)
+    n_seeds, c = env_keys.shape[0], settings.batch_levels
+    groups = c * n_seeds
+    transitions = (jnp.broadcast_to(jnp.eye(int(env.num_actions), dtype=jnp.float32),
+                                    (groups, int(env.num_actions), int(env.num_actions)))
+                   if settings.dither_rule == "flip_matrix" else None)
+    return make_evaluator(env, model, settings).lower(
+        model.params if params is None else params, jnp.int32(0),
+        jnp.zeros(groups, jnp.float32), jnp.tile(env_keys, (c, 1, 1)),
+        jnp.tile(group_keys, (c, 1)), transitions)
+
+
+class SweepEvent(NamedTuple):
+    """What ``evaluate_model`` tells its ``on_event`` callback as it goes: "compiled" once the
+    model's sweep program has compiled (``seconds``: its compile time), "call" after each call
+    (one chunk of a perturbation's levels for one training seed; ``seconds``: its run time).
+    ``message`` is the progress line said for it."""
+
+    kind: str  # "compiled" | "call"
+    model: str
+    perturbation: str | None
+    seconds: float
+    message: str
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +123,7 @@ def evaluate_model(
     timing: dict | None = None,
     seed_params: Sequence[Any] | None = None,
     perturbations: Sequence[str] = PERTURBATIONS,
+    on_event: Callable[[SweepEvent], None] | None = None,
 ) -> list[LevelResult]:
     """Run every perturbation and level for one model; returns one LevelResult per level.
 
@@ -100,8 +133,10 @@ def evaluate_model(
 
     Each call evaluates `batch_levels` levels x seeds groups of episodes/seeds envs; the last
     chunk of a perturbation is padded with copies of its last level (results dropped) so that
-    every call has the same shapes and reuses the one compilation (compiled ahead of time; its
-    seconds go to timing["compile_s"], each perturbation's run seconds to timing[name + "_s"]).
+    every call has the same shapes and reuses the one compilation (``lower_sweep``, compiled
+    ahead of time; its seconds go to timing["compile_s"], each perturbation's run seconds to
+    timing[name + "_s"]). progress gets one line per event; on_event the event itself
+    (``SweepEvent``: the compile, then each call).
     """
     env_keys, group_keys = episode_keys(settings)
     n_seeds, m = env_keys.shape[:2]
@@ -125,9 +160,7 @@ def evaluate_model(
         mats = list(mats) + [mats[-1]] * (c - len(mats))
         return jnp.repeat(jnp.asarray(np.stack(mats), jnp.float32), n_seeds, axis=0)
 
-    identity = [np.eye(num_actions)] * c
     t0 = time.perf_counter()
-    first = settings.levels("gaussian")[:c] or (0.0,)
     seed_params = [model.params] if seed_params is None else list(seed_params)
     ref_tree = jax.tree.structure(model.params)
     for i, params in enumerate(seed_params):
@@ -136,13 +169,18 @@ def evaluate_model(
                                                jax.tree.leaves(model.params), strict=True)):
             raise UserError(f"{model.name}: training seed {i} has a different architecture "
                               "from the first seed")
-    evaluate = make_evaluator(env, model, settings).lower(
-        model.params, jnp.int32(0), levels_array(first), all_env_keys, all_group_keys,
-        transitions_array(identity)).compile()
+    evaluate = lower_sweep(env, model, settings).compile()
     timing["compile_s"] = time.perf_counter() - t0
-    if progress:
-        progress(f"{model.name}: compiled in {timing['compile_s']:.1f}s "
-                 f"({c} levels x {n_seeds} seeds x {m} envs per call)")
+
+    def tell(kind: str, perturbation: str | None, seconds: float, message: str) -> None:
+        if on_event:
+            on_event(SweepEvent(kind, model.name, perturbation, seconds, message))
+        if progress:
+            progress(message)
+
+    tell("compiled", None, timing["compile_s"],
+         f"{model.name}: compiled in {timing['compile_s']:.1f}s "
+         f"({c} levels x {n_seeds} seeds x {m} envs per call)")
     results = []
     for kind, name in enumerate(PERTURBATIONS):
         if name not in perturbations:
@@ -170,11 +208,10 @@ def evaluate_model(
                             r, dither_rate=float(values[start + i]),
                             dither_matrix=mats[start + i] if by_matrix else None)
                     results.append(r)
-                if progress:
-                    steps = int(out.length.max()) if out.length.size else 0
-                    progress(f"{model.name} seed {train_seed} {name} {list(chunk)}: "
-                             f"{time.perf_counter() - t0:.1f}s "
-                             f"(longest scored episode {steps} steps)")
+                steps = int(out.length.max()) if out.length.size else 0
+                dt = time.perf_counter() - t0
+                tell("call", name, dt, f"{model.name} seed {train_seed} {name} {list(chunk)}: "
+                     f"{dt:.1f}s (longest scored episode {steps} steps)")
         timing[f"{name}_s"] = time.perf_counter() - t_kind
     return results
 
