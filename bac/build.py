@@ -61,6 +61,8 @@ def build_networks(cfg: Config):
             "input_noise_var": a.input_noise_var, **speed}
     if a.actor_channels:
         opts["channels"] = a.actor_channels
+    if a.dropout > 0:  # MC-dropout training (bac.rl.augment); off: the layout as it is
+        opts["dropout"] = a.dropout
     try:
         actor = networks.make_actor(kind=a.kind, layout=a.actor_layout, **opts)
         critic_opts = {"channels": a.critic_channels or None, **speed}
@@ -73,5 +75,9 @@ def build_networks(cfg: Config):
 
 
 def build(cfg: Config) -> Components:
-    """env, actor and critic of ``cfg``."""
-    return Components(build_env(cfg), *build_networks(cfg))
+    """env, actor and critic of ``cfg`` (an env the training options cannot use: UserError)."""
+    from bac.rl import augment
+
+    env = build_env(cfg)
+    augment.check(cfg, env)
+    return Components(env, *build_networks(cfg))

@@ -161,7 +161,7 @@ def test_bad_inputs_fail_before_compiling(runs, tmp_path, capsys):
     err(["--bayes", b, "--det", d, "--set", "benchmark.occlusion_level=0.3"],
         "benchmark.occlusion_level", "eval.occlusion_levels")
     err(["--bayes", b, "--det", d, "--set", 'benchmark.methods=["det","mc-dropout"]'],
-        "benchmark.methods", "mc-dropout")
+        "--dropout", "required", "mc-dropout")
     one_det = make_seeds(tmp_path, "det", 1)  # a one-seed DET run: no ensemble
     err(["--det", str(one_det), "--set", 'benchmark.methods=["ensemble"]'],
         "ensemble", "at least 2")

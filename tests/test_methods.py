@@ -20,9 +20,10 @@ CHANNELS = "[4,4,4,4,8,8,8,8,8,8]"
 OBS = jax.random.uniform(jax.random.PRNGKey(3), (4, 32, 32, 1))
 
 
-def _agent(kind: str, seed: int = 0, rho: float | None = None, batch_norm: bool = False) -> Agent:
+def _agent(kind: str, seed: int = 0, rho: float | None = None, batch_norm: bool = False,
+           sets: tuple = ()) -> Agent:
     cfg = config.load(None, [f"agent.kind={kind}", f"agent.actor_channels={CHANNELS}",
-                             f"agent.actor_batch_norm={str(batch_norm).lower()}"])
+                             f"agent.actor_batch_norm={str(batch_norm).lower()}", *sets])
     actor, _ = build_networks(cfg)
     # the init's shapes, filled from numpy (actor.init's random ops compile slowly on a CPU)
     rng = np.random.default_rng(seed)
@@ -100,12 +101,15 @@ def test_sampler_against_numpy_monte_carlo_of_the_same_samples(batch_norm):
 def test_every_method_has_the_same_interface():
     bayes = [_agent("bayes", s) for s in (0, 1)]
     dets = [_agent("det", s) for s in (2, 3, 4)]
+    dropout = [_agent("det", s, sets=("agent.dropout=0.2",)) for s in (5, 6)]
+    augmented = [_agent("det", s, sets=("agent.train_noise_sigma_max=1.0",)) for s in (7, 8)]
     key = jax.random.PRNGKey(0)
     got = {}
     for name in methods.METHODS:
-        model, seeds = methods.build(name, bayes, dets, samples=3)
+        model, seeds = methods.build(name, bayes, dets, samples=3, dropout=dropout,
+                                     augmented=augmented)
         assert model.name == name
-        assert len(seeds) == (1 if name == "ensemble" else 2 if name.startswith("bayes") else 3)
+        assert len(seeds) == {"ensemble": 1, "det": 3}.get(name, 2)
         def outputs(x, m=model, p=seeds[-1]):  # the moments and the attacks' gradient
             attack = m.attack_apply or m.apply
             return m.apply(p, x), jax.grad(lambda y: attack(p, y)[0][:, 0].sum())(x)
@@ -118,7 +122,7 @@ def test_every_method_has_the_same_interface():
         np.testing.assert_array_equal(np.asarray(action), np.asarray(pm).argmax(-1))
         # the attacks' gradient through attack_apply exists and is finite
         assert g.shape == OBS.shape and bool(jnp.all(jnp.isfinite(g)))
-        if name == "det":
+        if name in ("det", "det-augmented"):
             assert np.all(np.asarray(pc) == 0.0)
         else:
             var = np.diagonal(np.asarray(pc), axis1=-2, axis2=-1)
@@ -128,8 +132,13 @@ def test_every_method_has_the_same_interface():
 
 def test_bad_method_choices_are_one_line_errors():
     b, d = _agent("bayes"), _agent("det")
-    with pytest.raises(ValueError, match="mc-dropout.*not offered"):
+    with pytest.raises(ValueError, match="mc-dropout: needs the --dropout run"):
         methods.build("mc-dropout", [b], [d])
+    with pytest.raises(ValueError, match="mc-dropout: /runs/det-0 was trained without it "
+                       r"\(agent.dropout = 0\)"):
+        methods.build("mc-dropout", [b], [d], dropout=[d])
+    with pytest.raises(ValueError, match=r"det-augmented: /runs/det-0 .*agent.train_noise_sigma_"):
+        methods.build("det-augmented", [b], [d], augmented=[d])
     with pytest.raises(ValueError, match="at least 2"):
         methods.build("ensemble", [b], [d])
     with pytest.raises(ValueError, match="needs a 'det' actor"):

@@ -27,7 +27,8 @@ SECTIONS = ("env", "agent", "train", "log", "eval", "benchmark")
 RUN_SECTIONS = SECTIONS[:5]
 # The uncertainty methods of `bac benchmark` (bac.eval.methods.METHODS; kept here so that
 # loading a config needs no JAX).
-BENCHMARK_METHODS = ("det", "bayes-moments", "bayes-sampling", "ensemble")
+BENCHMARK_METHODS = ("det", "bayes-moments", "bayes-sampling", "ensemble", "mc-dropout",
+                     "det-augmented")
 # agent.loss per agent.kind ("paper" is each kind's own standard surrogate; bac.rl.losses)
 LOSSES_OF_KIND = {"bayes": ("paper", "authors", "pg"), "det": ("paper", "nll")}
 
@@ -111,6 +112,13 @@ class AgentConfig:
     rho_learning_rate: float = _spec(0.0, lo=0.0, hi=1.0,
                                      doc="Adam step size of the Bayes actor's rho (posterior "
                                      "variances); 0 = agent.learning_rate")
+    dropout: float = _spec(0.0, lo=0.0, hi=0.9, doc="MC-dropout training (bac.rl.augment): "
+                           "inverted dropout at this rate where the actor layout declares "
+                           "dropout, in the rollout and in the update (the same masks); 0 = off")
+    train_noise_sigma_max: float = _spec(0.0, lo=0.0, doc="noise-augmented training: Gaussian "
+                                         "depth noise (metres, unclipped) on the actor's "
+                                         "training images, sigma per env and episode from "
+                                         "U[0, this]; 0 = off")
     input_noise_var: float = _spec(0.0, lo=0.0, doc="known variance of every actor input "
                                    "pixel (normalised units²), propagated from the first conv "
                                    "on (its output variance gains Σ w²·var); 0 = exact image")
@@ -208,6 +216,10 @@ class EvalConfig:
         "quantile of the model's chosen-action variance on clean images (the eval spawn "
         "table's starts, every training seed pooled; the same moments as every uncertainty "
         "number), in place of agent.override_threshold; 0 = agent.override_threshold")
+    fallback_quantile: float = _spec(
+        0.0, lo=0.0, hi=1.0, doc="`bac benchmark`: the cautious fallback (bac.eval.uses): "
+        "where the greedy action is forward and its variance exceeds this quantile of the "
+        "model's clean chosen-action variance, the more probable turn instead; 0 = off")
     dither: bool = _spec(True, doc="random-dither control: clean images with the greedy action "
                          "replaced by a random other one at each Gaussian level's measured "
                          "action-change rate (a reward change it reproduces is no robustness "
@@ -252,11 +264,11 @@ class BenchmarkConfig:
     """`python -m bac benchmark`: which uncertainty methods, and the level of each perturbation
     that its table states (each must be one of the [eval] section's levels of that kind)."""
 
-    methods: tuple = _spec(list(BENCHMARK_METHODS), choices=BENCHMARK_METHODS, words=True,
-                           doc="uncertainty methods to compare (bac.eval.methods; MC-dropout "
-                           "is not offered: the actor is never trained with dropout)")
+    methods: tuple = _spec(list(BENCHMARK_METHODS[:4]), choices=BENCHMARK_METHODS, words=True,
+                           doc="uncertainty methods to compare (bac.eval.methods; "
+                           "mc-dropout needs --dropout, det-augmented --augmented)")
     samples: int = _spec(8, lo=2, hi=4096, doc="bayes-sampling: posterior weight samples per "
-                         "step (K forward passes)")
+                         "step, mc-dropout: dropout masks (K forward passes)")
     gaussian_level: float = _spec(1.0, lo=0.0, doc="the table's Gaussian sigma (eval.noise_space "
                                   "units, metres by default), one of eval.gaussian_sigmas")
     dropped_pixels_level: float = _spec(0.1, lo=0.0, hi=1.0, doc="the table's dropped-pixel "
@@ -464,14 +476,27 @@ def to_toml(cfg: Config, sections=SECTIONS) -> str:
 
 
 PLACEMENT_KEYS = ("devices", "seeds_loop", "coordinator_address", "num_processes", "process_id")
+# Keys added after runs were recorded (issue 38): hashed only when set, so the hash (and the
+# resume check) of a run that predates them is unchanged.
+HASHED_WHEN_SET = (("agent", "dropout"), ("agent", "train_noise_sigma_max"),
+                   ("eval", "fallback_quantile"))
 
 
 def config_hash(cfg: Config) -> str:
-    """sha256 of the resolved TOML of the RUN_SECTIONS without the placement keys, first 16
-    hex digits ([benchmark] changes no run, so it is not hashed)."""
+    """sha256 of the resolved TOML of the RUN_SECTIONS without the placement keys (nor the
+    HASHED_WHEN_SET keys at their defaults), first 16 hex digits ([benchmark] changes no run,
+    so it is not hashed)."""
     neutral = dataclasses.replace(cfg, train=dataclasses.replace(
         cfg.train, **{k: getattr(TrainConfig, k) for k in PLACEMENT_KEYS}))
-    return hashlib.sha256(to_toml(neutral, RUN_SECTIONS).encode()).hexdigest()[:16]
+    kept, section = [], ""
+    for line in to_toml(neutral, RUN_SECTIONS).splitlines(keepends=True):
+        section = line.strip()[1:-1] if line.startswith("[") else section
+        key = line.split(" = ", 1)[0]
+        if not ((section, key) in HASHED_WHEN_SET and getattr(getattr(cfg, section), key)
+                == getattr(_SECTION_TYPES[section], key)):
+            kept.append(line)
+    text = "".join(kept)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def with_seed(cfg: Config, seed: int) -> Config:

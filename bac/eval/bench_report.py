@@ -26,7 +26,7 @@ KINDS = ("gaussian", "dropped_pixels", "range_noise", "row_blur", "occlusion", "
 CSV_COLUMNS = ("method", "corruption", "level", "level_space", "train_seeds", "episodes",
                "mean_reward", "reward_ci95", "drop", "drop_ci95", "ci_over", "survival_rate",
                "survival_change", "survival_change_ci95", "noise_detection_auroc",
-               "action_change_rate", "cost_per_obs_s", "cost_vs_det")
+               "action_change_rate", "override_rate", "cost_per_obs_s", "cost_vs_det")
 
 
 def _survival_change(runs: Sequence[LevelResult], clean: dict) -> tuple[float, float]:
@@ -76,6 +76,8 @@ def benchmark_rows(results: Sequence[LevelResult], methods: Sequence[str],
                 # a clean image against itself: no detection to measure
                 "noise_detection_auroc": None if is_clean else s["noise_detection_auroc"],
                 "action_change_rate": s["action_change_rate"],
+                # the share of steps at which the action rule (override / fallback) fired
+                "override_rate": s["override_rate"],
                 "cost_per_obs_s": c.get("per_obs_s"), "cost_vs_det": c.get("vs_det"),
             })
     return rows

@@ -23,7 +23,6 @@ from bac.base.errors import UserError
 from bac.eval.harness import (
     error,
     eval_env,
-    load_agents,
     logger,
     on_cpu,
     open_output,
@@ -168,7 +167,7 @@ def _observations(env, n: int):
 def run(args) -> int:
     """benchmark entry point; returns the exit status (2 with a one-line error on bad input)."""
     from bac.base import config as config_mod
-    from bac.eval import methods
+    from bac.eval import methods, uses
     from bac.eval.levels import evaluate_model
     from bac.eval.settings import settings_from
 
@@ -177,18 +176,23 @@ def run(args) -> int:
         cfg = config_mod.load(DEFAULT_CONFIG if args.config is None else args.config,
                               list(args.overrides))
         settings = dataclasses.replace(settings_from(cfg.eval), dither=False)
-        given = {k: getattr(args, k) for k in ("bayes", "det") if getattr(args, k)}
+        given = {k: getattr(args, k) for k in RUN_FLAGS if getattr(args, k, None)}
         out = output_dir(args.out, "benchmark")
         _check(cfg, settings, given)
         stated = stated_levels(cfg.benchmark, settings)
         with removed_if_left_empty(out):
-            agents = load_agents(given)
+            agents = methods.load_runs(given)
             built = {m: methods.build(m, agents.get("bayes", []), agents.get("det", []),
-                                      cfg.benchmark.samples) for m in cfg.benchmark.methods}
+                                      cfg.benchmark.samples, settings.uncertainty_override,
+                                      agents.get("dropout", []), agents.get("augmented", []))
+                     for m in cfg.benchmark.methods}
     except UserError as e:
         return error(e)
     env = eval_env([a for runs in agents.values() for a in runs], say)
+    built, thresholds = uses.apply_rule(env, built, settings, say)  # override / fallback at q
     timing = open_output(out, cfg, agents, sections=("eval", "benchmark"), command="benchmark")
+    if thresholds:
+        timing["rule_thresholds"] = thresholds
     t_all = time.perf_counter()
 
     def sweep(name, on_event):
@@ -224,7 +228,7 @@ def run(args) -> int:
 
 def _write(out, cfg, settings, built, agents, results, cost, stated, timing, say) -> None:
     """benchmark.csv, benchmark.md, the figures and timing.json; the winners said last."""
-    from bac.eval import bench_report, methods
+    from bac.eval import bench_report, methods, uses
 
     rows = bench_report.benchmark_rows(results, list(built), cost)
     bench_report.write_csv(rows, out / "benchmark.csv")
@@ -234,7 +238,8 @@ def _write(out, cfg, settings, built, agents, results, cost, stated, timing, say
              f"{settings.max_steps} steps each); bayes-sampling K = {cfg.benchmark.samples}; "
              f"cost batch {cfg.benchmark.cost_batch} observations, median of "
              f"{cfg.benchmark.cost_repeats} calls; total {timing['total_s']:.0f}s on "
-             f"{timing['device']}.", methods.SUMMARY]
+             f"{timing['device']}.", methods.SUMMARY,
+             uses.note(settings, timing.get("rule_thresholds", {}))]
     won = bench_report.write_markdown(rows, stated, list(built), out / "benchmark.md", notes)
     if not bench_report.write_figures(rows, list(built), out):
         say("matplotlib missing (install the 'plot' extra): figures skipped")

@@ -23,9 +23,16 @@ AUROC) reads ``probs_cov``; the policy is the argmax of ``probs_mean``.
   leading member axis): policy = the members' mean probabilities, uncertainty = the unbiased
   covariance across members; identical members give exactly zero covariance
   (``moments.sample_moments``). The attacks differentiate the members' mean.
-- MC-dropout is not offered: the authors' layout declares dropout rates, but training never
-  runs the actor with dropout on (``train=False`` everywhere in ``bac.rl``), so no trained actor
-  has learnt with it and masks drawn at test time would only be a further corruption.
+- ``mc-dropout``: a DET actor trained with dropout on (``agent.dropout`` = p > 0,
+  ``bac.rl.augment``) evaluated with K = ``benchmark.samples`` dropout masks: policy = the mean
+  of the K masked networks' softmaxes, uncertainty = their unbiased sample covariance
+  (``moments.sample_moments``). The K mask keys come from ONE fixed key (MC_DROPOUT_KEY), so
+  every step, clean or corrupted, sees the same K masks for its batch shape (common random
+  numbers, as bayes-sampling). A run trained without dropout is refused (its masks would only
+  be a further corruption). The attacks differentiate the masked mean.
+- ``det-augmented``: the DET actor of a run trained with Gaussian depth noise
+  (``agent.train_noise_sigma_max`` > 0, ``bac.rl.augment``), evaluated as ``det`` (zero
+  covariance): the augmentation baseline. A run trained without it is refused.
 """
 
 from __future__ import annotations
@@ -45,15 +52,23 @@ from bac.rl import networks, policy
 
 METHODS = BENCHMARK_METHODS  # the names benchmark.methods accepts (bac.base.config)
 SAMPLING_KEY = 0x5A3B  # the fixed key of bayes-sampling's K weight samples
+MC_DROPOUT_KEY = 0xD2A0  # the fixed key of mc-dropout's K masks
 SUMMARY = ("Methods: det = the deterministic actor (no uncertainty); bayes-moments = the "
            "moment-propagating Bayes actor acting on its own mean probabilities, mean-field "
            "softmax moments as its uncertainty; bayes-sampling = K posterior weight samples "
            "from one fixed key (the same K networks at every step, clean or corrupted), policy "
            "= their mean softmax, uncertainty = their sample covariance; ensemble = the DET "
            "training seeds together, policy = their mean probabilities, uncertainty = the "
-           "covariance across members (its CI is over episodes: it is one model). MC-dropout is "
-           "not offered: the actor is never trained with dropout on.")
-NOT_OFFERED = {"mc-dropout": "the actor is never trained with dropout on (bac.eval.methods)"}
+           "covariance across members (its CI is over episodes: it is one model); mc-dropout = "
+           "a DET actor trained with dropout, K fixed dropout masks, policy = their mean "
+           "softmax, uncertainty = their sample covariance; det-augmented = the DET actor "
+           "trained on noisy depth (sigma per episode from U[0, agent.train_noise_sigma_max] "
+           "m), no uncertainty.")
+NOT_OFFERED: dict[str, str] = {}
+# The run each method reads (its CLI flag), and the actor kind that run must hold.
+NEEDS = {"det": "det", "ensemble": "det", "bayes-moments": "bayes", "bayes-sampling": "bayes",
+         "mc-dropout": "dropout", "det-augmented": "augmented"}
+RUN_KIND = {"bayes": "bayes", "det": "det", "dropout": "det", "augmented": "det"}
 
 
 def _select(threshold: float, override: bool) -> Callable:
@@ -170,11 +185,77 @@ def ensemble(agents: Sequence[Any], override: bool = False) -> Model:
                  attack_apply=apply)
 
 
+def load_run(flag: str, run_dir) -> Any:
+    """The agent of one training seed's run directory given as ``--flag``; its actor must be
+    of the flag's kind (RUN_KIND). Every failure is one UserError naming the flag and run."""
+    from bac.agent import load
+
+    try:
+        agent = load(run_dir)
+    except UserError as e:
+        raise UserError(f"--{flag} {run_dir}: {e}") from None
+    kind, want = agent.config.agent.kind, RUN_KIND[flag]
+    if kind != want:
+        raise UserError(f"--{flag} {run_dir}: holds a {kind!r} actor, expected {want!r}")
+    return agent
+
+
+def load_runs(given: dict) -> dict[str, list]:
+    """{flag: [agent per training seed]} of the benchmark's run flags (``load_run`` each)."""
+    from bac.eval.harness import expand_run_dirs
+
+    return {flag: [load_run(flag, d) for d in expand_run_dirs(flag, paths)]
+            for flag, paths in given.items()}
+
+
+def _trained_with(agent, key: str, method: str) -> None:
+    """UserError naming the run and the key when ``agent`` was trained with agent.<key> = 0."""
+    if not getattr(agent.config.agent, key) > 0:
+        raise UserError(f"{method}: {agent.run_dir} was trained without it (agent.{key} = 0); "
+                        f"train that run with --set agent.{key}=...")
+
+
+def mc_dropout(agent, samples: int = 8, override: bool = False) -> Model:
+    """A DET actor trained with dropout, by ``samples`` fixed dropout masks (module docstring).
+    Model.params = the actor's parameters; the K masked networks run side by side (vmap)."""
+    _kind(agent, "det", "mc-dropout")
+    _trained_with(agent, "dropout", "mc-dropout")
+    if samples < 2:
+        raise UserError(f"benchmark.samples: must be >= 2 (a covariance needs two samples), "
+                        f"got {samples}")
+    actor = agent.actor
+    keys = jax.random.split(jax.random.PRNGKey(MC_DROPOUT_KEY), samples)
+
+    def apply(params, obs):
+        probs = jax.vmap(lambda k: actor.apply(params, obs, key=k, train=True)[0])(keys)
+        return sample_moments(probs)  # [K, B, A] -> mean, sample covariance
+
+    return Model("mc-dropout", _no_input_var(apply), agent.actor_params,
+                 _select(agent.config.agent.override_threshold, override), attack_apply=apply)
+
+
+def det_augmented(agent, override: bool = False) -> Model:
+    """The DET actor of a noise-augmented run, as ``det``."""
+    _kind(agent, "det", "det-augmented")
+    _trained_with(agent, "train_noise_sigma_max", "det-augmented")
+    return Model.from_agent("det-augmented", agent, override)
+
+
+def check_runs(method: str, runs: dict) -> None:
+    """Every agent of the run ``method`` reads was trained the way it needs (UserError naming
+    the run and the key): loading only, nothing compiles."""
+    key = {"mc-dropout": "dropout", "det-augmented": "train_noise_sigma_max"}.get(method)
+    for agent in runs.get(NEEDS[method], []) if key else []:
+        _trained_with(agent, key, method)
+
+
 def build(method: str, bayes: Sequence[Any], det_agents: Sequence[Any], samples: int = 8,
-          override: bool = False) -> tuple[Model, list[Any]]:
+          override: bool = False, dropout: Sequence[Any] = (),
+          augmented: Sequence[Any] = ()) -> tuple[Model, list[Any]]:
     """(Model, parameters of each training seed) of ``method`` from the loaded agents of the
-    Bayes and the DET run (one agent per training seed). The ensemble is ONE model of all DET
-    seeds (a list of one parameter tree)."""
+    Bayes and the DET run, and of the dropout-trained and noise-augmented DET runs (one agent
+    per training seed). The ensemble is ONE model of all DET seeds (a list of one parameter
+    tree)."""
     if method not in METHODS:
         why = NOT_OFFERED.get(method)
         raise UserError(f"benchmark.methods: {method!r} " + (
@@ -182,12 +263,17 @@ def build(method: str, bayes: Sequence[Any], det_agents: Sequence[Any], samples:
     if method == "ensemble":
         model = ensemble(det_agents, override)
         return model, [model.params]
-    agents = det_agents if method == "det" else bayes
+    flag = NEEDS[method]
+    agents = {"det": det_agents, "bayes": bayes, "dropout": dropout,
+              "augmented": augmented}[flag]
     if not agents:
-        raise UserError(f"{method}: needs the {'--det' if method == 'det' else '--bayes'} run")
+        raise UserError(f"{method}: needs the --{flag} run")
+    check_runs(method, {flag: agents})
     one = {"det": lambda a: det(a, override),
            "bayes-moments": lambda a: bayes_moments(a, override),
-           "bayes-sampling": lambda a: bayes_sampling(a, samples, override)}[method]
+           "bayes-sampling": lambda a: bayes_sampling(a, samples, override),
+           "mc-dropout": lambda a: mc_dropout(a, samples, override),
+           "det-augmented": lambda a: det_augmented(a, override)}[method]
     model = one(agents[0])
     if method == "bayes-sampling":
         return model, [model.params] + [sampling_params(a.actor_params, samples)

@@ -78,6 +78,9 @@ class EvalSettings(EvalConfig):
             raise UserError("eval: no levels to evaluate (all level lists are empty)")
         if len(self.seeds) < 1:
             raise UserError("eval.seeds must name at least one seed")
+        if self.fallback_quantile > 0 and self.uncertainty_override:
+            raise UserError("eval.fallback_quantile: one action rule at a time; set "
+                            "eval.uncertainty_override = false to use the fallback")
         if len(self.seeds) > self.episodes:
             raise UserError(
                 f"eval.episodes ({self.episodes}) must be >= the number of eval.seeds "

@@ -10,9 +10,11 @@ Shapes: N = train.num_envs, T = agent.rollout_steps, obs [N, 32, 32, 1], 3 actio
 
 One policy acts and learns. The actor's outputs depend on its whole input batch (batch norm uses
 the batch's own statistics), so the update applies it to each rollout step's N observations
-separately (``actor_moments``), exactly as the rollout did, and it never applies dropout (neither
-does the rollout, nor evaluation): the moments the loss scores are those the actions were drawn
-from. Gradient accumulation (``agent.actor_microbatches``) splits along whole rollout steps.
+separately (``actor_moments``), exactly as the rollout did: the moments the loss scores are
+those the actions were drawn from. With MC-dropout or noise augmentation on (``bac.rl.augment``)
+it scores what the actor ran on, ``Transition.actor_in``: the same noisy images, and each
+step's same dropout masks; otherwise no dropout anywhere (nor in evaluation). Gradient
+accumulation (``agent.actor_microbatches``) splits along whole rollout steps.
 
 An update whose losses or gradients are not finite is skipped: parameters and optimiser states
 are kept, ``nonfinite_updates`` counts it (cumulative) and the host warns.
@@ -29,7 +31,7 @@ import optax
 
 from bac.base.config import Config
 from bac.core import variational
-from bac.rl import losses, returns, rollout
+from bac.rl import augment, losses, returns, rollout
 
 
 class TrainState(NamedTuple):
@@ -180,8 +182,11 @@ def actor_moments(actor, params, obs):
     """The actor applied to each rollout step's batch, as when acting (no dropout).
 
     obs [T, N, 32, 32, 1] -> (probs [T, N, A], cov [T, N, A, A]); batch norm normalises over the
-    N envs of each step, exactly as ``rollout.make_rollout`` does.
+    N envs of each step, exactly as ``rollout.make_rollout`` does. obs may be the rollout's
+    ``Transition.actor_in`` (``augment.ActorInput``): its images, each step's dropout masks.
     """
+    if isinstance(obs, augment.ActorInput):
+        return augment.moments(actor, params, obs)
     return jax.vmap(lambda o: actor.apply(params, o))(obs)
 
 
@@ -243,11 +248,11 @@ def accumulate(grad_fn, microbatches: int):
 
     def accumulated(params, *args):
         *batch, extra = args
-        parts = tuple(split(x) for x in batch)
+        parts = jax.tree.map(split, tuple(batch))  # a batch entry may be a pytree (actor_in)
 
         def one(part):
             return grad_fn(params, *part, extra)
-        shapes = jax.eval_shape(one, tuple(x[0] for x in parts))
+        shapes = jax.eval_shape(one, jax.tree.map(lambda x: x[0], parts))
         zero = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
 
         def body(acc, part):
@@ -390,14 +395,15 @@ def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx, bootstrap=
     def update(ts: TrainState):
         key, k_roll, _ = jax.random.split(ts.key, 3)  # (third: the old loss key, unused)
         env_state, obs, traj = run_rollout(ts.actor_params, ts.critic_params, ts.env_state,
-                                           ts.obs, k_roll)
+                                           ts.obs, k_roll, ts.stats.get("noise_sigma"))
         targets = targets_of(traj.reward, traj.next_value, traj.terminated, traj.truncated)
         kl_coef = kl_coef_of(ts.update)
         # Critic first: its forward pass also gives V(s_t) for the advantages.
         (c_loss, values), c_grads = critic_grads(ts.critic_params, _flat(traj.obs),
                                                  _flat(targets), kl_coef)
         adv = normalise(targets - jax.lax.stop_gradient(values).reshape(targets.shape))
-        (a_loss, aux), a_grads = actor_grads(ts.actor_params, traj.obs, traj.action, adv,
+        actor_in = traj.obs if traj.actor_in is None else traj.actor_in
+        (a_loss, aux), a_grads = actor_grads(ts.actor_params, actor_in, traj.action, adv,
                                              (kl_coef, entropy_coef_of(ts.update)))
         a_upd, actor_opt = actor_tx.update(a_grads, ts.actor_opt, ts.actor_params)
         c_upd, critic_opt = critic_tx.update(c_grads, ts.critic_opt, ts.critic_params)
@@ -408,6 +414,7 @@ def make_update(cfg: Config, env, actor, critic, actor_tx, critic_tx, bootstrap=
             finite, ts, a_upd, actor_opt, c_upd, critic_opt)
         stats = rollout.episode_stats(ts.stats, traj, ema, num_envs)
         stats["nonfinite_updates"] = ts.stats["nonfinite_updates"] + (~finite).astype(jnp.int32)
+        stats.update(augment.carried(traj))  # each env's noise sigma, when augmenting
         new = TrainState(actor_params=actor_params, critic_params=critic_params,
                          actor_opt=actor_opt, critic_opt=critic_opt, env_state=env_state,
                          obs=obs, key=key, update=ts.update + 1, stats=stats)
@@ -430,7 +437,8 @@ def make_init(cfg: Config, env, actor, critic, actor_tx, critic_tx):
         return TrainState(actor_params=actor_params, critic_params=critic_params,
                           actor_opt=actor_tx.init(actor_params),
                           critic_opt=critic_tx.init(critic_params), env_state=env_state,
-                          obs=obs, key=k_run, update=jnp.int32(0), stats=rollout.init_stats())
+                          obs=obs, key=k_run, update=jnp.int32(0),
+                          stats=augment.init_stats(cfg, k_run, rollout.init_stats()))
 
     return init
 

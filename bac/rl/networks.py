@@ -108,7 +108,7 @@ class Network:
     apply: Callable = field(repr=False)
 
 
-def _layout(name: str, channels=None) -> tuple[ConvSpec, ...]:
+def _layout(name: str, channels=None, dropout=None) -> tuple[ConvSpec, ...]:
     if name == "authors":
         feats = [32, 32, 32, 32, 64, 64, 64, 128, 128, 128]
         kernels = [5, 3, 3, 3, 3, 3, 3, 3, 3, 1]
@@ -125,8 +125,9 @@ def _layout(name: str, channels=None) -> tuple[ConvSpec, ...]:
         if len(channels) != len(feats):
             raise ValueError(f"channels: layout {name!r} needs {len(feats)} entries")
         feats = [int(c) for c in channels]
+    rate = 0.2 if dropout is None else float(dropout)  # the layout's own rate, or the given
     return tuple(
-        ConvSpec(f, k, 1, "VALID" if i == 0 else "SAME", i in pools, 0.2 if i in drops else 0.0)
+        ConvSpec(f, k, 1, "VALID" if i == 0 else "SAME", i in pools, rate if i in drops else 0.0)
         for i, (f, k) in enumerate(zip(feats, kernels, strict=True))
     )
 
@@ -290,12 +291,14 @@ def make_actor(kind="bayes", layout="authors", **opts) -> Network:
         ``gaussian.softmax_mean_field``), compute_dtype ("float32" | "bfloat16": the operands
         of every conv and dense product; variances, softmax and parameters stay float32),
         num_actions, input_noise_var: a known per-pixel variance of the observation propagated
-        from the first conv on, ``actor_forward``), plus ``channels`` (per-conv widths).
+        from the first conv on, ``actor_forward``), plus ``channels`` (per-conv widths) and
+        ``dropout`` (the rate at the layout's dropout positions, applied when train=True;
+        default the layout's 0.2).
     """
     if kind not in ("bayes", "det"):
         raise ValueError(f"kind: must be 'bayes' or 'det', got {kind!r}")
     opts = dict(opts)
-    convs = _layout(layout, opts.pop("channels", None))
+    convs = _layout(layout, opts.pop("channels", None), opts.pop("dropout", None))
     cfg = _replace(ActorConfig(convs=convs), opts, "make_actor")
     if cfg.variance not in variational.VARIANCE_MODES:
         raise ValueError(f"variance: must be one of {variational.VARIANCE_MODES}")

@@ -7,6 +7,10 @@ import jax.numpy as jnp
 
 MODES = ("sample", "greedy")
 PROB_FLOOR = 1e-8
+# The env's action 0 (envs.ACTION_NAMES: 0 forward, 1 left, 2 right): what the cautious
+# fallback replaces. The paper's action set has no turn in place: its turns drive at 0.05 m/s,
+# half the forward speed, while turning at 0.3 rad/s (envs.config.ACTION_PRESETS).
+FORWARD = 0
 
 
 def normalise(probs_mean):
@@ -25,7 +29,7 @@ def chosen_variance(probs_cov, action):
 
 
 def select_action(key, probs_mean, probs_cov, mode="sample", uncertainty_override=False,
-                  threshold=0.3):
+                  threshold=0.3, fallback=False):
     """Pick one action per row.
 
     Args:
@@ -36,16 +40,22 @@ def select_action(key, probs_mean, probs_cov, mode="sample", uncertainty_overrid
       uncertainty_override: the authors' rule: if the chosen action's variance > threshold and
         the least-uncertain action's variance < threshold, take the least-uncertain action.
       threshold: variance threshold (the authors' 0.3).
+      fallback: the cautious fallback (``cautious_fallback``) at ``threshold`` instead of the
+        override (not both).
     Returns:
-      (action [B] int32, overridden [B] bool).
+      (action [B] int32, overridden [B] bool: the override, or the fallback, fired).
     """
     if mode not in MODES:
         raise ValueError(f"mode: must be one of {MODES}, got {mode!r}")
+    if fallback and uncertainty_override:
+        raise ValueError("fallback: not together with uncertainty_override (one rule)")
     if mode == "sample":
         action = jax.random.categorical(key, jnp.log(normalise(probs_mean)), axis=-1)
     else:
         action = jnp.argmax(probs_mean, axis=-1)
     action = action.astype(jnp.int32)
+    if fallback:
+        return cautious_fallback(probs_mean, probs_cov, action, threshold)
     if not uncertainty_override:
         return action, jnp.zeros(action.shape, bool)
     var = jnp.diagonal(probs_cov, axis1=-2, axis2=-1)
@@ -54,3 +64,17 @@ def select_action(key, probs_mean, probs_cov, mode="sample", uncertainty_overrid
     safest_var = jnp.min(var, axis=-1)
     overridden = (chosen_var > threshold) & (safest_var < threshold)
     return jnp.where(overridden, safest, action), overridden
+
+
+def cautious_fallback(probs_mean, probs_cov, action, threshold, forward=FORWARD):
+    """Where ``action`` is ``forward`` and its probability's variance exceeds ``threshold``,
+    the more probable of the other (turning) actions by the mean probabilities (ties: the
+    lower index, i.e. left); every other row keeps its action.
+
+    probs_mean [B, A], probs_cov [B, A, A], action [B] int. Returns (action [B] int32,
+    fired [B] bool)."""
+    action = action.astype(jnp.int32)
+    fired = (action == forward) & (chosen_variance(probs_cov, action) > threshold)
+    others = jnp.where(jnp.arange(probs_mean.shape[-1]) == forward, -jnp.inf, probs_mean)
+    turn = jnp.argmax(others, axis=-1).astype(jnp.int32)
+    return jnp.where(fired, turn, action), fired

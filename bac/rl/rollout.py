@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from bac.base.config import Config
-from bac.rl import policy
+from bac.rl import augment, policy
 
 if TYPE_CHECKING:  # the annotation only: importing envs starts MuJoCo
     from envs.contract import EnvContract
@@ -46,6 +46,7 @@ class Transition(NamedTuple):
     cov: jax.Array  # [N, 3, 3]
     pose: jax.Array  # [N, 3]
     env0: dict  # env 0's lidar [n_beams] (m) and map_entropy / explored_fraction when mapped
+    actor_in: augment.ActorInput | None = None  # what the actor ran on (None: obs, unmasked)
 
 
 def _critic_mean(critic, params, obs):
@@ -67,7 +68,11 @@ def _per_env(mask, x):
 
 
 def make_rollout(cfg: Config, env: EnvContract, actor, critic, bootstrap: str = "needed"):
-    """rollout(actor_params, critic_params, env_state, obs, key) -> (env_state, obs, Transition).
+    """rollout(actor_params, critic_params, env_state, obs, key, noise_sigma=None) ->
+    (env_state, obs, Transition).
+
+    With MC-dropout or noise augmentation on (``bac.rl.augment``; noise_sigma [N]: each env's
+    episode sigma) the actor runs on ``Transition.actor_in``, which the update scores.
 
     ``Transition.next_value`` [T, N] holds V(final_obs) wherever the critic targets read it
     (``bac.rl.returns``). The n-step return (``agent.advantage = "nstep"``) reads it only at the
@@ -87,16 +92,21 @@ def make_rollout(cfg: Config, env: EnvContract, actor, critic, bootstrap: str = 
     limit = _step_limit(env)
     after_scan = (bootstrap == "needed" and a.advantage == "nstep" and limit is not None
                   and limit >= a.rollout_steps)
+    augmented = augment.make_step_input(cfg, env)  # None: the clean image, no masks
 
     def one_step(carry, key):
-        actor_params, critic_params, env_state, obs, kept = carry
-        probs, cov = actor.apply(actor_params, obs)
+        actor_params, critic_params, env_state, obs, kept, sigma = carry
+        inp = None if augmented is None else augmented[0](key, obs, sigma)
+        probs, cov = (actor.apply(actor_params, obs) if inp is None
+                      else augment.apply(actor, actor_params, inp))
         action, overridden = policy.select_action(
             key, probs, cov, mode=a.action_mode, uncertainty_override=a.uncertainty_override,
             threshold=a.override_threshold)
         action = action.astype(jnp.int32)
         env_state, next_obs, reward, done, info = step_envs(env_state, action)
         final_obs = info["final_obs"]
+        if augmented is not None:
+            inp, sigma = augmented[1](key, inp, done)
         if after_scan:  # this env's truncated observation (at most one per rollout), and the last
             next_value = jnp.zeros(action.shape, jnp.float32)
             kept = (jnp.where(_per_env(info["truncated"], final_obs), final_obs, kept[0]),
@@ -109,14 +119,15 @@ def make_rollout(cfg: Config, env: EnvContract, actor, critic, bootstrap: str = 
                         next_value=jax.lax.stop_gradient(next_value), chosen_var=chosen_var,
                         overridden=overridden, done=done, episode_return=info["episode_return"],
                         collision=info["collision"], reward_terms=info["reward_terms"],
-                        probs=probs, cov=cov, pose=info["pose"], env0=_env0_info(info))
-        return (actor_params, critic_params, env_state, next_obs, kept), tr
+                        probs=probs, cov=cov, pose=info["pose"], env0=_env0_info(info),
+                        actor_in=inp)
+        return (actor_params, critic_params, env_state, next_obs, kept, sigma), tr
 
-    def rollout(actor_params, critic_params, env_state, obs, key):
+    def rollout(actor_params, critic_params, env_state, obs, key, noise_sigma=None):
         keys = jax.random.split(key, a.rollout_steps)
         kept = (jnp.zeros_like(obs), jnp.zeros_like(obs)) if after_scan else ()
-        carry = (actor_params, critic_params, env_state, obs, kept)
-        (_, _, env_state, obs, kept), traj = jax.lax.scan(one_step, carry, keys)
+        carry = (actor_params, critic_params, env_state, obs, kept, noise_sigma)
+        (_, _, env_state, obs, kept, _), traj = jax.lax.scan(one_step, carry, keys)
         if after_scan:
             truncated_obs, last_obs = kept
             v_trunc = _critic_mean(critic, critic_params, truncated_obs)
