@@ -157,7 +157,7 @@ def test_eval_record_holds_each_runs_own_config(tmp_path):
     seed1 = config.with_seed(own["det"], 1)
     agents["det"] = [agents["det"], SimpleNamespace(config=seed1, run_dir=tmp_path / "d1",
                                                     step=40)]
-    from bac.eval.report import write_eval_record
+    from bac.eval.record import write_eval_record
 
     write_eval_record(tmp_path, cfg, agents)
     sweep = tomllib.loads((tmp_path / "config.toml").read_text())

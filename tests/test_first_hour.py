@@ -79,7 +79,7 @@ def test_no_file_refers_to_a_path_outside_the_repository():
 
 def test_eval_record_names_a_run_inside_the_working_directory_relatively(tmp_path,
                                                                           monkeypatch):
-    from bac.eval.report import shown_path
+    from bac.eval.record import shown_path
 
     (tmp_path / "runs" / "a").mkdir(parents=True)
     monkeypatch.chdir(tmp_path)

@@ -20,6 +20,7 @@ import jax
 
 from bac.base.errors import UserError
 from bac.eval.levels import SweepEvent
+from bac.eval.record import write_eval_record
 from bac.eval.sweep import Model
 
 T = TypeVar("T")
@@ -129,10 +130,8 @@ def eval_env(agents: Sequence[Any], say: Callable[[str], None]):
 
 def open_output(out: Path, cfg, agents: Mapping[str, Sequence[Any]], **record) -> dict:
     """Create ``out`` (only now: a failed input check leaves no folder), write the evaluation
-    record (``bac.eval.report.write_eval_record``; ``record``: its sections / command) and
+    record (``bac.eval.record.write_eval_record``; ``record``: its sections / command) and
     return the timing dict the sweeps fill (backend and device filled in)."""
-    from bac.eval.report import write_eval_record
-
     out.mkdir(parents=True, exist_ok=True)
     write_eval_record(out, cfg, dict(agents), **record)
     return {"backend": jax.default_backend(), "device": str(jax.devices()[0])}

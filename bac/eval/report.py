@@ -1,71 +1,28 @@
-"""Report writers of the evaluation: results CSV, per-episode CSV, results.md, the eval MCAP
-and the figures (``bac.eval.figures``)."""
+"""Report writers of the evaluation: results CSV, per-episode CSV, gate CSV, results.md and the
+figures (``bac.eval.figures``); the eval MCAP is ``bac.eval.replay`` (``write_mcap`` and
+``EVAL_TOPICS`` are importable from here too, with the other writers)."""
 
 from __future__ import annotations
 
 import csv
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from bac.eval.columns import CSV_COLUMNS
 from bac.eval.gate import part_lines, too_few
 from bac.eval.levels import LevelResult
+from bac.eval.replay import EVAL_TOPICS, write_mcap  # noqa: F401  (the writers in one place)
 from bac.eval.settings import (
     CORRUPTION_UNITS,
-    LEVEL_UNITS,
     MAP_COLUMNS,
     MODELS,
-    PERTURBATIONS,
     EvalSettings,
 )
 from bac.eval.stats import mean_ci95_t
 from bac.eval.verdict import ALPHA, Check, fmt, fmt_level, fmt_p, summarise, verdict
-
-CSV_COLUMNS = (
-    "model",
-    "perturbation",
-    "level",
-    "level_space",
-    "train_seeds",
-    "episodes",
-    "mean_reward",
-    "ci95",
-    "ci_method",
-    "episode_ci95",
-    "reward_std",
-    "seed_std",
-    "drop",
-    "drop_ci95",
-    "collision_rate",
-    "collision_ci95",
-    "episode_length",
-    "truncated_rate",
-    "snr_db",
-    "action_variance",
-    "override_rate",
-    "action_variance_median",
-    "action_variance_p90",
-    "clean_variance_median",
-    "action_change_rate",
-    "prob_shift",
-    "noise_detection_auroc",
-    "survival_rate",
-    "survival_ci95",
-    "survival_mcnemar_p",
-    "forward_share",
-    "forward_clone_rate",
-    "dither_rate",
-    "noise_detection_auroc_pooled",
-    "entropy_detection_auroc",
-    "entropy_detection_auroc_pooled",
-    "explored_fraction",
-    "map_accuracy",
-)
-# Text columns (the rest are numbers or empty).
-TEXT_COLUMNS = ("model", "perturbation", "level_space", "ci_method")
 
 
 def _cell(x: float | None) -> float | str:
@@ -335,137 +292,6 @@ def write_markdown(
     return sentence
 
 
-_EVAL_METRICS_SCHEMA = {
-    "title": "bac.EvalMetrics",
-    "type": "object",
-    "properties": {
-        **{c: {"type": "string"} for c in TEXT_COLUMNS},
-        **{c: {"type": "number"} for c in CSV_COLUMNS if c not in TEXT_COLUMNS},
-    },
-}
-_EVAL_LABEL_SCHEMA = {
-    "title": "bac.EvalLabel", "type": "object",
-    "properties": {"model": {"type": "string"}, "perturbation": {"type": "string"},
-                   "level": {"type": "number"}, "level_space": {"type": "string"},
-                   "train_seed": {"type": "integer"}, "episode_return": {"type": "number"},
-                   "length": {"type": "integer"}, "text": {"type": "string"}},
-}
-_EVAL_STEP_SCHEMA = {
-    "title": "bac.EvalStep", "type": "object",
-    "properties": {"step": {"type": "integer"}, "reward": {"type": "number"},
-                   "episode_return": {"type": "number"}, "action": {"type": "integer"},
-                   "level": {"type": "number"}},
-}
-EVAL_TOPICS = {
-    "/eval/label": "bac.EvalLabel",  # at each episode's start: which model/perturbation/level
-    "/eval/metrics": "bac.EvalMetrics",  # the results.csv row of that episode's level
-    "/eval/step": "bac.EvalStep",  # every step: reward, return so far, action
-    "/eval/depth": "foxglove.RawImage",  # every step: the perturbed depth the policy saw
-    "/tf": "foxglove.FrameTransform",  # every step: world -> base_link
-    "/world/walls": "foxglove.SceneUpdate",  # at each episode's start: walls and robot
-    "/eval/trajectory": "foxglove.SceneUpdate",  # the episode's path so far
-    "/log": "foxglove.Log",  # the labels as log lines, and the verdict at the end
-}
-_EPISODE_GAP_S = 1.0  # pause between replayed episodes
-
-
-def _unit(level_space: str) -> str:
-    return "normalised" if level_space == "normalised" else LEVEL_UNITS.get(level_space,
-                                                                              level_space)
-
-
-_MODEL_NAMES = {"bayes": "Bayes", "det": "DET"}
-
-
-def _label(r: LevelResult) -> dict:
-    """The /eval/label message of r's recorded episode (its text names everything in it)."""
-    rewards = np.zeros(0) if r.recording is None else np.asarray(r.recording["reward"])
-    ret = float(np.sum(rewards, dtype=np.float64))
-    sym = ("σ" if r.perturbation == "gaussian" else "ε" if r.perturbation in ("fgsm", "pgd")
-           else "level")
-    text = (f"{_MODEL_NAMES.get(r.model, r.model)} · {r.perturbation} {sym} = "
-            f"{fmt_level(r.level)} {_unit(r.level_space)} · training seed {r.train_seed}, "
-            f"eval seed 0, episode 0: {rewards.size} steps, return {ret:.2f}")
-    from bac.io.mcap_log import finite
-
-    return {"model": r.model, "perturbation": r.perturbation, "level": finite(r.level),
-            "level_space": r.level_space, "train_seed": int(r.train_seed),
-            "episode_return": finite(ret), "length": int(rewards.size), "text": text}
-
-
-def write_mcap(
-    rows: Sequence[dict], results: Sequence[LevelResult], sentence: str, out_dir: Path,
-    dt_s: float = 0.1, start_ns: int | None = None, trajectory_every: int = 5,
-) -> Path:
-    """eval-000.mcap: a real-time replay of one episode per (model, perturbation, level).
-
-    The episodes (env 0 of eval seed 0, first training seed; LevelResult.recording) follow one
-    another, each taking its length x dt_s seconds of log time from start_ns (default: now),
-    with a _EPISODE_GAP_S pause between them. At each episode's start: /eval/label (and the
-    same text on /log), its level's /eval/metrics row and the walls with the robot; every step:
-    /tf, /eval/depth (the perturbed image, colour-mapped with the fixed range 0 .. max_depth),
-    /eval/step (reward, episode return so far, action); every trajectory_every steps the path.
-    A level without a recording (env without poses) gets its label, metrics and first frame.
-    Rows of models without episodes here (the constant baseline) and the verdict (/log) close
-    the file.
-    """
-    from bac.io import mcap_log
-
-    schemas = {**mcap_log.SCHEMAS, "bac.EvalMetrics": _EVAL_METRICS_SCHEMA,
-               "bac.EvalLabel": _EVAL_LABEL_SCHEMA, "bac.EvalStep": _EVAL_STEP_SCHEMA}
-    writer = mcap_log.SegmentedMcapWriter(out_dir, "eval", schemas, EVAL_TOPICS)
-    order = {p: i for i, p in enumerate(PERTURBATIONS)}
-    episodes = sorted((r for r in results if r.train_seed == 0),
-                      key=lambda r: (r.model, order.get(r.perturbation, 99), r.level))
-    row_of = {(r["model"], r["perturbation"], r["level"]): r for r in rows}
-    dt_ns = int(round(dt_s * 1e9))
-    t = int(time.time_ns() if start_ns is None else start_ns)
-
-    def metrics_msg(row):  # metrics the env lacks (no map) are left out: no null type
-        return {k: (v if isinstance(v, str) else mcap_log.finite(v))
-                for k, v in row.items() if v is not None}
-
-    written = set()
-    try:
-        for r in episodes:
-            key = (r.model, r.perturbation, r.level)
-            rec = r.recording
-            label = _label(r)
-            writer.write("/eval/label", label, t)
-            writer.write("/log", mcap_log.log_msg(t, label["text"], name="bac.eval"), t)
-            if key in row_of:
-                writer.write("/eval/metrics", metrics_msg(row_of[key]), t)
-                written.add(key)
-            if rec is None or len(rec["reward"]) == 0:
-                writer.write("/eval/depth", mcap_log.depth_image_msg(t, r.frame, color=True), t)
-                t += dt_ns + int(_EPISODE_GAP_S * 1e9)
-                continue
-            writer.write("/world/walls", mcap_log.walls_msg(t, rec["walls"]), t)
-            ret = 0.0
-            for k in range(len(rec["reward"])):
-                writer.write("/tf", mcap_log.frame_transform_msg(t, rec["pose"][k]), t)
-                writer.write("/eval/depth", mcap_log.depth_image_msg(
-                    t, rec["frame"][k].astype(np.float32) / 255.0, color=True), t)
-                ret += float(rec["reward"][k])
-                writer.write("/eval/step", {
-                    "step": k, "reward": mcap_log.finite(rec["reward"][k]),
-                    "episode_return": mcap_log.finite(ret), "action": int(rec["action"][k]),
-                    "level": mcap_log.finite(r.level)}, t)
-                if k % trajectory_every == 0 or k == len(rec["reward"]) - 1:
-                    writer.write("/eval/trajectory",
-                                 mcap_log.trajectory_msg(t, rec["pose"][: k + 1, :2]), t)
-                t += dt_ns
-            t += int(_EPISODE_GAP_S * 1e9)
-        for row in rows:
-            key = (row["model"], row["perturbation"], row["level"])
-            if key not in written:
-                writer.write("/eval/metrics", metrics_msg(row), t)
-        writer.write("/log", mcap_log.log_msg(t, sentence, name="bac.eval"), t)
-    finally:
-        writer.close()
-    return writer.paths[0]
-
-
 def _nearest(levels: Sequence[float], want: float) -> float:
     return min(levels, key=lambda lv: abs(lv - want))
 
@@ -507,35 +333,3 @@ def write_figures(
         if draw(rows, out_dir / name, seed_rows):
             paths.append(out_dir / name)
     return paths
-
-
-def shown_path(path) -> str:
-    """``path`` as a record shows it: relative to the working directory when inside it (so a
-    committed result names no folder outside the repository), else absolute."""
-    p = Path(path).resolve()
-    try:
-        return str(p.relative_to(Path.cwd().resolve()))
-    except ValueError:
-        return str(p)
-
-
-def write_eval_record(out: Path, cfg, agents: dict, sections: Sequence[str] = ("eval",),
-                      command: str = "eval-noise") -> None:
-    """What an evaluation ran with: ``config.toml`` holds the ``sections`` the command reads
-    (eval-noise: ``[eval]`` only), and ``run-<model>.toml`` each evaluated run's own resolved
-    config, headed by its directory (``shown_path``), checkpoint step and config hash.
-    ``agents``: {model: agent or [agent per training seed]}; several runs of one model are
-    ``run-<model>-<i>.toml`` in the given order."""
-    from bac.base import config as config_mod
-
-    (out / "config.toml").write_text(
-        f"# {command} settings; each evaluated run's own config is in run-<model>*.toml\n"
-        + config_mod.to_toml(cfg, sections=tuple(sections)))
-    for name, runs in agents.items():
-        runs = list(runs) if isinstance(runs, list | tuple) else [runs]
-        for i, agent in enumerate(runs):
-            header = (f"# evaluated as {name}: run directory {shown_path(agent.run_dir)}, "
-                      f"checkpoint step {agent.step}, config_hash "
-                      f"{config_mod.config_hash(agent.config)}\n")
-            stem = f"run-{name}" if len(runs) == 1 else f"run-{name}-{i}"
-            (out / f"{stem}.toml").write_text(header + config_mod.to_toml(agent.config))
