@@ -171,7 +171,7 @@ def test_eval_record_holds_each_runs_own_config(tmp_path):
 
 
 def test_eval_default_config_is_found_from_any_folder(tmp_path, monkeypatch):
-    from bac.eval import cli as evaluate
+    from bac.commands import eval_noise as evaluate
 
     monkeypatch.chdir(tmp_path)
     args = SimpleNamespace(config=None, overrides=[])

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from bac import eval as ev
-from bac.eval import cli as eval_cli
+from bac.commands import eval_noise as eval_cli
 from bac.eval import stats, sweep
 from envs.contract import EnvContract
 

@@ -20,7 +20,7 @@ def test_work_eta_weighs_calls_by_their_cost():
 
 
 def test_sweep_eta_counts_every_call_of_every_run():
-    from bac.eval.cli import sweep_eta
+    from bac.commands.eval_noise import sweep_eta
     from bac.eval.settings import settings_from
 
     s = settings_from({"gaussian_sigmas": [0.0, 0.5, 1.0], "fgsm_epsilons": [0.1],

@@ -19,7 +19,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("bac.io",),
     ("bac.build", "bac.agent", "bac.runner", "bac.side_by_side"),
     ("bac.eval",),
-    ("bac.cli", "bac.render"),
+    ("bac.cli", "bac.commands", "bac.render"),
     ("bac", "bac.__main__"),
 ]
 
@@ -80,11 +80,11 @@ def layer_of(name: str) -> int:
 
 def test_every_module_has_a_layer_and_the_graph_is_read():
     g = graph()
-    assert {"bac.cli", "bac.eval.cli", "bac.base.config", "envs.contract"} <= set(g)
+    assert {"bac.cli", "bac.commands.eval_noise", "bac.base.config", "envs.contract"} <= set(g)
     for name in g:
         layer_of(name)
     # the reader sees the arrows it must (a check that it is not blind)
-    assert "bac.eval.cli" in g["bac.cli"]  # a lazy import inside a function
+    assert "bac.commands.eval_noise" in g["bac.cli"]  # a lazy import inside a function
     assert "bac.base.config" in g["bac.io.rundir"]
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bac.core import gaussian
-from bac.eval.cli import load_model
+from bac.eval.harness import load_model
 
 ROOT = Path(__file__).resolve().parents[1]
 PILOT = ROOT / "experiments/results/pilot-cpu"

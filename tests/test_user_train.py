@@ -132,12 +132,13 @@ def test_signal_during_the_last_chunk_says_the_run_finished(tmp_path, monkeypatc
 
 def test_config_default_names_the_packaged_default_and_help_says_so(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # outside the repository: no experiments/ here
+    from bac.commands import train as train_cmd
     from bac.io.rundir import packaged_config
 
-    assert cli.config_path("default") == packaged_config("default.toml")
-    assert cli.config_path("x.toml") == Path("x.toml")
+    assert train_cmd.config_path("default") == packaged_config("default.toml")
+    assert train_cmd.config_path("x.toml") == Path("x.toml")
     on_disk = tomllib.loads((REPO / "experiments" / "default.toml").read_text())
-    assert config.load(cli.config_path("default")).env.name == on_disk["env"]["name"]
+    assert config.load(train_cmd.config_path("default")).env.name == on_disk["env"]["name"]
     help_text = cli.make_parser()._subparsers._group_actions[0].choices["train"].format_help()
     help_text = " ".join(help_text.split())  # the epilog's line breaks fall anywhere
     assert "built-in default listed below (bac/base/config.py)" in help_text

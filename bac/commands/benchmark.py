@@ -20,16 +20,14 @@ import numpy as np
 from bac.base.config import describe_fields
 from bac.base.config import load as config_load
 from bac.base.errors import UserError
+from bac.commands import flags
 from bac.eval.harness import (
-    error,
     eval_env,
-    logger,
     on_cpu,
     open_output,
     output_dir,
     run_sweeps,
 )
-from bac.io.progress import QUIET_HELP
 from bac.io.rundir import packaged_config, removed_if_left_empty
 
 DEFAULT_CONFIG = packaged_config("benchmark.toml")
@@ -76,23 +74,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "perturbation.",
         epilog=EPILOG + describe_fields(("eval", "benchmark"), config_load(DEFAULT_CONFIG)),
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--bayes", metavar="RUN_DIR", nargs="+",
-                   help="the Bayesian run: a train.seeds > 1 run or several runs")
-    p.add_argument("--det", metavar="RUN_DIR", nargs="+",
-                   help="the deterministic run (same forms; >= 2 seeds for the ensemble)")
+    flags.add_runs(p, "the Bayesian run: a train.seeds > 1 run or several runs",
+                   "the deterministic run (same forms; >= 2 seeds for the ensemble)")
     p.add_argument("--dropout", metavar="RUN_DIR", nargs="+", help="mc-dropout: a DET run "
                    "trained with agent.dropout > 0 (same forms)")
     p.add_argument("--augmented", metavar="RUN_DIR", nargs="+", help="det-augmented: a DET run "
                    "trained with agent.train_noise_sigma_max > 0 (same forms)")
-    p.add_argument("--out", metavar="DIR", help="output directory, new or empty (default "
-                   "runs/benchmark-<timestamp>)")
+    flags.add_out(p, "output directory, new or empty (default runs/benchmark-<timestamp>)")
     p.add_argument("--config", metavar="FILE", default=None,
                    help="TOML config with [eval] and [benchmark] sections (default: the "
                    "packaged benchmark.toml, i.e. experiments/benchmark.toml)")
-    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
-                   help="override an [eval] or [benchmark] key, VALUE parsed as TOML "
-                   "(repeatable)")
-    p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
+    flags.add_set(p, "override an [eval] or [benchmark] key, VALUE parsed as TOML "
+                  "(repeatable)")
+    flags.add_quiet(p)
+    flags.add_verbose(p)
     p.set_defaults(func=run)
     return p
 
@@ -171,7 +166,7 @@ def run(args) -> int:
     from bac.eval.levels import evaluate_model
     from bac.eval.settings import settings_from
 
-    say = logger("benchmark")
+    say = flags.logger("benchmark")
     try:
         cfg = config_mod.load(DEFAULT_CONFIG if args.config is None else args.config,
                               list(args.overrides))
@@ -187,7 +182,7 @@ def run(args) -> int:
                                       agents.get("dropout", []), agents.get("augmented", []))
                      for m in cfg.benchmark.methods}
     except UserError as e:
-        return error(e)
+        return flags.error(e)
     env = eval_env([a for runs in agents.values() for a in runs], say)
     built, thresholds = uses.apply_rule(env, built, settings, say)  # override / fallback at q
     timing = open_output(out, cfg, agents, sections=("eval", "benchmark"), command="benchmark")
@@ -214,7 +209,7 @@ def run(args) -> int:
                            on_event=lambda ev: say(ev.message),
                            start_order=sorted(built, key=SLOWEST_FIRST.index))
     except UserError as e:
-        return error(e)
+        return flags.error(e)
     results = [r for rs in swept.values() for r in rs]
     t0 = time.perf_counter()
     cost = time_methods(built, _observations(env, cfg.benchmark.cost_batch),

@@ -18,13 +18,12 @@ from bac import side_by_side
 from bac.base.config import describe_fields
 from bac.base.config import load as config_load
 from bac.base.errors import UserError
+from bac.commands import flags
 from bac.eval import gate
 from bac.eval.harness import (  # expand_run_dirs / load_model: re-exported (tests, scripts)
-    error,
     eval_env,
     expand_run_dirs,
     load_model,
-    logger,
     on_cpu,
     open_output,
     output_dir,
@@ -50,7 +49,6 @@ from bac.eval.verdict import (
     sanity_checks,
     summarise,
 )
-from bac.io.progress import QUIET_HELP
 from bac.io.rundir import packaged_config, removed_if_left_empty
 
 # Shipped in the package (bac/configs/; experiments/ links to them): found from any folder.
@@ -94,21 +92,17 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="FILE", default=None,
                    help="TOML config with an [eval] section (default: the packaged "
                    "eval_noise.toml, i.e. experiments/eval_noise.toml)")
-    p.add_argument("--bayes", metavar="RUN_DIR", nargs="+",
-                   help="run directory of the Bayesian agent: one run, a run with "
-                   "train.seeds > 1 (its seed-<s>/ directories), or several runs")
-    p.add_argument("--det", metavar="RUN_DIR", nargs="+",
-                   help="run directory of the deterministic agent (same forms as --bayes)")
-    p.add_argument("--out", metavar="DIR",
-                   help="output directory, new or empty (default "
-                   "runs/eval-noise-<timestamp>)")
-    p.add_argument("--set", metavar="KEY=VALUE", action="append", default=[], dest="overrides",
-                   help="override a config key, VALUE parsed as TOML (repeatable)")
+    flags.add_runs(p, "run directory of the Bayesian agent: one run, a run with train.seeds > 1 "
+                   "(its seed-<s>/ directories), or several runs",
+                   "run directory of the deterministic agent (same forms as --bayes)")
+    flags.add_out(p, "output directory, new or empty (default runs/eval-noise-<timestamp>)")
+    flags.add_set(p)
     p.add_argument("--train-config", metavar="FILE", default=None,
                    help="config used to train both agents when no run directory is given "
                    "(default: the packaged default.toml, i.e. experiments/default.toml, with "
                    "the non-eval --set keys)")
-    p.add_argument("--quiet", action="store_true", help=QUIET_HELP)
+    flags.add_quiet(p)
+    flags.add_verbose(p)
     p.set_defaults(func=run)
     return p
 
@@ -200,7 +194,7 @@ def _override_thresholds(env, settings, loaded, say) -> dict[str, float]:
 
 def run(args) -> int:
     """eval-noise entry point; returns the exit status (2 with a one-line error on bad input)."""
-    say = logger("eval-noise")
+    say = flags.logger("eval-noise")
     try:
         cfg = _load_config(args)
         settings = settings_from(cfg.eval)
@@ -209,7 +203,7 @@ def run(args) -> int:
                             "it at 0 for eval-noise")
         out, dirs, loaded = _load(args, cfg, settings, say)
     except UserError as e:
-        return error(e)
+        return flags.error(e)
     if isinstance(loaded, side_by_side.RunsStopped):
         print(f"bac: {'error: ' if loaded.status == 2 else ''}{loaded}", file=sys.stderr)
         return loaded.status
@@ -260,7 +254,7 @@ def run(args) -> int:
                           ticker="eval-noise: compiling the sweeps (one program per model)…",
                           workers=len(jobs) + 1 if on_cpu() else 1, on_event=on_event)
     except UserError as e:
-        return error(e)
+        return flags.error(e)
     constant, fixed = done.pop("constant")
     swept = list(done.values())
     results = [r for rs, _ in swept for r in rs]

@@ -1,7 +1,7 @@
 """The evaluation engine under ``eval-noise`` and ``benchmark``: run directories and models in,
 the output folder opened, the sweeps run side by side, their compile events by callback.
 
-A command is then: read its config, ``expand_run_dirs`` / ``load_model`` (or ``load_agents``),
+A command is then: read its config, ``expand_run_dirs`` / ``load_model``,
 ``output_dir``, ``eval_env``, ``open_output``, ``run_sweeps`` over ``evaluate_model`` jobs, and
 write its own report.
 """
@@ -9,7 +9,6 @@ write its own report.
 from __future__ import annotations
 
 import concurrent.futures
-import sys
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -24,21 +23,6 @@ from bac.eval.record import write_eval_record
 from bac.eval.sweep import Model
 
 T = TypeVar("T")
-
-
-def logger(command: str) -> Callable[[str], None]:
-    """Progress lines on stderr, each headed ``<command>: `` (always plain lines)."""
-
-    def say(msg: str) -> None:
-        print(f"{command}: {msg}", file=sys.stderr, flush=True)
-
-    return say
-
-
-def error(e: UserError) -> int:
-    """The one-line error of a bad input; returns the exit status 2."""
-    print(f"bac: error: {e}", file=sys.stderr)
-    return 2
 
 
 def on_cpu() -> bool:
@@ -100,12 +84,6 @@ def load_model(flag: str, run_dir: Path, override: bool = False, moments: str = 
     if kind != flag:
         raise UserError(f"--{flag} {run_dir}: holds a {kind!r} actor, expected {flag!r}")
     return Model.from_agent(flag, agent, override, moments, mc_samples), agent
-
-
-def load_agents(given: Mapping[str, Sequence[str]]) -> dict[str, list]:
-    """{flag: [agent per training seed]} of --bayes / --det (each checked for its actor kind)."""
-    return {flag: [load_model(flag, d)[1] for d in expand_run_dirs(flag, paths)]
-            for flag, paths in given.items()}
 
 
 # ------------------------------------------------------------------------- the output
