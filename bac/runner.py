@@ -285,7 +285,8 @@ class Chunks:
 
     The state keeps its shardings (envs split over devices, the rest replicated); metrics and
     traces come back replicated, so every process can read them. ``compile(n, ts)`` compiles
-    ahead of time (so the caller can time it); ``__call__(n)`` returns the program. ``loop``:
+    ahead of time (so the caller can time it; ``lower(n, ts)`` stops before the compile);
+    ``__call__(n)`` returns the program. ``loop``:
     ``seeds_loop``'s "vmap" or "map".
     """
 
@@ -300,9 +301,14 @@ class Chunks:
             in_shardings=(self.shardings,),
             out_shardings=(self.shardings, self.replicated, self.replicated))
 
+    def lower(self, n: int, ts):
+        """The chunk of ``n`` updates traced and lowered for the state ``ts`` (not cached:
+        ``compile`` caches what it compiles)."""
+        return self._jit(n).lower(ts)
+
     def compile(self, n: int, ts) -> None:
         if n not in self.cache:
-            self.cache[n] = self._jit(n).lower(ts).compile()
+            self.cache[n] = self.lower(n, ts).compile()
 
     def __call__(self, n: int):
         if n not in self.cache:

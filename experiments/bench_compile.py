@@ -23,17 +23,12 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+from _bench import REPO, lower_sweep  # noqa: E402  (repo root on sys.path)
 
 from bac import build, runner  # noqa: E402
 from bac.base import config, draws  # noqa: E402
 from bac.base.errors import UserError  # noqa: E402
-from bac.eval import levels  # noqa: E402
-from bac.eval import settings as eval_settings  # noqa: E402
-from bac.eval.sweep import Model  # noqa: E402
-from bac.rl import a2c, policy  # noqa: E402
+from bac.rl import a2c  # noqa: E402
 
 jax.config.update("jax_enable_compilation_cache", False)
 
@@ -42,20 +37,6 @@ def _compile_s(fn, *args) -> float:
     t0 = time.perf_counter()
     jax.jit(fn).lower(*args).compile()
     return time.perf_counter() - t0
-
-
-def lower_sweep(cfg: config.Config, eval_cfg: config.Config):
-    """The evaluation sweep of one greedy model of ``cfg`` under ``eval_cfg``, lowered (the
-    program ``eval-noise`` compiles per model: ``bac.eval.levels.lower_sweep``)."""
-    comp = build.build(cfg)
-    params = jax.eval_shape(comp.actor.init, jax.random.PRNGKey(0))
-
-    def select(key, pm, pc):
-        return policy.select_action(key, pm, pc, mode="greedy")
-
-    model = Model("m", lambda p, o, input_var=None: comp.actor.apply(p, o, train=False),
-                  params, select)
-    return levels.lower_sweep(comp.env, model, eval_settings.settings_from(eval_cfg.eval))
 
 
 def programs(cfg: config.Config, eval_cfg: config.Config) -> dict:

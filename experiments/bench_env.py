@@ -29,10 +29,10 @@ import json
 import sys
 from pathlib import Path
 
-import _repo_path  # noqa: F401  (repo root on sys.path)
+import _bench  # noqa: F401  (repo root on sys.path)
 import jax
 import jax.numpy as jnp
-from _timing import best_time
+from _bench import best_time
 
 import envs  # first: it imports mujoco.mjx without the missing-Warp notices
 from envs._quiet_mjx import import_mjx

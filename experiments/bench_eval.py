@@ -20,7 +20,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from _repo_path import REPO  # noqa: E402  (repo root on sys.path)
+from _bench import REPO  # noqa: E402  (repo root on sys.path)
 
 QUICK = ["eval.episodes=4", "eval.seeds=2", "eval.max_steps=20", "eval.gaussian_sigmas=[0.0,0.5]",
          "eval.fgsm_epsilons=[0.2]", "eval.pgd_epsilons=[0.2]", "eval.pgd_steps=2"]

@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import time
 
-import _repo_path  # noqa: F401  (repo root on sys.path)
+import _bench  # noqa: F401  (repo root on sys.path)
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -22,7 +22,7 @@ import json
 import sys
 import time
 
-import _repo_path  # noqa: F401  (repo root on sys.path)
+import _bench  # noqa: F401  (repo root on sys.path)
 import jax
 
 import envs

@@ -26,7 +26,7 @@ import statistics
 import time
 from pathlib import Path
 
-import _repo_path  # noqa: F401  (repo root on sys.path)
+import _bench  # noqa: F401  (repo root on sys.path)
 import jax
 import jax.numpy as jnp
 

@@ -20,8 +20,7 @@ import subprocess
 import sys
 
 import jax
-from _repo_path import REPO  # noqa: E402  (repo root on sys.path)
-from bench_xla_flags import _rel_diffs, child, parse_args  # noqa: E402  (experiments/)
+from _bench import REPO, measure_program, rel_diffs, side_by_side_args  # noqa: E402
 
 from bac.base import config  # noqa: E402
 from bac.base.errors import UserError  # noqa: E402
@@ -46,7 +45,7 @@ def _configs(path: str, kind: str, physics: str, overrides: list[str]):
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parsed = parse_args("bench_physics", __doc__, argv)
+    parsed = side_by_side_args("bench_physics", __doc__, argv)
     if parsed is None:
         return 2
     args, kinds = parsed
@@ -60,7 +59,7 @@ def main(argv=None) -> int:
         kind, physics = args.child.split(",")
         jax.config.update("jax_enable_compilation_cache", False)
         cfg, eval_cfg = _configs(args.config, kind, physics, args.overrides)
-        print(json.dumps(child(cfg, eval_cfg, args.updates, args.repeats)))
+        print(json.dumps(measure_program(cfg, eval_cfg, args.updates, args.repeats)))
         return 0
     result = {"device": str(jax.devices()[0]), "config": args.config, "jax": jax.__version__,
               "updates": args.updates, "repeats": args.repeats}
@@ -79,7 +78,7 @@ def main(argv=None) -> int:
                 for name in ("init_compile_s", "chunk_compile_s", "train_compile_s",
                              "eval_sweep_compile_s", "train_trace_lower_s",
                              "eval_sweep_trace_lower_s", "env_steps_per_s")},
-            "first_chunk_max_rel_diff": _rel_diffs(m["first_chunk_metrics"],
+            "first_chunk_max_rel_diff": rel_diffs(m["first_chunk_metrics"],
                                                    k["first_chunk_metrics"]),
         }
         print(f"{kind}: kinematic / mjx = {result[kind]['ratios_kinematic_over_mjx']}",

@@ -15,11 +15,10 @@ from __future__ import annotations
 import json
 import sys
 
-import _repo_path  # noqa: E402, F401  (repo root on sys.path)
 import jax
 import numpy as np
+from _bench import side_by_side_args  # noqa: E402  (repo root on sys.path)
 from bench_train import Bench  # noqa: E402  (experiments/)
-from bench_xla_flags import parse_args  # noqa: E402
 
 from bac.base import config  # noqa: E402
 from bac.base.errors import UserError  # noqa: E402
@@ -39,7 +38,7 @@ def main(argv=None) -> int:
     if seeds < 2:
         print("bench_seeds: --seeds needs an integer >= 2", file=sys.stderr)
         return 2
-    parsed = parse_args("bench_seeds", __doc__, argv)
+    parsed = side_by_side_args("bench_seeds", __doc__, argv)
     if parsed is None:
         return 2
     args, kinds = parsed

@@ -42,7 +42,7 @@ _simulated_cpu_devices(sys.argv)
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
-from _repo_path import REPO  # noqa: E402  (repo root on sys.path)
+from _bench import REPO  # noqa: E402  (repo root on sys.path)
 
 from bac import build, runner  # noqa: E402
 from bac.base import config, parallel  # noqa: E402

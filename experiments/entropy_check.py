@@ -6,7 +6,7 @@ agents, over the 64 spawn states and noise draws of check_uncertainty.py --run (
 The table is in experiments/results/pilot-cpu/uncertainty/README.md.
 """
 
-import _repo_path  # noqa: F401  (the repository root on sys.path)
+import _bench  # noqa: F401  (the repository root on sys.path)
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -15,7 +15,7 @@ from check_uncertainty import spawn_observations  # experiments/, beside this sc
 import bac
 from bac.rl import perturb
 
-P = str(_repo_path.REPO / "experiments/results/pilot-cpu") + "/"
+P = str(_bench.REPO / "experiments/results/pilot-cpu") + "/"
 
 
 def entropy(p):

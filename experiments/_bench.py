@@ -1,0 +1,151 @@
+"""What the measuring scripts of ``experiments/`` share, in one place (import it before any
+project import: it puts the repository root on ``sys.path``, so ``python experiments/X.py``
+runs from a plain checkout, PYTHONPATH unset, project not installed).
+
+- ``REPO``: the repository root as a ``Path``;
+- ``best_time`` / ``timed``: the timing rules (best of n after a warm-up; one timed call);
+- ``side_by_side_args``: the command line of the side-by-side benchmarks (``bench_xla_flags``,
+  ``bench_physics``, ``bench_seeds``);
+- ``lower_sweep`` and ``measure_program``: the programs they compile, as ``bac`` builds them;
+- ``rel_diffs``: how far two runs' metrics are apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+
+def best_time(fn, *args, repeats: int = 1) -> float:
+    """Best wall seconds over ``repeats`` calls of the jitted ``fn`` after a compile-and-run
+    warm-up (the best, not the mean: on a shared machine other loads only ever add time)."""
+    import jax
+
+    jax.block_until_ready(fn(*args))
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def timed(fn):
+    """(fn(), its wall seconds rounded to 0.01)."""
+    t0 = time.perf_counter()
+    out = fn()
+    return out, round(time.perf_counter() - t0, 2)
+
+
+def rel_diffs(a: dict, b: dict) -> dict:
+    """Per key of ``a``: max |a - b| / max(|a|, 1e-3) (a mean near 0 does not read as a
+    change), largest first."""
+    import numpy as np
+
+    out = {}
+    for k in a:
+        x, y = np.asarray(a[k], np.float64), np.asarray(b[k], np.float64)
+        out[k] = float(np.max(np.abs(x - y) / np.maximum(np.abs(x), 1e-3)))
+    return dict(sorted(out.items(), key=lambda kv: -kv[1]))
+
+
+def side_by_side_args(prog: str, doc: str, argv: list[str]):
+    """(args, kinds) of a side-by-side benchmark's command line, or None after a one-line
+    error on stderr. ``--child`` is the internal flag of one measured process (its first comma
+    field is the kind)."""
+    p = argparse.ArgumentParser(prog=prog, description=doc.split("\n\n")[0])
+    p.add_argument("--config", default=str(REPO / "experiments/default.toml"))
+    p.add_argument("--kinds", default="bayes,det")
+    p.add_argument("--updates", type=int, default=4, help="updates per compiled chunk")
+    p.add_argument("--repeats", type=int, default=3, help="timed chunks per setting")
+    p.add_argument("--set", action="append", default=[], dest="overrides")
+    p.add_argument("--json", type=Path)
+    p.add_argument("--child", help=argparse.SUPPRESS)  # internal: "kind" or "kind,variant"
+    args = p.parse_args(argv)
+    kinds = [args.child.split(",")[0]] if args.child else args.kinds.split(",")
+    bad = [k for k in kinds if k not in ("bayes", "det")]
+    if bad or args.updates < 1 or args.repeats < 1:
+        print(f"{prog}: unknown kind(s) {bad}" if bad else
+              f"{prog}: --updates and --repeats must be >= 1", file=sys.stderr)
+        return None
+    if not args.child and args.json is not None and args.json.exists():
+        print(f"{prog}: {args.json} exists; not overwritten", file=sys.stderr)
+        return None
+    return args, kinds
+
+
+def lower_sweep(cfg, eval_cfg):
+    """The evaluation sweep of one greedy model of ``cfg`` under ``eval_cfg``, lowered (the
+    program ``eval-noise`` compiles per model: ``bac.eval.levels.lower_sweep``)."""
+    import jax
+
+    from bac import build
+    from bac.eval import levels
+    from bac.eval import settings as eval_settings
+    from bac.eval.sweep import Model
+    from bac.rl import policy
+
+    comp = build.build(cfg)
+    params = jax.eval_shape(comp.actor.init, jax.random.PRNGKey(0))
+
+    def select(key, pm, pc):
+        return policy.select_action(key, pm, pc, mode="greedy")
+
+    model = Model("m", lambda p, o, input_var=None: comp.actor.apply(p, o, train=False),
+                  params, select)
+    return levels.lower_sweep(comp.env, model, eval_settings.settings_from(eval_cfg.eval))
+
+
+def measure_program(cfg, eval_cfg, updates: int, repeats: int) -> dict:
+    """One process's measurements of ``cfg``'s programs (as ``bac train`` and ``eval-noise``
+    build them), under the XLA_FLAGS it was started with: the trainer's ``init`` and chunk of
+    ``updates`` updates and the eval sweep, each traced and lowered, then compiled (seconds of
+    each), and env-steps/s of the best of ``repeats`` chunks after an untimed one, with the
+    first chunk's metrics."""
+    import os
+
+    import jax
+    import numpy as np
+
+    from bac import build, runner
+    from bac.base import parallel
+    from bac.rl import a2c
+
+    comp = build.build(cfg)
+    trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
+    mesh = parallel.make_mesh(cfg.train.devices, cfg.train.num_envs)
+    keys = runner.seed_keys(cfg)
+    shardings = parallel.state_shardings(mesh, jax.eval_shape(jax.vmap(trainer.init), keys))
+    init_low, lower_init = timed(
+        lambda: jax.jit(jax.vmap(trainer.init), out_shardings=shardings).lower(keys))
+    init, row_init = timed(init_low.compile)
+    ts = init(keys)
+    chunks = runner.Chunks(trainer, shardings, parallel.replicated(mesh),
+                           runner.seeds_loop(cfg))
+    chunk_low, lower_chunk = timed(lambda: chunks.lower(updates, ts))
+    chunk, row_chunk = timed(chunk_low.compile)
+    sweep_low, lower_sweep_s = timed(lambda: lower_sweep(cfg, eval_cfg))
+    _, row_sweep = timed(sweep_low.compile)
+    times, first = [], None
+    for i in range(repeats + 1):  # the first chunk is not timed (first-run costs)
+        t0 = time.perf_counter()
+        ts, metrics, _ = chunk(ts)
+        jax.block_until_ready(metrics)
+        if i == 0:
+            first = {k: np.asarray(v).tolist() for k, v in metrics.items()}
+        else:
+            times.append(time.perf_counter() - t0)
+    steps = updates * cfg.steps_per_update * cfg.train.seeds
+    return {"xla_flags": os.environ.get("XLA_FLAGS", ""), "init_compile_s": row_init,
+            "chunk_compile_s": row_chunk, "train_compile_s": round(row_init + row_chunk, 2),
+            "eval_sweep_compile_s": row_sweep,
+            # tracing and lowering (Python), before XLA's compile above
+            "train_trace_lower_s": round(lower_init + lower_chunk, 2),
+            "eval_sweep_trace_lower_s": lower_sweep_s,
+            "env_steps_per_s": round(steps / min(times), 1), "first_chunk_metrics": first}
