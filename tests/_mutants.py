@@ -36,8 +36,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 # the test files issue 42 added; --before leaves them out (the kill rates before the issue)
 WIRING_VERDICT, WIRING_RL = "tests/test_wiring_verdict.py", "tests/test_wiring_rl.py"
-WIRING_STATS = "tests/test_wiring_stats.py"
-NEW_TESTS = (WIRING_VERDICT, WIRING_RL, WIRING_STATS)
+WIRING_STATS, WIRING_GATE = "tests/test_wiring_stats.py", "tests/test_wiring_gate.py"
+NEW_TESTS = (WIRING_VERDICT, WIRING_RL, WIRING_STATS, WIRING_GATE)
 
 
 @dataclass(frozen=True)
@@ -57,7 +57,7 @@ TARGETS: dict[str, Target] = {
                     ("tests/test_stats.py", "tests/test_gate.py", _EVAL, WIRING_VERDICT,
                      WIRING_STATS)),
     "verdict": Target(("bac/eval/verdict.py",), (_EVAL, "tests/test_gate.py", WIRING_VERDICT)),
-    "gate": Target(("bac/eval/gate.py",), ("tests/test_gate.py", WIRING_VERDICT)),
+    "gate": Target(("bac/eval/gate.py",), ("tests/test_gate.py", WIRING_VERDICT, WIRING_GATE)),
     "losses": Target(("bac/rl/losses.py",),
                      ("tests/test_losses.py", "tests/test_ablation_losses.py", WIRING_RL)),
     "returns": Target(("bac/rl/returns.py",),

@@ -18,7 +18,7 @@ from bac.core import variational
 from bac.eval import sweep
 from bac.eval.levels import episode_keys
 from bac.eval.settings import PERTURBATIONS
-from bac.rl import a2c, networks, rollout
+from bac.rl import a2c, networks, returns, rollout
 from envs.contract import EnvContract
 
 LOG_EPS = 1e-8
@@ -334,3 +334,23 @@ def test_propagated_input_variance_is_in_normalised_units():
         PERTURBATIONS.index("dither")))
     np.testing.assert_array_equal(np.asarray(dith.action_var), 0.0)
     np.testing.assert_array_equal(np.asarray(dith.observed), np.asarray(obs))
+
+
+# ------------------------------------------------------------------ advantages, normalised
+
+
+def test_standardise_and_the_default_estimator():
+    x = np.array([[1.0, 4.0], [2.0, 9.0], [-3.0, 0.5]], np.float32)
+    want = (x - x.mean()) / (x.std() + 1e-8)
+    np.testing.assert_allclose(np.asarray(returns.standardise(jnp.asarray(x))), want, rtol=1e-5)
+    # a constant batch: zeros, not NaN (the 1e-8 keeps the division finite)
+    np.testing.assert_array_equal(np.asarray(returns.standardise(jnp.full((4,), 3.0))), 0.0)
+    tiny = jnp.asarray([0.0, 2e-8])  # a spread of the order of eps: eps counts
+    np.testing.assert_allclose(np.asarray(returns.standardise(tiny)), [-0.5, 0.5], rtol=1e-3)
+    r = jnp.asarray(x)
+    v = jnp.zeros_like(r)
+    term = jnp.asarray([[False, True], [False, False], [True, False]])
+    trunc = jnp.zeros_like(term)
+    for got, want in zip(returns.advantages(r, v, r, term, trunc, 0.9),
+                         returns.advantages(r, v, r, term, trunc, 0.9, mode="nstep"), strict=True):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))

@@ -236,10 +236,10 @@ class ClockEnv(EnvContract):
 
 
 def turns_once(params, obs):
-    """Forward, except that the odd rows of the batch turn (action 1) at t = 10."""
+    """Forward, except that the odd rows of the batch turn (action 1) at t = params["at"]."""
     t = jnp.round(obs[:, 0, 0, 0] * 20)
     odd = jnp.arange(obs.shape[0]) % 2 == 1
-    p = jax.nn.one_hot(jnp.where(odd & (t == 10), 1, 0), 3)
+    p = jax.nn.one_hot(jnp.where(odd & (t == params["at"]), 1, 0), 3)
     return p, jnp.zeros(p.shape + (3,))
 
 
@@ -249,7 +249,7 @@ class _Model(NamedTuple):
 
 
 def test_gate_episodes_clone_rule_and_shares():
-    eps = gate.gate_episodes(ClockEnv(), turns_once, None, episodes=4, max_steps=20)
+    eps = gate.gate_episodes(ClockEnv(), turns_once, {"at": 10}, episodes=4, max_steps=20)
     np.testing.assert_array_equal(eps.length, 20)
     np.testing.assert_array_equal(eps.action_counts, [[20, 0, 0], [19, 1, 0]] * 2)
     assert eps.forward_clone.tolist() == [True, False, True, False]
@@ -267,8 +267,8 @@ def test_gate_csv_recomputed_from_episodes_csv(tmp_path):
     crashed = {0: [0, 1, 0, 0, 0, 1], 1: [1, 0, 1, 0, 0, 0]}
     clean = [result("bayes", "gaussian", 0.0, rets[s], crashed[s], seed=s, counts=COUNTS[s])
              for s in (0, 1)]
-    rows = gate.seed_rows(ClockEnv(), _Model("bayes", turns_once), [None, None], clean,
-                          episodes=4, max_steps=20)
+    rows = gate.seed_rows(ClockEnv(), _Model("bayes", turns_once), [{"at": 10}, {"at": 99}],
+                          clean, episodes=4, max_steps=20)
     report.write_gate_csv(rows, tmp_path / "gate.csv")
     report.write_episodes_csv(clean, tmp_path / "episodes.csv")
     with open(tmp_path / "gate.csv") as f:
@@ -289,8 +289,11 @@ def test_gate_csv_recomputed_from_episodes_csv(tmp_path):
         for a in range(3):
             assert float(g[f"action_share_{a}"]) == pytest.approx(total[a] / total.sum())
         assert float(g["max_action_share"]) == pytest.approx(total.max() / total.sum())
-        # the gate's own clean episodes: half of them turn once, so none crashes
-        assert float(g["sampled_survival"]) == 1.0
+        assert g["model"] == "bayes"
+        # the gate's own clean episodes (20 steps of reward 1, never a crash), whose 4 start
+        # states (one every 25 steps) all show the same image: no swap changes an action
+        assert float(g["sampled_survival"]) == 1.0 and float(g["sampled_reward"]) == 20.0
+        assert int(g["swap_states"]) == 4 and float(g["image_swap_change"]) == 0.0
     # summarise's columns of the same episodes: the mean over the training seeds
     (row,) = summarise(clean)
     assert row["forward_clone_rate"] == pytest.approx(np.mean(list(CLONES.values())))
