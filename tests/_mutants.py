@@ -37,7 +37,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # the test files issue 42 added; --before leaves them out (the kill rates before the issue)
 WIRING_VERDICT, WIRING_RL = "tests/test_wiring_verdict.py", "tests/test_wiring_rl.py"
 WIRING_STATS, WIRING_GATE = "tests/test_wiring_stats.py", "tests/test_wiring_gate.py"
-NEW_TESTS = (WIRING_VERDICT, WIRING_RL, WIRING_STATS, WIRING_GATE)
+WIRING_SUMMARY = "tests/test_wiring_summary.py"
+NEW_TESTS = (WIRING_VERDICT, WIRING_RL, WIRING_STATS, WIRING_GATE, WIRING_SUMMARY)
 
 
 @dataclass(frozen=True)
@@ -55,8 +56,9 @@ _EVAL = "tests/test_evaluate.py"
 TARGETS: dict[str, Target] = {
     "stats": Target(("bac/eval/stats.py",),
                     ("tests/test_stats.py", "tests/test_gate.py", _EVAL, WIRING_VERDICT,
-                     WIRING_STATS)),
-    "verdict": Target(("bac/eval/verdict.py",), (_EVAL, "tests/test_gate.py", WIRING_VERDICT)),
+                     WIRING_STATS, WIRING_SUMMARY)),
+    "verdict": Target(("bac/eval/verdict.py",),
+                      (_EVAL, "tests/test_gate.py", WIRING_VERDICT, WIRING_SUMMARY)),
     "gate": Target(("bac/eval/gate.py",), ("tests/test_gate.py", WIRING_VERDICT, WIRING_GATE)),
     "losses": Target(("bac/rl/losses.py",),
                      ("tests/test_losses.py", "tests/test_ablation_losses.py", WIRING_RL)),
