@@ -184,3 +184,32 @@ def test_benchmark_refuses_runs_without_the_training_path_before_compiling(tmp_p
     err(["train", "--config", "default", "--set", "agent.dropout=1.0"], "agent.dropout",
         "<= 0.9")
     assert not out.exists()
+
+
+def test_benchmark_rows_give_no_auroc_without_uncertainty_and_the_rule_rate():
+    """det-augmented (zero covariance, as det) has no AUROC while a method with variances has
+    the paired one (hand-counted: 3 of 4 states more uncertain when noisy); override_rate is
+    the rule's firing share (fired steps / steps)."""
+    from bac.eval import bench_report
+    from bac.eval.levels import LevelResult
+
+    def res(model, pert, level, var, clean_var, fired):
+        n = 2
+        z = np.zeros(n)
+        return LevelResult(model, pert, level, np.zeros(n, int), np.array([5.0, 3.0]),
+                           np.full(n, 2), np.zeros(n, bool), np.zeros(n, bool), z,
+                           np.asarray(fired, float), z, z, np.zeros((2, 2)),
+                           var_steps=np.asarray(var, float),
+                           clean_var_steps=np.asarray(clean_var, float))
+
+    clean = [[0.1, 0.2], [0.3, 0.4]]
+    out = []
+    for m in ("bayes-moments", "det-augmented"):
+        out += [res(m, "gaussian", 0.0, clean, clean, [1, 0]),
+                res(m, "gaussian", 1.0, [[0.2, 0.1], [0.5, 0.6]], clean, [2, 1])]
+    rows = {(r["method"], r["corruption"]): r
+            for r in bench_report.benchmark_rows(out, ["bayes-moments", "det-augmented"])}
+    assert rows[("bayes-moments", "gaussian")]["noise_detection_auroc"] == pytest.approx(0.75)
+    assert rows[("det-augmented", "gaussian")]["noise_detection_auroc"] is None
+    assert rows[("bayes-moments", "gaussian")]["override_rate"] == pytest.approx(3 / 4)
+    assert rows[("bayes-moments", "clean")]["override_rate"] == pytest.approx(1 / 4)

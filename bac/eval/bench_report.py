@@ -27,6 +27,8 @@ CSV_COLUMNS = ("method", "corruption", "level", "level_space", "train_seeds", "e
                "mean_reward", "reward_ci95", "drop", "drop_ci95", "ci_over", "survival_rate",
                "survival_change", "survival_change_ci95", "noise_detection_auroc",
                "action_change_rate", "override_rate", "cost_per_obs_s", "cost_vs_det")
+# Methods whose covariance is zero (no uncertainty of their own): no detection AUROC.
+NO_UNCERTAINTY = ("det", "det-augmented")
 
 
 def _survival_change(runs: Sequence[LevelResult], clean: dict) -> tuple[float, float]:
@@ -74,7 +76,8 @@ def benchmark_rows(results: Sequence[LevelResult], methods: Sequence[str],
                 "survival_rate": s["survival_rate"], "survival_change": change,
                 "survival_change_ci95": change_ci,
                 # a clean image against itself: no detection to measure
-                "noise_detection_auroc": None if is_clean else s["noise_detection_auroc"],
+                "noise_detection_auroc": (None if is_clean or method in NO_UNCERTAINTY
+                                          else s["noise_detection_auroc"]),
                 "action_change_rate": s["action_change_rate"],
                 # the share of steps at which the action rule (override / fallback) fired
                 "override_rate": s["override_rate"],
@@ -164,9 +167,10 @@ def write_markdown(rows: Sequence[dict], stated: dict[str, float], methods: Sequ
               "level, the same noise keys), ± the 95% CI named in 'CI over'. Δ survival: "
               "perturbed minus clean share of episodes without a collision. AUROC: paired "
               "noise-detection AUROC of the chosen action's predicted variance, each state's "
-              "perturbed image against its clean image (0.5 = no detection; — for DET, which "
-              "predicts no variance). cost × DET: median time of one compiled forward pass of "
-              "the method over that of DET, same batch, measured side by side in this run.",
+              "perturbed image against its clean image (0.5 = no detection; — for DET and "
+              "det-augmented, which predict no variance). cost × DET: median time of one "
+              "compiled forward pass of the method over that of DET, same batch, measured "
+              "side by side in this run.",
               *[ln for n in notes for ln in ("", n)], ""]
     path.write_text("\n".join(lines))
     return won
