@@ -15,7 +15,7 @@ import sys
 import time
 import warnings
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -177,25 +177,25 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
     t = cfg.train
     # before anything asks JAX which process this is (that would start the backend)
     parallel.initialize_distributed(t.coordinator_address, t.num_processes, t.process_id)
-    if found is None or found[0] < cfg.num_updates:  # what runs is what config.toml records
-        cfg = as_run(cfg, found[0] if found is not None else 0, say=_say)
+    if found is None or found.step < cfg.num_updates:  # what runs is what config.toml records
+        cfg = as_run(cfg, found.step if found is not None else 0, say=_say)
     if found is not None:
-        if found[0] >= cfg.num_updates:
-            _say(f"{out}: run is finished ({found[0]} of {cfg.num_updates} updates, "
-                 f"{found[0] * cfg.steps_per_update} env-steps); extend it with --resume {out} "
+        if found.step >= cfg.num_updates:
+            _say(f"{out}: run is finished ({found.step} of {cfg.num_updates} updates, "
+                 f"{found.step * cfg.steps_per_update} env-steps); extend it with --resume {out} "
                  f"--set train.total_env_steps=N")
             return out
-        for reason in found[3]:
+        for reason in found.skipped:
             _say(f"skipping unreadable checkpoint: {reason}")
-    newest = "the newest intact checkpoint, " if found is not None and found[3] else ""
+    newest = "the newest intact checkpoint, " if found is not None and found.skipped else ""
     start = (f"training {cfg.num_updates} updates; run directory {out}" if found is None else
-             f"resuming {out} from {newest}update {found[0]} of {cfg.num_updates}")
+             f"resuming {out} from {newest}update {found.step} of {cfg.num_updates}")
     missing = [p for p in (out, *out.parents) if not p.exists()]  # what a fresh run creates
     mesh = parallel.make_mesh(t.devices, t.num_envs)
     comp = components or build(cfg)  # validates env overrides before anything is written
     dirs = rundir.seed_dirs(cfg, out)
-    trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
-    ts, shardings = init_state(cfg, trainer, mesh)
+    program = make_program(cfg, comp, mesh)
+    ts, shardings = program.init_state(cfg), program.shardings
     meta = {"t0_ns": time.time_ns(), "config_toml": config_mod.to_toml(cfg),  # the one to_toml
             "devices": mesh.size}
     step = 0
@@ -207,7 +207,7 @@ def train(cfg: Config, out_dir: str | Path | None = None, *, resume: bool = Fals
     if parallel.is_main_process():
         prep.write(cfg, dirs, meta["config_toml"], step)
     _say(start)  # after every input check: a bad input stays a one-line error
-    chunks = Chunks(trainer, shardings, parallel.replicated(mesh), seeds_loop(cfg))
+    chunks = program.chunks
     trip = Trip(cfg, comp, chunks, dirs, meta,
                 quiet, resume, stop_after_updates, out, t_start)
     try:
@@ -263,11 +263,6 @@ def _say(line: str) -> None:
         print(f"bac: {line}", file=sys.stderr, flush=True)
 
 
-def init_state(cfg: Config, trainer, mesh):
-    """Fresh train state of every seed, laid out on ``mesh``; returns (state, shardings)."""
-    keys = seed_keys(cfg)
-    shardings = parallel.state_shardings(mesh, jax.eval_shape(jax.vmap(trainer.init), keys))
-    return jax.jit(jax.vmap(trainer.init), out_shardings=shardings)(keys), shardings
 
 
 def chunk_updates(remaining: int, every: int) -> int:
@@ -314,6 +309,37 @@ class Chunks:
         if n not in self.cache:
             self.cache[n] = self._jit(n)
         return self.cache[n]
+
+
+class Program(NamedTuple):
+    """A run's training program before its state (``make_program``): the trainer, the device
+    mesh, the train state's shardings over it, and the chunks of updates."""
+
+    trainer: Any
+    mesh: Any
+    shardings: Any
+    chunks: Chunks
+
+    def init_program(self):
+        """``jit(vmap(trainer.init))``: the seeds' keys (``seed_keys``) -> their fresh train
+        state, laid out on the mesh (not run; a script can lower and time it)."""
+        return jax.jit(jax.vmap(self.trainer.init), out_shardings=self.shardings)
+
+    def init_state(self, cfg: Config):
+        """Fresh train state of every seed, laid out on the mesh."""
+        return self.init_program()(seed_keys(cfg))
+
+
+def make_program(cfg: Config, comp: Components, mesh=None) -> Program:
+    """The training program of ``cfg`` over ``comp`` (env and networks), as ``train`` runs it:
+    the trainer, the mesh (default: ``train.devices`` devices for ``train.num_envs`` envs), the
+    state's shardings and the chunks (``seeds_loop``). The benchmark scripts build theirs here."""
+    trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
+    mesh = parallel.make_mesh(cfg.train.devices, cfg.train.num_envs) if mesh is None else mesh
+    shardings = parallel.state_shardings(
+        mesh, jax.eval_shape(jax.vmap(trainer.init), seed_keys(cfg)))
+    chunks = Chunks(trainer, shardings, parallel.replicated(mesh), seeds_loop(cfg))
+    return Program(trainer, mesh, shardings, chunks)
 
 
 class Trip(NamedTuple):

@@ -114,21 +114,13 @@ def measure_program(cfg, eval_cfg, updates: int, repeats: int) -> dict:
     import numpy as np
 
     from bac import build, runner
-    from bac.base import parallel
-    from bac.rl import a2c
 
-    comp = build.build(cfg)
-    trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
-    mesh = parallel.make_mesh(cfg.train.devices, cfg.train.num_envs)
+    program = runner.make_program(cfg, build.build(cfg))
     keys = runner.seed_keys(cfg)
-    shardings = parallel.state_shardings(mesh, jax.eval_shape(jax.vmap(trainer.init), keys))
-    init_low, lower_init = timed(
-        lambda: jax.jit(jax.vmap(trainer.init), out_shardings=shardings).lower(keys))
+    init_low, lower_init = timed(lambda: program.init_program().lower(keys))
     init, row_init = timed(init_low.compile)
     ts = init(keys)
-    chunks = runner.Chunks(trainer, shardings, parallel.replicated(mesh),
-                           runner.seeds_loop(cfg))
-    chunk_low, lower_chunk = timed(lambda: chunks.lower(updates, ts))
+    chunk_low, lower_chunk = timed(lambda: program.chunks.lower(updates, ts))
     chunk, row_chunk = timed(chunk_low.compile)
     sweep_low, lower_sweep_s = timed(lambda: lower_sweep(cfg, eval_cfg))
     _, row_sweep = timed(sweep_low.compile)

@@ -45,8 +45,7 @@ import numpy as np  # noqa: E402
 from _bench import REPO  # noqa: E402  (repo root on sys.path)
 
 from bac import build, runner  # noqa: E402
-from bac.base import config, parallel  # noqa: E402
-from bac.rl import a2c  # noqa: E402
+from bac.base import config  # noqa: E402
 
 
 class Bench:
@@ -83,13 +82,9 @@ class Bench:
 
 def _prepare(cfg: config.Config, updates: int):
     """(chunk(ts) -> (ts, metrics), initial state, mesh) of the trainer's own sharded chunk."""
-    comp = build.build(cfg)
-    trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
     # The trainer's own sharded chunk: envs split over train.devices devices (0 = all).
-    mesh = parallel.make_mesh(cfg.train.devices, cfg.train.num_envs)
-    ts, shardings = runner.init_state(cfg, trainer, mesh)
-    chunks = runner.Chunks(trainer, shardings, parallel.replicated(mesh),
-                           runner.seeds_loop(cfg))
+    program = runner.make_program(cfg, build.build(cfg))
+    ts, mesh, chunks = program.init_state(cfg), program.mesh, program.chunks
 
     def chunk(ts):
         ts, metrics, _ = chunks(updates)(ts)

@@ -12,6 +12,7 @@ import importlib.resources
 import os
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -139,12 +140,19 @@ def _check_meta(cfg: Config, i: int, d: Path, meta: dict) -> None:
                         f"(hash {have}, config.toml {want})")
 
 
-def newest_intact(cfg: Config, dirs: list[Path]):
-    """The newest checkpoint step every seed has intact, with its arrays and metadata.
+class Intact(NamedTuple):
+    """``newest_intact``'s answer: the checkpoint step, each seed's arrays and metadata, and
+    ``skipped``, the one-line reasons newer checkpoints were passed over (truncated or corrupt
+    files)."""
 
-    Returns (step, [arrays per seed], [meta per seed], skipped) where ``skipped`` lists the
-    one-line reasons newer checkpoints were passed over (truncated or corrupt files).
-    """
+    step: int
+    arrays: list
+    metas: list
+    skipped: list[str]
+
+
+def newest_intact(cfg: Config, dirs: list[Path]) -> Intact:
+    """The newest checkpoint step every seed has intact, with its arrays and metadata."""
     steps = [set(checkpoint.list_steps(d / "checkpoints")) for d in dirs]
     common = sorted(set.intersection(*steps), reverse=True)
     if not common:
@@ -157,7 +165,7 @@ def newest_intact(cfg: Config, dirs: list[Path]):
         except checkpoint.CorruptCheckpoint as e:
             skipped.append(str(e))
             continue
-        return step, arrays, metas, skipped
+        return Intact(step, arrays, metas, skipped)
     raise UserError(f"--resume: no intact checkpoint ({len(skipped)} unreadable; newest: "
                     f"{skipped[0]})")
 
@@ -205,11 +213,11 @@ class Prepared:
     """A run directory checked for a fresh run or a resume (``prepare``); nothing written yet.
 
     cfg: the config to run (a resume given none: the run's own config.toml); found: when
-    resuming, ``newest_intact``'s (step, arrays, metas, skipped), else None."""
+    resuming, ``newest_intact``'s answer (``Intact``), else None."""
 
     out: Path
     cfg: Config
-    found: tuple | None
+    found: Intact | None
     resume: bool
 
     def write(self, cfg: Config, dirs: list[Path], toml: str, step: int = 0) -> None:
