@@ -73,16 +73,26 @@ class Ran(NamedTuple):
     signals: list[int]
 
 
+def child_env(extra: dict | None = None, defaults: dict | None = None) -> dict:
+    """The environment of a child process (a ``python -m bac`` run, a script): this process's,
+    with ``extra`` set, ``defaults`` set where unset, and PYTHONPATH leading with this package's
+    root (so the children of a plain checkout import this tree)."""
+    package_root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, **(extra or {})}
+    for k, v in (defaults or {}).items():
+        env.setdefault(k, v)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH", "")) if p)
+    return env
+
+
 def run_all(cmds: dict[str, list[str]], logs: dict[str, Path], *, env: dict | None = None,
             deadline_s: float | None = None, cwd: Path | None = None) -> Ran:
     """Run every command at once, one process each, output appended to ``logs[name]`` after a
     ``$ command`` line. SIGINT/SIGTERM are forwarded to every child; ``deadline_s`` seconds
     after the start the children still running get SIGTERM (a `bac train` then saves its
     checkpoint and exits), and any still running 300 s later is killed. ``env``: variables
-    added to this process's environment (PYTHONPATH always leads with this package's root)."""
-    package_root = str(Path(__file__).resolve().parents[1])
-    env = {**os.environ, **(env or {})}
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (package_root, env.get("PYTHONPATH", "")) if p)
+    added to this process's environment (``child_env``)."""
+    env = child_env(env)
     procs: dict[str, subprocess.Popen] = {}
     start, wall = time.monotonic(), {}
     with _forward_signals(procs) as got:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
 import subprocess
 import sys
 import time
@@ -81,10 +80,9 @@ ARMS = ("bayes", "det")
 
 
 def _env_vars() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
-    env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # several runs share one GPU
-    return env
+    from bac.side_by_side import child_env
+
+    return child_env(defaults={"XLA_PYTHON_CLIENT_PREALLOCATE": "false"})  # runs share a GPU
 
 
 def steps_per_update(sets: list[str]) -> int:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -105,10 +104,9 @@ def _python() -> list[str]:
 
 
 def _env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
-    env.setdefault("PYTHONUNBUFFERED", "1")
-    return env
+    from bac.side_by_side import child_env
+
+    return child_env(defaults={"PYTHONUNBUFFERED": "1"})
 
 
 def _write_json(path: Path, obj: dict) -> None:
