@@ -38,7 +38,9 @@ ROOT = Path(__file__).resolve().parents[1]
 WIRING_VERDICT, WIRING_RL = "tests/test_wiring_verdict.py", "tests/test_wiring_rl.py"
 WIRING_STATS, WIRING_GATE = "tests/test_wiring_stats.py", "tests/test_wiring_gate.py"
 WIRING_SUMMARY = "tests/test_wiring_summary.py"
-NEW_TESTS = (WIRING_VERDICT, WIRING_RL, WIRING_STATS, WIRING_GATE, WIRING_SUMMARY)
+WIRING_LOSSES, WIRING_TRAIN = "tests/test_wiring_losses.py", "tests/test_wiring_train.py"
+NEW_TESTS = (WIRING_VERDICT, WIRING_RL, WIRING_STATS, WIRING_GATE, WIRING_SUMMARY, WIRING_LOSSES,
+             WIRING_TRAIN)
 
 
 @dataclass(frozen=True)
@@ -61,13 +63,14 @@ TARGETS: dict[str, Target] = {
                       (_EVAL, "tests/test_gate.py", WIRING_VERDICT, WIRING_SUMMARY)),
     "gate": Target(("bac/eval/gate.py",), ("tests/test_gate.py", WIRING_VERDICT, WIRING_GATE)),
     "losses": Target(("bac/rl/losses.py",),
-                     ("tests/test_losses.py", "tests/test_ablation_losses.py", WIRING_RL)),
+                     ("tests/test_losses.py", "tests/test_ablation_losses.py", WIRING_RL,
+                      WIRING_LOSSES)),
     "returns": Target(("bac/rl/returns.py",),
                       ("tests/test_returns.py", "tests/test_train.py", WIRING_RL)),
-    "rollout": Target(("bac/rl/rollout.py",), ("tests/test_train.py", WIRING_RL)),
+    "rollout": Target(("bac/rl/rollout.py",), ("tests/test_train.py", WIRING_RL, WIRING_TRAIN)),
     "a2c_objective": Target(("bac/rl/a2c.py",),
                             ("tests/test_ablation_losses.py", "tests/test_train.py",
-                             WIRING_RL),
+                             WIRING_RL, WIRING_TRAIN),
                             names=("bac.rl.a2c.x_make_actor_objective__mutmut_*",
                                    "bac.rl.a2c.x_actor_moments__mutmut_*",
                                    "bac.rl.a2c.x__flat__mutmut_*")),

@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _tiny_actor import TinyBayes, moments
 
 from bac import eval as ev
 from bac.base import config
@@ -104,15 +105,15 @@ def test_bayes_paper_objective_against_numpy(objective_batch, kl_mode):
     """The Bayes arm's objective (agent.loss = "paper") on a fixed batch: mean(A NLL) plus the
     KL once (or inside the advantage weight), minus the entropy bonus, against numpy."""
     obs, action, adv = objective_batch
-    actor = networks.make_actor("bayes", "authors", channels=NARROW, batch_norm=False,
-                                mean_std=0.3, rho_init=-5.0)
-    params = actor.init(jax.random.PRNGKey(2))
+    actor = TinyBayes()  # its moments written out in numpy: _tiny_actor.moments
+    params = actor.init(None)
+    params["layer"]["rho"] = jnp.full((3,), -5.0)  # variances where the jitter still matters
     cfg = config.load(None, ["agent.kind=bayes", "agent.loss=paper", f"agent.kl_mode={kl_mode}"])
     f = jax.jit(a2c.make_actor_objective(cfg, actor))
     # the moments the objective scores: the actor on each rollout step's batch
-    probs, cov = (np.asarray(x, np.float64).reshape(10, *x.shape[2:])
-                  for x in jax.vmap(lambda o: actor.apply(params, o))(obs))
-    assert np.abs(cov @ np.ones(3)).max() < 1e-5 * np.abs(cov).max()  # simplex: cov 1 = 0
+    parts = [moments(params, obs[t]) for t in range(obs.shape[0])]
+    probs = np.concatenate([x[0] for x in parts])
+    cov = np.concatenate([x[1] for x in parts])
     assert np.median(np.trace(cov, axis1=-2, axis2=-1)) > 1e-3  # as large as the jitter
     a, A = np.asarray(action).reshape(-1), np.asarray(adv, np.float64).reshape(-1)
     nll = _np_nll(probs, cov, a)
