@@ -85,7 +85,7 @@ TARGETS: dict[str, Target] = {
                                  "bac.rl.perturb.x__per_sample__mutmut_*"),
                           lines_of=(("make_policy_step",
                                      ("known_var", "gaussian_branch", "dither_branch"),
-                                     ("dither", "same", "noise_space", "max_depth")),)),
+                                     ("dither", "same", "noise_space")),)),
 }
 
 # Mutants no test can kill, with the reason (mutmut name -> why it computes the same thing).
@@ -272,8 +272,9 @@ def run_target(name: str, target: Target, work_root: Path, before: bool, childre
     names = list(target.names)
     with open(work / "mutmut.log", "w") as log:
         if target.lines_of:
-            # generate the mutants and the stats once, then keep the lines asked for
-            _mutmut(work, "run", "--max-children", str(children), *names, env=env, log=log)
+            # generate the mutants and collect the stats only (no mutant matches this name, so
+            # mutmut stops there), then keep the mutants on the lines asked for
+            _mutmut(work, "run", "--max-children", str(children), "x__none__", env=env, log=log)
             for spec in target.lines_of:
                 (module,) = [f for f in target.files if f"def {spec[0]}(" in (work / f).read_text()]
                 keep = _line_sets(work / module, spec)

@@ -331,10 +331,20 @@ def test_propagated_input_variance_is_in_normalised_units():
     np.testing.assert_array_equal(np.asarray(out.clean_var), 0.0)
     noise = np.asarray(out.noise)
     assert np.allclose(noise, np.asarray(out.observed) - np.asarray(obs), atol=1e-7)
-    dith = step(None, jax.random.PRNGKey(1), obs, jnp.full((4,), 0.5), jnp.int32(
-        PERTURBATIONS.index("dither")))
+    assert not np.asarray(out.changed).any()  # the same (flat) probabilities: no change
+    # the dither control: the clean image and outputs, the greedy action (0 here) replaced at
+    # the level's rate by one of the two others, and `changed` says which
+    n = 4000
+    many = jnp.broadcast_to(clean_image(), (n, 16, 16, 1))
+    dith = step(None, jax.random.PRNGKey(1), many, jnp.full((n,), 0.25),
+                jnp.int32(PERTURBATIONS.index("dither")))
     np.testing.assert_array_equal(np.asarray(dith.action_var), 0.0)
-    np.testing.assert_array_equal(np.asarray(dith.observed), np.asarray(obs))
+    np.testing.assert_array_equal(np.asarray(dith.observed), np.asarray(many))
+    np.testing.assert_array_equal(np.asarray(dith.noise), 0.0)
+    act = np.asarray(dith.action)
+    np.testing.assert_array_equal(np.asarray(dith.changed), act != 0)
+    assert set(np.unique(act)) == {0, 1, 2}
+    assert _within((act != 0).sum(), n, 0.25) and _within((act == 1).sum(), n, 0.125)
 
 
 # ------------------------------------------------------------------ advantages, normalised
@@ -355,3 +365,26 @@ def test_standardise_and_the_default_estimator():
     for got, want in zip(returns.advantages(r, v, r, term, trunc, 0.9),
                          returns.advantages(r, v, r, term, trunc, 0.9, mode="nstep"), strict=True):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+
+
+def test_gaussian_noise_per_sample_levels_and_clip():
+    """Both noise functions take one level per sample; only the normalised one clips, and
+    only when asked; the noise returned is what was applied."""
+    from bac.rl import perturb
+
+    obs = jnp.broadcast_to(clean_image(), (3, 16, 16, 1))
+    key = jax.random.PRNGKey(4)
+    sig_m = jnp.array([0.0, 0.4, 1.6])  # metres
+    noisy, noise = perturb.gaussian_metres(key, obs, sig_m, MAX_DEPTH)
+    assert noisy.dtype == obs.dtype
+    np.testing.assert_allclose(np.asarray(noise), np.asarray(noisy - obs), atol=1e-7)
+    sd = np.asarray(noise).reshape(3, -1).std(1)
+    assert sd[0] == 0.0
+    np.testing.assert_allclose(sd[1:], np.asarray(sig_m[1:]) / MAX_DEPTH, rtol=0.2)
+    for clip in (True, False):
+        noisy, noise = perturb.gaussian(key, obs, jnp.array([0.0, 0.05, 0.2]), clip)
+        np.testing.assert_allclose(np.asarray(noise), np.asarray(noisy - obs), atol=1e-7)
+        x = np.asarray(noisy)
+        assert np.array_equal(x[0], np.asarray(obs[0]))
+        assert (x.min() >= 0.0 and x.max() <= 1.0) == clip
+    assert float(perturb.depth_to_obs(jnp.float32(6.0), 8.0)) == 0.75
