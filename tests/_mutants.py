@@ -88,10 +88,66 @@ TARGETS: dict[str, Target] = {
                                      ("dither", "same", "noise_space")),)),
 }
 
-# Mutants no test can kill, with the reason (mutmut name -> why it computes the same thing).
-# Checked by hand against the diff (`mutmut show NAME` in the target's work folder); a name
-# is tied to the source it was generated from, so the list is re-read whenever the code moves.
-EQUIVALENT: dict[str, str] = {}
+# Mutants no test can kill, with the reason: (mutmut's function key, the mutated line as the
+# mutant has it, stripped) -> why it computes the same thing. Keyed by the line, not by the
+# mutant's number, so an edit elsewhere in the module does not move the list; checked by hand
+# against the diff (`mutmut show NAME` in the target's work folder).
+_S = "bac.eval.stats.x_"
+_NAN = "float('NAN') is the same NaN as float('nan')"
+_F64 = ("the input is converted the same: floats keep float64 from numpy's own promotion here "
+        "(ranks and the signs of exact float differences do not depend on the width)")
+_LENTZ = ("the guard against a zero denominator (|d| or |c| < 1e-300) never fires for a, b > 0 "
+          "on the side of the switch point the fraction is used on")
+_STOP = ("only the stopping rule of a series that converges to ~1e-15 in a few dozen terms "
+         "changes; the value equals scipy's to 1e-11 over tests/test_wiring_stats.py's grid")
+_SWITCH = ("moves the point where betainc switches to 1 - I_{1-x}(b, a); both sides are exact "
+           "(the switch only picks the faster-converging fraction): the value equals scipy's "
+           "to 1e-11 over tests/test_wiring_stats.py's grid")
+_BISECT = ("a bracket or stopping detail of a bisection that converges to 1e-12 either way: "
+           "the quantile is the same to the 1e-9 the tests ask and the 1e-12 it promises")
+EQUIVALENT: dict[tuple[str, str], str] = {
+    **{(_S + "_betacf", line): _LENTZ for line in (
+        "d = 1.0 / (d if (abs(d) > tiny) or True else tiny)",
+        "d = 1.0 / (d if abs(d) >= tiny else tiny)",
+        "c = c if (abs(c) > tiny) or True else tiny", "c = c if abs(c) >= tiny else tiny")},
+    **{(_S + "_betacf", line): _STOP for line in (
+        "for m in range(1, 501):", "if abs(d * c + 1.0) < eps:", "if abs(d / c - 1.0) < eps:",
+        "if abs(d * c - 2.0) < eps:", "if abs(d * c - 1.0) <= eps:")},
+    **{(_S + "betainc", f"if x {line}:"): _SWITCH for line in (
+        "<= (a + 1.0) / (a + b + 2.0)", "< (a - 1.0) / (a + b + 2.0)",
+        "< (a + 2.0) / (a + b + 2.0)", "< (a + 1.0) / (a - b + 2.0)",
+        "< (a + 1.0) / (a + b + 3.0)")},
+    **{(_S + "t_quantile", line): _BISECT for line in (
+        "lo, hi = 0.0, 2.0", "while t_cdf(hi, df) <= q:", "hi *= 3.0", "for _ in range(201):",
+        "if hi + lo < 1e-12 * max(1.0, hi):", "if hi - lo <= 1e-12 * max(1.0, hi):",
+        "if hi - lo < 1e-12 / max(1.0, hi):", "if hi - lo < 1e-12 * max(2.0, hi):")},
+    **{(_S + f, line): _NAN for f, line in (
+        ("auroc", 'return float("NAN")'), ("paired_auroc", 'return float("NAN")'),
+        ("one_sided_p", 'return float("NAN")'),
+        ("mean_ci95", 'return float("NAN"), float("nan")'),
+        ("mean_ci95", 'return float("nan"), float("NAN")'),
+        ("mean_ci95_t", 'return float("NAN"), float("nan")'),
+        ("mean_ci95_t", 'return float("nan"), float("NAN")'))},
+    **{(_S + f, f"{v} = np.asarray({arg}, {d}).ravel()"): _F64
+       for f in ("auroc", "paired_auroc") for v, arg in (("pos", "positive"), ("neg", "negative"))
+       for d in ("None", "")},
+    (_S + "snr_db", 'return float("-INF")'): "float('-INF') is float('-inf')",
+    (_S + "snr_db", 'return float("INF")'): "float('INF') is float('inf')",
+    (_S + "t_cdf", "return 1.0 - tail if t > 0 else tail"):
+        "differs only at t = 0, where the tail is 0.5 and both branches give 0.5",
+    (_S + "t_cdf", "return 1.0 if t >= 0 else 0.0"):
+        "the line is reached only for t = +-inf, where t >= 0 and t > 0 agree",
+    (_S + "t_cdf", "return 1.0 if t > 1 else 0.0"):
+        "the line is reached only for t = +-inf, where t > 1 and t > 0 agree",
+    (_S + "moving_average", "c = np.cumsum(np.concatenate([[1.0], np.asarray(x, np.float64)]))"):
+        "a constant added to every cumulative sum cancels in c[i] - c[lo]",
+    (_S + "holm", "p = [2.0 if math.isnan(v) else float(v) for v in p_values]"):
+        "a NaN p-value counted as 2 instead of 1: both exceed every threshold alpha / (m - k) "
+        "<= alpha and sort last, so the rejections are the same",
+    (_S + "mcnemar_exact", "if n == 1:"):
+        "n = 0 then goes on to min(1, 2 binom_cdf(0, 0)) = 1, and n = 1 gives "
+        "min(1, 2 * 0.5) = 1: the same p-values",
+}
 
 # The one-line bugs of issue 42 (a reviewer's mutation check of the landed code, 10 of 17
 # surviving the whole suite), applied by hand: (what, file, text, replacement, tests that must
@@ -155,6 +211,11 @@ def run_issue_mutants(work_root: Path, cache: Path) -> list[tuple[str, bool, str
     return out
 
 
+PRELOAD = ["numpy", "scipy.stats", "jax", "jax.numpy", "optax", "pytest", "jsonschema", "mcap",
+           "envs", "bac.eval", "bac.eval.verdict", "bac.eval.gate", "bac.eval.sweep",
+           "bac.eval.levels", "bac.rl.a2c", "bac.rl.rollout", "bac.rl.losses", "bac.rl.networks",
+           "bac.rl.perturb", "bac.base.config"]
+
 KILLED = {"killed", "caught by type check", "timeout", "segfault"}
 
 
@@ -182,7 +243,9 @@ def _copy_tree(work: Path, target: Target, before: bool) -> None:
                                 *target.extra_args],
         "process_isolation": "forkserver",
         "forkserver_warmup": "import",
-        "preload_modules": ["numpy", "scipy.stats", "jax", "jax.numpy", "optax", "pytest"],
+        # imported once by the fork server (the mutated copies: the trampolines pick the mutant
+        # at call time), not by every mutant's process; importing them runs no JAX program
+        "preload_modules": PRELOAD,
         "use_git_change_detection": False,
         "timeout_multiplier": 10.0,
         "timeout_constant": 30.0,
@@ -258,6 +321,17 @@ def _removed_lines(diff: str) -> list[str]:
             if ln.startswith("-") and not ln.startswith("---")]
 
 
+def _equivalent(name: str, diff: str) -> str | None:
+    """EQUIVALENT's reason for this mutant (its function and mutated line), or None."""
+    func = name.split("__mutmut_")[0]
+    added = [ln[1:].strip() for ln in diff.splitlines()
+             if ln.startswith("+") and not ln.startswith("+++")]
+    for line in added:
+        if (func, line) in EQUIVALENT:
+            return EQUIVALENT[(func, line)]
+    return None
+
+
 def _matches(name: str, globs) -> bool:
     return any(fnmatch.fnmatch(name, g) for g in globs)
 
@@ -284,7 +358,7 @@ def run_target(name: str, target: Target, work_root: Path, before: bool, childre
                         names.append(m)
         _mutmut(work, "run", "--max-children", str(children), *names, env=env, log=log)
     mine = {m: row for m, row in _dump(work, env, names).items() if _matches(m, names)}
-    rows = [{"name": m, "status": row["status"], "equivalent": EQUIVALENT.get(m),
+    rows = [{"name": m, "status": row["status"], "equivalent": _equivalent(m, row.get("diff", "")),
              "diff": row.get("diff", "")}
             for m, row in sorted(mine.items()) if row["status"] not in KILLED]
     killed = sum(row["status"] in KILLED for row in mine.values())

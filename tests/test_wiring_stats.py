@@ -91,7 +91,7 @@ def test_holm_boundaries_and_nan():
 
 def test_t_quantile_domain_and_small_quantiles():
     for q in (0.0, 1.0, 1.5, -0.1):
-        with pytest.raises(ValueError, match=r"quantile must be in \(0, 1\)"):
+        with pytest.raises(ValueError, match=rf"quantile must be in \(0, 1\), got {q}$"):
             stats.t_quantile(q, 3.0)
     for df in (2.0, 5.0, 30.0):
         assert stats.t_quantile(0.5, df) == pytest.approx(0.0, abs=1e-12)
@@ -110,6 +110,8 @@ def test_betainc_edges_and_both_branches():
 def test_binomial_never_above_one_and_its_ends():
     assert stats.binom_cdf(-1, 5) == 0.0
     assert stats.binom_cdf(5, 5) == 1.0 and stats.binom_cdf(9, 5) == 1.0
+    # k = n is 1 by definition, not a sum of terms that rounds to 1 - 1e-16
+    assert stats.binom_cdf(2, 2) == 1.0 and stats.binom_cdf(7, 7, 0.3) == 1.0
     # near k = n the summed terms round above 1 (1 + 2.5e-14 here): clipped to a probability
     for k in (54, 55, 56):
         assert stats.binom_cdf(k, 57, 0.5) <= 1.0
@@ -122,3 +124,18 @@ def test_auroc_with_an_empty_side():
     assert math.isnan(stats.auroc([1.0], []))
     assert math.isnan(stats.paired_auroc([math.nan], [math.nan]))
     assert stats.auroc([1, 3], [2]) == 0.5  # integer scores
+
+
+def test_float32_samples_are_summed_in_float64():
+    """The sweep's numbers arrive as float32; summed in float32, 1e8 + 1 - 1e8 is 0."""
+    x = np.array([1e8, 1.0, -1e8], np.float32)
+    y = np.array([1e8, 3.0, -1e8, 2.0], np.float32)
+    x64, y64 = x.astype(np.float64), y.astype(np.float64)
+    assert stats.mean_ci95(x)[0] == pytest.approx(1 / 3)
+    assert stats.mean_ci95_t(x)[0] == pytest.approx(1 / 3)
+    assert stats.mean_ci95_t(x)[1] == pytest.approx(stats.mean_ci95_t(x64)[1], rel=1e-12)
+    assert stats.one_sided_p(x) == pytest.approx(stats.one_sided_p(x64), rel=1e-12)
+    assert stats.welch(x, y64) == pytest.approx(stats.welch(x64, y64), rel=1e-12)
+    assert stats.welch(x64, y) == pytest.approx(stats.welch(x64, y64), rel=1e-12)
+    assert stats.welch(x, y)[0] == pytest.approx(np.mean(x64) - np.mean(y64))
+    np.testing.assert_allclose(stats.moving_average(x, 2), [1e8, 5e7 + 0.5, -5e7 + 0.5])
