@@ -74,11 +74,12 @@ TARGETS: dict[str, Target] = {
                             names=("bac.rl.a2c.x_make_actor_objective__mutmut_*",
                                    "bac.rl.a2c.x_actor_moments__mutmut_*",
                                    "bac.rl.a2c.x__flat__mutmut_*")),
-    # the sweep's dither and noise: dither(), the Gaussian noise functions it calls, and the
-    # noise / dither lines of make_policy_step (not the attacks or corruptions)
+    # the sweep's dither and noise: the two dithers, the Gaussian noise functions it calls, and
+    # the noise / dither lines of make_policy_step (not the attacks or corruptions)
     "sweep_noise": Target(("bac/eval/sweep.py", "bac/rl/perturb.py"),
                           (_EVAL, "tests/test_perturb.py", WIRING_RL),
                           names=("bac.eval.sweep.x_dither__mutmut_*",
+                                 "bac.eval.sweep.x_dither_matrix__mutmut_*",
                                  "bac.rl.perturb.x_gaussian__mutmut_*",
                                  "bac.rl.perturb.x_gaussian_metres__mutmut_*",
                                  "bac.rl.perturb.x_depth_to_obs__mutmut_*",
@@ -141,6 +142,9 @@ EQUIVALENT: dict[tuple[str, str], str] = {
         "the line is reached only for t = +-inf, where t > 1 and t > 0 agree",
     (_S + "moving_average", "c = np.cumsum(np.concatenate([[1.0], np.asarray(x, np.float64)]))"):
         "a constant added to every cumulative sum cancels in c[i] - c[lo]",
+    **{(_S + "moving_average", f"c = np.cumsum(np.concatenate([[0.0], np.asarray(x, {d})]))"):
+       "np.concatenate with the float list [0.0] promotes the samples to float64 anyway"
+       for d in ("None", "")},
     (_S + "holm", "p = [2.0 if math.isnan(v) else float(v) for v in p_values]"):
         "a NaN p-value counted as 2 instead of 1: both exceed every threshold alpha / (m - k) "
         "<= alpha and sort last, so the rejections are the same",
@@ -337,13 +341,19 @@ def _matches(name: str, globs) -> bool:
 
 
 def run_target(name: str, target: Target, work_root: Path, before: bool, children: int,
-               cache: Path) -> dict:
+               cache: Path, collect: bool = False) -> dict:
+    """Run mutmut on one target in a fresh work folder (collect: only read the results of the
+    run already in it) and count its mutants."""
     work = work_root / name
-    _copy_tree(work, target, before)
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_COMPILATION_CACHE_DIR": str(cache),
            "PYTHONDONTWRITEBYTECODE": "1"}
     env.pop("BAC_CI", None)
     names = list(target.names)
+    if collect:
+        extra = work / "names.json"  # the mutants kept by line (lines_of)
+        names += json.loads(extra.read_text()) if extra.exists() else []
+        return _count(name, target, work, env, names, before)
+    _copy_tree(work, target, before)
     with open(work / "mutmut.log", "w") as log:
         if target.lines_of:
             # generate the mutants and collect the stats only (no mutant matches this name, so
@@ -356,7 +366,12 @@ def run_target(name: str, target: Target, work_root: Path, before: bool, childre
                 for m, row in _dump(work, env, [glob]).items():
                     if "diff" in row and any(r in keep for r in _removed_lines(row["diff"])):
                         names.append(m)
+        (work / "names.json").write_text(json.dumps(names[len(target.names):]))
         _mutmut(work, "run", "--max-children", str(children), *names, env=env, log=log)
+    return _count(name, target, work, env, names, before)
+
+
+def _count(name: str, target: Target, work: Path, env: dict, names: list, before: bool) -> dict:
     mine = {m: row for m, row in _dump(work, env, names).items() if _matches(m, names)}
     rows = [{"name": m, "status": row["status"], "equivalent": _equivalent(m, row.get("diff", "")),
              "diff": row.get("diff", "")}
@@ -378,6 +393,9 @@ def main(argv=None) -> int:
                    default=Path(os.environ.get("TMPDIR", tempfile.gettempdir())) / "bac-mutants")
     p.add_argument("--out", type=Path, help="write <target>.json (mutants not killed) here")
     p.add_argument("--max-children", type=int, default=2)
+    p.add_argument("--collect", action="store_true",
+                   help="run nothing: read the results already in the work folders (after "
+                        "re-running some mutants there by hand)")
     p.add_argument("--issue", action="store_true",
                    help="apply issue 42's one-line bugs by hand; each must fail its tests")
     p.add_argument("--dump", type=Path, help=argparse.SUPPRESS)
@@ -397,7 +415,7 @@ def main(argv=None) -> int:
         return 0 if all(k for _, k, _ in rows) else 1
     results = []
     for name in a.targets or list(TARGETS):
-        r = run_target(name, TARGETS[name], a.work, a.before, a.max_children, cache)
+        r = run_target(name, TARGETS[name], a.work, a.before, a.max_children, cache, a.collect)
         results.append(r)
         if a.out:
             a.out.mkdir(parents=True, exist_ok=True)

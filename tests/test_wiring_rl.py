@@ -57,6 +57,23 @@ def test_dither_changes_at_its_rate_to_a_uniform_other_action(num_actions, rate)
     assert np.array_equal(out[~changed], a[~changed])
 
 
+def test_dither_matrix_draws_each_row_of_its_flip_matrix():
+    n = 60_000
+    k_act, k_dither = jax.random.split(jax.random.PRNGKey(12))
+    action = jax.random.randint(k_act, (n,), 0, 3).astype(jnp.int32)
+    flips = np.array([[0.7, 0.2, 0.1], [0.0, 1.0, 0.0], [0.5, 0.0, 0.5]])
+    out = np.asarray(sweep.dither_matrix(k_dither, action, jnp.asarray(flips)))
+    assert out.dtype == np.int32
+    a = np.asarray(action)
+    for k in range(3):
+        new = np.bincount(out[a == k], minlength=3)
+        for j in range(3):
+            if flips[k, j] == 0:
+                assert new[j] == 0, (k, new)  # an impossible flip never happens
+            else:
+                assert _within(new[j], new.sum(), flips[k, j]), (k, new)
+
+
 def test_dither_rate_per_entry_and_its_ends():
     n = 40_000
     action = jnp.zeros((n,), jnp.int32)
