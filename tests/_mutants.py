@@ -94,6 +94,62 @@ TARGETS: dict[str, Target] = {
 # mutant's number, so an edit elsewhere in the module does not move the list; checked by hand
 # against the diff (`mutmut show NAME` in the target's work folder).
 _S = "bac.eval.stats.x_"
+_X32 = ("with x64 off (JAX's default) an unspecified dtype is float32 / int32, the one the "
+        "line names")
+_UNUSED = "the argument is unused on this path"
+_GATE_EQUIVALENT = (
+    *(("gate_checks", "failing = [f\"seed {r['train_seed']}\" for r, g in zip(rows, good, "
+       + tail, "good is built from rows: the lengths always match")
+      for tail in ("strict=None)", ")", "strict=False)")),
+    ("failing", "return [f\"{c.model}: {c.name}\" for c in sorted(checks, key=lambda c: "
+     "order.get(c.name, 100))", "unknown parts sort after the known ones with 99 or 100 alike"),
+    ("image_swap_change", 'return float("NAN")', "float('NAN') is float('nan')"),
+    ("make_gate_rollout", "live = alive.astype(None)", _X32),
+    ("make_gate_rollout", "zf, zi = jnp.zeros((e,), None), jnp.zeros((e,), jnp.int32)", _X32),
+    ("make_gate_rollout", "zf, zi = jnp.zeros((e,), ), jnp.zeros((e,), jnp.int32)", _X32),
+    ("make_gate_rollout", "snaps = jnp.zeros((n_snap, *obs.shape), None)", _X32),
+    ("make_gate_rollout", "snaps = jnp.zeros((n_snap, *obs.shape), )", _X32),
+    ("make_gate_rollout", "action = jnp.where(sample, drawn, jnp.argmax(probs, -1).astype(None))",
+     _X32),
+    ("make_gate_rollout", "action = jnp.where(sample, drawn, jnp.argmax(probs, +1).astype("
+     "jnp.int32))", "probs is [E, A]: axis 1 is axis -1"),
+    ("make_gate_rollout", "n_snap = max(2, -(-max_steps // snapshot_every))",
+     "a second snapshot slot that no step fills stays masked out (snapshot_ok)"),
+    ("make_gate_rollout", "run_key = split[0, 2]",
+     "index 2 of an axis of 2 is clamped to 1 by JAX: the same key"),
+    ("make_gate_rollout", "drawn, _ = policy.select_action(jax.random.fold_in(run_key, t), "
+     "probs, None,", "sampling without the override reads no covariance"),
+    ("make_gate_rollout", ")", "select_action's default mode is 'sample'"),
+    ("make_gate_rollout", "max_steps = gate_steps(None, max_steps)",
+     "the scan then runs to max_steps instead of the env's shorter limit: every episode has "
+     "ended (done) by then and is masked, and no snapshot slot past it is kept"),
+    ("seed_rows", "rollout = None", "gate_episodes builds the same rollout itself (slower)"),
+    ("seed_rows", "greedy_eps = gate_episodes(None, model.apply, params, episodes=episodes,",
+     "the greedy episodes give only their snapshots; env enters only through survived"),
+    ("seed_rows", "greedy_eps = gate_episodes(env, None, params, episodes=episodes,", _UNUSED),
+    ("seed_rows", "max_steps=max_steps, rule=\"greedy\", rollout=None)",
+     "the same rollout rebuilt"),
+    ("seed_rows", "max_steps=max_steps, rollout=rollout)", "the default rule is 'greedy'"),
+    ("seed_rows", "max_steps=max_steps, rule=\"greedy\", )", "the same rollout rebuilt"),
+    ("seed_rows", "sampled = gate_episodes(env, None, params, episodes=episodes,", _UNUSED),
+    ("seed_rows", "max_steps=max_steps, rule=\"sample\", rollout=None)",
+     "the same rollout rebuilt"),
+    ("seed_rows", "max_steps=max_steps, rule=\"sample\", )", "the same rollout rebuilt"),
+    ("seed_rows", "return jnp.argmax(model.apply(params, obs)[0], axis=+1)",
+     "probs is [S, A]: axis 1 is axis -1"),
+)
+# Mutants that survive and are not equivalent, each accepted with why no test kills it; they
+# count as not killed in the kill rate.
+ACCEPTED: dict[tuple[str, str], str] = {
+    ("bac.eval.gate.x_beats_fixed", 'return {"mean_minus_fixed": float(np.mean(r)), "p": p, '
+     '"beats": bool(p <= alpha)}'):
+        "differs only when the t-test's p is exactly 0.05, which no sample of rewards reaches "
+        "except by accident of float rounding",
+    **{("bac.eval.gate.x_make_gate_rollout", line):
+       "another key of the same family (the gate's salt): equally independent starts and draws; "
+       "the contract fixes the family (episode_keys), not which half of each split is which"
+       for line in ("state, obs = reset(split[:, 1])", "run_key = split[1, 1]")},
+}
 _NAN = "float('NAN') is the same NaN as float('nan')"
 _F64 = ("the input is converted the same: floats keep float64 from numpy's own promotion here "
         "(ranks and the signs of exact float differences do not depend on the width)")
@@ -148,6 +204,7 @@ EQUIVALENT: dict[tuple[str, str], str] = {
     (_S + "holm", "p = [2.0 if math.isnan(v) else float(v) for v in p_values]"):
         "a NaN p-value counted as 2 instead of 1: both exceed every threshold alpha / (m - k) "
         "<= alpha and sort last, so the rejections are the same",
+    **{("bac.eval.gate.x_" + f, line): why for f, line, why in _GATE_EQUIVALENT},
     (_S + "mcnemar_exact", "if n == 1:"):
         "n = 0 then goes on to min(1, 2 binom_cdf(0, 0)) = 1, and n = 1 gives "
         "min(1, 2 * 0.5) = 1: the same p-values",
@@ -325,14 +382,15 @@ def _removed_lines(diff: str) -> list[str]:
             if ln.startswith("-") and not ln.startswith("---")]
 
 
-def _equivalent(name: str, diff: str) -> str | None:
-    """EQUIVALENT's reason for this mutant (its function and mutated line), or None."""
+def _equivalent(name: str, diff: str, table: dict | None = None) -> str | None:
+    """EQUIVALENT's (or table's) reason for this mutant (its function and mutated line)."""
+    table = EQUIVALENT if table is None else table
     func = name.split("__mutmut_")[0]
     added = [ln[1:].strip() for ln in diff.splitlines()
              if ln.startswith("+") and not ln.startswith("+++")]
     for line in added:
-        if (func, line) in EQUIVALENT:
-            return EQUIVALENT[(func, line)]
+        if (func, line) in table:
+            return table[(func, line)]
     return None
 
 
@@ -373,7 +431,9 @@ def run_target(name: str, target: Target, work_root: Path, before: bool, childre
 
 def _count(name: str, target: Target, work: Path, env: dict, names: list, before: bool) -> dict:
     mine = {m: row for m, row in _dump(work, env, names).items() if _matches(m, names)}
-    rows = [{"name": m, "status": row["status"], "equivalent": _equivalent(m, row.get("diff", "")),
+    rows = [{"name": m, "status": row["status"],
+             "equivalent": _equivalent(m, row.get("diff", "")),
+             "accepted": _equivalent(m, row.get("diff", ""), ACCEPTED),
              "diff": row.get("diff", "")}
             for m, row in sorted(mine.items()) if row["status"] not in KILLED]
     killed = sum(row["status"] in KILLED for row in mine.values())

@@ -147,14 +147,14 @@ def test_image_swap_change_with_two_states_and_params():
 
     assert gate.image_swap_change(by_threshold, {"cut": 0.5}, imgs) == 1.0
     assert gate.image_swap_change(by_threshold, {"cut": 0.9}, imgs) == 0.0
-    five = np.stack([np.full((2, 2, 1), v, np.float32) for v in (0.1, 0.3, 0.6, 0.7, 0.9)])
-    assert gate.image_swap_change(by_threshold, {"cut": 0.5}, five) == pytest.approx(
-        gate.image_swap_change(by_threshold, {"cut": 0.5}, five, seed=0))
-    perm = gate.swap_permutation(5)
-    cls = np.array([0, 0, 1, 1, 1])
-    assert gate.image_swap_change(by_threshold, {"cut": 0.5}, five) == pytest.approx(
-        np.mean(cls != cls[perm]))
-    np.testing.assert_array_equal(perm, gate.swap_permutation(5, seed=0))
+    six = np.stack([np.full((2, 2, 1), v, np.float32) for v in (0.1, 0.2, 0.3, 0.4, 0.8, 0.9)])
+    cls = np.array([0, 0, 0, 0, 1, 1])
+    by_seed = [np.mean(cls != cls[gate.swap_permutation(6, seed)]) for seed in (0, 1)]
+    assert by_seed == pytest.approx([1 / 3, 2 / 3])  # the seed matters here
+    assert gate.image_swap_change(by_threshold, {"cut": 0.5}, six) == pytest.approx(by_seed[0])
+    assert gate.image_swap_change(by_threshold, {"cut": 0.5}, six, seed=1) == pytest.approx(
+        by_seed[1])
+    np.testing.assert_array_equal(gate.swap_permutation(6), gate.swap_permutation(6, seed=0))
 
 
 def test_passes_at_the_thresholds():
@@ -231,3 +231,81 @@ def test_beats_fixed_mean_and_integer_rewards():
     assert got["mean_minus_fixed"] == 3.0 and got["beats"]
     assert gate.beats_fixed(np.array([5.0, 5.0]), 5.0) == {"mean_minus_fixed": 0.0, "p": 1.0,
                                                           "beats": False}
+
+
+# --------------------------------------------------------------------- seed_rows' own episodes
+
+
+def late_turn(params, obs):
+    """Forward before t = params["from"], left (action 1) from then on."""
+    t = jnp.round(obs[:, 0, 0, 0] * T_SCALE)
+    p = jax.nn.one_hot(jnp.where(t >= params["from"], 1, 0), 3)
+    return p, jnp.zeros(p.shape + (3,))
+
+
+class CrashOnLeft(GateEnv):
+    """GateEnv whose action 1 (left) is a collision."""
+
+    def step(self, state, action):
+        new, obs, reward, done, info = super().step(state, action)
+        crash = action == 1
+        new = S(jnp.where(crash, 0, new.t), new.tag)
+        return new, obs, reward, done | crash, {"collision": info["collision"] | crash}
+
+
+class _Model(NamedTuple):
+    name: str
+    apply: object
+
+
+def _clean(counts, seed=0):
+    from bac.eval.levels import LevelResult
+
+    counts = np.asarray(counts)
+    n = len(counts)
+    z = np.zeros(n)
+    return LevelResult("det", "gaussian", 0.0, np.zeros(n, int), np.ones(n), counts.sum(1),
+                       np.zeros(n, bool), np.zeros(n, bool), z, z.astype(int), z, z,
+                       np.zeros((2, 2)), action_counts=counts, train_seed=seed)
+
+
+def test_seed_rows_swap_each_seeds_permutation():
+    """The swap test of training seed i uses swap_permutation(., seed=i): here 6 visited states
+    (t = 0 and t = 25 of 3 episodes) of two classes, where seeds 0 and 1 differ."""
+    params = {"from": 25}
+    rows = gate.seed_rows(GateEnv(end=50), _Model("det", late_turn), [params, params],
+                          [_clean([[50, 0, 0]]), _clean([[50, 0, 0]], 1)], episodes=3,
+                          max_steps=50)
+    cls = np.array([0, 0, 0, 1, 1, 1])  # the greedy action of each kept state
+    want = [np.mean(cls != cls[gate.swap_permutation(6, seed)]) for seed in (0, 1)]
+    assert want[0] != want[1]
+    assert [r["image_swap_change"] for r in rows] == pytest.approx(want)
+    assert [r["swap_states"] for r in rows] == [6, 6]
+    assert [r["train_seed"] for r in rows] == [0, 1] and rows[0]["model"] == "det"
+    with pytest.raises(ValueError):  # one clean result for two seeds' parameters
+        gate.seed_rows(GateEnv(end=50), _Model("det", late_turn), [params, params],
+                       [_clean([[50, 0, 0]])], episodes=3, max_steps=50)
+
+
+def test_seed_rows_sampled_rule_and_its_step_limit():
+    crash = gate.seed_rows(CrashOnLeft(end=20), _Model("det", coin), [None],
+                           [_clean([[1, 0, 0]])], episodes=8, max_steps=20)[0]
+    # greedy never turns left; the sampled rule does, and crashes
+    assert crash["sampled_survival"] < 0.5 and crash["sampled_reward"] < 10.0
+    assert crash["image_swap_change"] == 0.0  # every state's greedy action is forward
+    # the clean result of one 1-step episode: all of its one step on forward
+    assert crash["max_action_share"] == 1.0 and crash["action_share_0"] == 1.0
+    assert crash["forward_clone_rate"] == 1.0 and crash["reward"] == 1.0
+    short = gate.seed_rows(GateEnv(end=10, max_steps=10), _Model("det", coin), [None],
+                           [_clean([[3, 1, 0]])], episodes=2, max_steps=20)[0]
+    # the env's own limit (10 steps) is the full length: surviving it is surviving
+    assert short["sampled_survival"] == 1.0 and short["sampled_reward"] == 5.0
+
+
+def test_gate_episode_numbers_are_float64_and_float32_rewards_are_summed_so():
+    eps = gate.gate_episodes(GateEnv(end=10), turning, PARAMS, episodes=2, max_steps=10)
+    assert eps.episode_return.dtype == np.float64
+    r = np.array([10000.1, 10000.3, 10000.2, 10000.45], np.float32)
+    assert gate.beats_fixed(r, 10000.0)["p"] == pytest.approx(
+        gate.beats_fixed(r.astype(np.float64), 10000.0)["p"], rel=1e-12)
+    assert gate.gate_steps(object(), 20) == 20  # an env without the attribute at all
