@@ -405,3 +405,17 @@ def test_gaussian_noise_per_sample_levels_and_clip():
         assert np.array_equal(x[0], np.asarray(obs[0]))
         assert (x.min() >= 0.0 and x.max() <= 1.0) == clip
     assert float(perturb.depth_to_obs(jnp.float32(6.0), 8.0)) == 0.75
+
+
+def test_returns_keep_the_rewards_dtype():
+    """G has the rewards' dtype (here bfloat16), the done flags cast to it, not to float32."""
+    r = jnp.ones((3, 2), jnp.bfloat16)
+    v = jnp.full((3, 2), 2.0, jnp.bfloat16)
+    term = jnp.array([[False, True], [False, False], [True, False]])
+    trunc = jnp.zeros((3, 2), bool)
+    g = returns.nstep_returns(r, v, term, trunc, 0.5)
+    assert g.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(g, np.float32)[:, 0], [1.75, 1.5, 1.0])
+    td = returns.td_targets(r, v, term, 0.5)
+    assert td.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(td, np.float32), [[2.0, 1.0], [2.0, 2.0], [1.0, 2.0]])
