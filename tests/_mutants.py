@@ -444,6 +444,56 @@ def _count(name: str, target: Target, work: Path, env: dict, names: list, before
             "kill_rate": killed / live if live else 1.0, "not_killed": rows}
 
 
+def _rate(r: dict) -> tuple[int, int, int, int, float]:
+    """(mutants, killed, equivalent, accepted, kill rate of the non-equivalent) of a result,
+    the equivalence and acceptance re-read from today's tables."""
+    eq = sum(1 for m in r["not_killed"] if _equivalent(m["name"], m["diff"]))
+    acc = sum(1 for m in r["not_killed"] if not _equivalent(m["name"], m["diff"])
+              and _equivalent(m["name"], m["diff"], ACCEPTED))
+    live = r["mutants"] - eq
+    return r["mutants"], r["killed"], eq, acc, (r["killed"] / live if live else 1.0)
+
+
+def report(folder: Path, targets) -> str:
+    """Markdown: the kill rates before and after per target, then every mutant not killed."""
+    lines = ["| module | mutants | killed before | rate before | killed after | equivalent | "
+             "accepted | not killed, no reason | rate after |", "|---|" + "---:|" * 8]
+    after = {}
+    for t in targets:
+        path = folder / f"{t}.json"
+        if not path.exists():
+            continue
+        after[t] = r = json.loads(path.read_text())
+        n, k, eq, acc, rate = _rate(r)
+        b = folder / f"{t}-before.json"
+        if b.exists():
+            bn, bk, beq, _, brate = _rate(json.loads(b.read_text()))
+            before = f"{bk} of {bn} | {brate:.1%}"
+        else:
+            before = "— | —"
+        left = n - k - eq - acc
+        lines.append(f"| {', '.join(r['files'])} ({t}) | {n} | {before} | {k} | {eq} | {acc} | "
+                     f"{left} | {rate:.1%} |")
+    for t, r in after.items():
+        rows = r["not_killed"]
+        if not rows:
+            continue
+        lines += ["", f"### {t}: the {len(rows)} mutants not killed", "",
+                  "| mutant | mutated line | status | reason |", "|---|---|---|---|"]
+        for m in rows:
+            added = next((ln[1:].strip() for ln in m["diff"].splitlines()
+                          if ln.startswith("+") and not ln.startswith("+++")), "")
+            why = _equivalent(m["name"], m["diff"])
+            kind = "equivalent" if why else "accepted"
+            why = why or _equivalent(m["name"], m["diff"], ACCEPTED)
+            reason = f"{kind}: {why}" if why else "**none: a gap in the tests**"
+            cell = added.replace("|", "\\|")
+            reason = reason.replace("|", "\\|")
+            lines.append(f"| `{m['name'].split('.x_')[-1]}` | `{cell}` | {m['status']} | "
+                         f"{reason} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("targets", nargs="*", help=f"of {', '.join(TARGETS)} (default: all)")
@@ -458,10 +508,16 @@ def main(argv=None) -> int:
                         "re-running some mutants there by hand)")
     p.add_argument("--issue", action="store_true",
                    help="apply issue 42's one-line bugs by hand; each must fail its tests")
+    p.add_argument("--report", type=Path, metavar="DIR",
+                   help="print the markdown tables of the <target>[-before].json files in DIR "
+                        "(from --out) and exit")
     p.add_argument("--dump", type=Path, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.dump:  # (internal) the results of the mutmut run in this folder, as JSON
         _dump_here(a.targets)
+        return 0
+    if a.report:
+        print(report(a.report, a.targets or list(TARGETS)))
         return 0
     unknown = [t for t in a.targets if t not in TARGETS]
     if unknown:
