@@ -11,12 +11,11 @@ import pytest
 
 from bac.rl import losses
 
-R = np.random.default_rng(3)
 T = 5
 
 
 def _batch():
-    logits = R.standard_normal((T, 3))
+    logits = np.random.default_rng(3).standard_normal((T, 3))  # the same whatever runs first
     p = np.exp(logits) / np.exp(logits).sum(-1, keepdims=True)
     jac = np.einsum("bi,ij->bij", p, np.eye(3)) - np.einsum("bi,bj->bij", p, p)
     cov = np.einsum("bij,bjk->bik", jac, np.swapaxes(jac, 1, 2)) * 0.01  # cov 1 = 0
