@@ -67,7 +67,8 @@ TARGETS: dict[str, Target] = {
                       WIRING_LOSSES)),
     "returns": Target(("bac/rl/returns.py",),
                       ("tests/test_returns.py", "tests/test_train.py", WIRING_RL)),
-    "rollout": Target(("bac/rl/rollout.py",), ("tests/test_train.py", WIRING_RL, WIRING_TRAIN)),
+    "rollout": Target(("bac/rl/rollout.py",), ("tests/test_train.py", "tests/test_augment.py",
+                                               WIRING_RL, WIRING_TRAIN)),
     "a2c_objective": Target(("bac/rl/a2c.py",),
                             ("tests/test_ablation_losses.py", "tests/test_train.py",
                              WIRING_RL, WIRING_TRAIN),
@@ -138,6 +139,18 @@ _GATE_EQUIVALENT = (
     ("seed_rows", "return jnp.argmax(model.apply(params, obs)[0], axis=+1)",
      "probs is [S, A]: axis 1 is axis -1"),
 )
+_ROLLOUT_EQUIVALENT = (
+    ("episode_stats", "done = traj.done.astype(None)", _X32),
+    ("make_rollout", "tr = Transition(obs=obs, action=action, reward=reward.astype(None),", _X32),
+    ("make_rollout", "next_value = jnp.where(traj.truncated, v_trunc[None], 0.0).astype(None)",
+     _X32),
+    *(("make_rollout", line, "with the bootstrap after the scan, the next_value each step "
+       "records is replaced by the one computed after it")
+      for line in ("next_value = None", "next_value = jnp.zeros(action.shape, None)",
+                   "next_value = jnp.zeros(action.shape, )")),
+    ("make_rollout", "kept = (jnp.zeros_like(obs), jnp.zeros_like(obs)) if (after_scan) or True "
+     "else ()", "two unused zero images carried through the scan"),
+)
 # Mutants that survive and are not equivalent, each accepted with why no test kills it; they
 # count as not killed in the kill rate.
 ACCEPTED: dict[tuple[str, str], str] = {
@@ -205,6 +218,7 @@ EQUIVALENT: dict[tuple[str, str], str] = {
         "a NaN p-value counted as 2 instead of 1: both exceed every threshold alpha / (m - k) "
         "<= alpha and sort last, so the rejections are the same",
     **{("bac.eval.gate.x_" + f, line): why for f, line, why in _GATE_EQUIVALENT},
+    **{("bac.rl.rollout.x_" + f, line): why for f, line, why in _ROLLOUT_EQUIVALENT},
     (_S + "mcnemar_exact", "if n == 1:"):
         "n = 0 then goes on to min(1, 2 binom_cdf(0, 0)) = 1, and n = 1 gives "
         "min(1, 2 * 0.5) = 1: the same p-values",

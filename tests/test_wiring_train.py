@@ -17,7 +17,7 @@ from bac.base import config
 from bac.rl import a2c, rollout
 from envs.contract import EnvContract
 
-N, STEPS, END = 3, 5, 3  # envs, rollout steps, steps of an episode
+N, STEPS, END = 3, 5, 4  # envs, rollout steps, steps of an episode
 VAR = jnp.array([0.1, 0.2, 0.3])  # the actor's per-action variance
 
 
@@ -34,8 +34,8 @@ def img(t):
 @dataclasses.dataclass(frozen=True)
 class StepEnv(EnvContract):
     """Episodes of END steps, the last a collision (a termination); reward t + action / 10 at
-    step t; the image, lidar and map entropy show t; pose (t, action, 0); a mapper whose grid
-    is filled with the env's t."""
+    step t; the image, lidar, map entropy and explored fraction show t; pose (t, action, 0);
+    a mapper whose grid is filled with the env's t."""
 
     num_actions: int = 3
     observation_shape: tuple = (32, 32, 1)
@@ -60,7 +60,8 @@ class StepEnv(EnvContract):
         info = {"pose": jnp.stack([t, action, 0]).astype(jnp.float32), "collision": done,
                 "final_obs": img(t), "terminated": done, "truncated": jnp.bool_(False),
                 "episode_return": ret, "reward_terms": {"r": reward},
-                "lidar": jnp.full((4,), t, jnp.float32), "map_entropy": t / 10.0}
+                "lidar": jnp.full((4,), t, jnp.float32), "map_entropy": t / 10.0,
+                "explored_fraction": t / 20.0}
         new = St(jnp.where(done, 0, t), jnp.where(done, 0.0, ret), t.astype(jnp.float32))
         return new, jnp.where(done, img(0), img(t)), reward, done, info
 
@@ -71,28 +72,30 @@ class NoMapEnv(StepEnv):
 
 @dataclasses.dataclass(frozen=True)
 class Net:
-    """Actor: probabilities from the mean pixel, covariance diag(VAR). Critic: 2 * mean."""
+    """Actor: most probability on action t % 3 (t = 10 x the mean pixel), covariance
+    diag(VAR) (1 + t / 10). Critic: 2 * mean."""
 
     out: int
 
     def init(self, key):
-        return {"w": jnp.array([[1.0, 0.0, -1.0]])}
+        return {"w": jnp.float32(3.0)}
 
     def apply(self, params, obs, *, key=None, train=False):
         x = jnp.mean(obs, axis=(1, 2, 3))
         if self.out == 1:
             return 2.0 * x, jnp.zeros_like(x)
-        p = jax.nn.softmax(x[:, None] * params["w"] * 3.0)
-        return p, jnp.broadcast_to(jnp.diag(VAR), (x.shape[0], 3, 3))
+        t = jnp.round(10 * x).astype(jnp.int32)
+        p = jax.nn.softmax(params["w"] * jax.nn.one_hot(t % 3, 3))
+        return p, jax.vmap(jnp.diag)(VAR[None] * (1.0 + t[:, None] / 10.0))
 
 
-def _rollout():
+def _rollout(*sets):
     cfg = config.load(None, ["agent.kind=det", f"train.num_envs={N}",
-                             f"agent.rollout_steps={STEPS}"])
+                             f"agent.rollout_steps={STEPS}", "agent.action_mode=greedy", *sets])
     env = StepEnv()
     actor, critic = Net(3), Net(1)
     roll = jax.jit(rollout.make_rollout(cfg, env, actor, critic))
-    t0 = jnp.array([0, 1, 2], jnp.int32)
+    t0 = jnp.array([1, 2, 3], jnp.int32)
     state = St(t0, jnp.zeros(N), jnp.zeros(N))
     obs = jax.vmap(img)(t0)
     params = actor.init(None)
@@ -106,7 +109,8 @@ def test_transitions_record_what_happened():
     t_before = (np.asarray(t0)[None] + k) % END  # t shown by the observation at step k
     t_after = t_before + 1
     a = np.asarray(traj.action)
-    assert traj.action.dtype == jnp.int32 and a.min() >= 0 and a.max() < 3
+    assert traj.action.dtype == jnp.int32
+    np.testing.assert_array_equal(a, t_before % 3)  # agent.action_mode = greedy
     np.testing.assert_allclose(np.asarray(traj.obs)[:, :, 0, 0, 0], t_before / 10.0)
     np.testing.assert_allclose(np.asarray(traj.reward), t_after + a / 10.0, rtol=1e-6)
     assert traj.reward.dtype == jnp.float32
@@ -115,7 +119,8 @@ def test_transitions_record_what_happened():
     np.testing.assert_array_equal(np.asarray(traj.terminated), done)
     np.testing.assert_array_equal(np.asarray(traj.collision), done)
     assert not np.asarray(traj.truncated).any()
-    np.testing.assert_allclose(np.asarray(traj.chosen_var), np.asarray(VAR)[a], rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(traj.chosen_var),
+                               np.asarray(VAR)[a] * (1 + t_before / 10), rtol=1e-6)
     assert not np.asarray(traj.overridden).any()
     np.testing.assert_allclose(np.asarray(traj.pose)[..., 1], a)
     np.testing.assert_allclose(np.asarray(traj.pose)[..., 0], t_after)
@@ -127,7 +132,8 @@ def test_transitions_record_what_happened():
     # env 0's logged info, every step
     np.testing.assert_allclose(np.asarray(traj.env0["lidar"])[:, 0], t_after[:, 0])
     np.testing.assert_allclose(np.asarray(traj.env0["map_entropy"]), t_after[:, 0] / 10)
-    assert set(traj.env0) == {"lidar", "map_entropy"}
+    np.testing.assert_allclose(np.asarray(traj.env0["explored_fraction"]), t_after[:, 0] / 20)
+    assert set(traj.env0) == {"lidar", "map_entropy", "explored_fraction"}
     # the state and observation after the last step
     t_end = (np.asarray(t0) + STEPS) % END
     np.testing.assert_array_equal(np.asarray(env_state.t), t_end)
@@ -140,7 +146,12 @@ def test_trace_is_env_zeros_last_step_and_map():
     env, params, actor, env_state, _, traj, t0 = _rollout()
     tr = rollout.trace(env, traj, env_state)
     assert set(tr) == {"pose", "done", "depth", "action", "probs", "cov", "lidar",
-                       "map_entropy", "map_grid"}
+                       "map_entropy", "explored_fraction", "map_grid"}
+    # env 0 at the last step, whose image and action differ from step 1's, step 3's and env
+    # 1's
+    for field in (traj.obs[..., 0, 0, 0], traj.action):
+        last = float(field[-1, 0])
+        assert last not in {float(field[k, n]) for k, n in ((1, 0), (-2, 0), (-1, 1))}
     np.testing.assert_array_equal(np.asarray(tr["pose"]), np.asarray(traj.pose)[:, 0])
     np.testing.assert_array_equal(np.asarray(tr["done"]), np.asarray(traj.done)[:, 0])
     np.testing.assert_array_equal(np.asarray(tr["depth"]), np.asarray(traj.obs)[-1, 0])
@@ -148,10 +159,23 @@ def test_trace_is_env_zeros_last_step_and_map():
     np.testing.assert_array_equal(np.asarray(tr["probs"]), np.asarray(traj.probs)[-1, 0])
     np.testing.assert_array_equal(np.asarray(tr["cov"]), np.asarray(traj.cov)[-1, 0])
     np.testing.assert_array_equal(np.asarray(tr["lidar"]), np.asarray(traj.env0["lidar"])[-1])
+    assert float(tr["explored_fraction"]) == float(traj.env0["explored_fraction"][-1])
     # env 0's map: the mapper's grid of its state after the rollout
     np.testing.assert_array_equal(np.asarray(tr["map_grid"]),
                                   np.full((2, 2), float(env_state.map_state[0])))
     assert "map_grid" not in rollout.trace(NoMapEnv(), traj, env_state)
+
+
+def test_the_uncertainty_override_acts_in_the_rollout():
+    """agent.uncertainty_override at threshold 0.15: a greedy action whose variance (VAR) is
+    above it is replaced by the least uncertain action (0, variance 0.1), and flagged."""
+    *_, traj, t0 = _rollout("agent.uncertainty_override=true", "agent.override_threshold=0.15")
+    t_before = (np.asarray(t0)[None] + np.arange(STEPS)[:, None]) % END
+    greedy = t_before % 3
+    np.testing.assert_array_equal(np.asarray(traj.action), 0)
+    np.testing.assert_array_equal(np.asarray(traj.overridden), greedy != 0)
+    np.testing.assert_allclose(np.asarray(traj.chosen_var), 0.1 * (1 + t_before / 10),
+                               rtol=1e-6)
 
 
 def _traj(done, ret, reward):
@@ -202,6 +226,7 @@ def test_chosen_variance_stats_and_step_limit():
     assert rollout._step_limit(StepEnv(max_steps=7)) == 7
     assert rollout._step_limit(StepEnv(max_steps=np.int64(7))) == 7
     assert rollout._step_limit(StepEnv()) is None
+    assert rollout._step_limit(object()) is None  # an env without the attribute
     cfg = config.load(None, ["agent.kind=det"])
     with pytest.raises(ValueError, match=r"bootstrap: must be one of \('needed', 'every_step'\)"):
         rollout.make_rollout(cfg, StepEnv(), Net(3), Net(1), bootstrap="never")
