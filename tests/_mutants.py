@@ -71,7 +71,7 @@ TARGETS: dict[str, Target] = {
                                                WIRING_RL, WIRING_TRAIN)),
     "a2c_objective": Target(("bac/rl/a2c.py",),
                             ("tests/test_ablation_losses.py", "tests/test_train.py",
-                             WIRING_RL, WIRING_TRAIN),
+                             "tests/test_augment.py", WIRING_RL, WIRING_TRAIN),
                             names=("bac.rl.a2c.x_make_actor_objective__mutmut_*",
                                    "bac.rl.a2c.x_actor_moments__mutmut_*",
                                    "bac.rl.a2c.x__flat__mutmut_*")),

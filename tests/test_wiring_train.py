@@ -279,3 +279,30 @@ def test_bayes_objectives_score_each_step_as_a_batch(loss):
     np.testing.assert_allclose(float(aux["kl"]), kl, rtol=1e-5)
     np.testing.assert_allclose(float(aux["kl_term"]), kl_term, rtol=1e-5)
     np.testing.assert_allclose(float(aux["nll"]), nll, rtol=1e-4)
+
+
+@pytest.mark.parametrize("loss", ["paper", "nll"])
+def test_det_objectives_entropy_and_terms_without_advantage(loss):
+    """With zero advantages the DET objectives are the entropy bonus alone, -beta H; no KL
+    is logged (DET has none), and the logged NLL is the arm's own."""
+    actor = TinyBayes()  # its probabilities only: a deterministic arm reads no covariance
+    params = actor.init(None)
+    obs = jax.random.uniform(jax.random.PRNGKey(8), (2, 4, 32, 32, 1))
+    action = jnp.array([[0, 1, 2, 0], [2, 2, 1, 0]], jnp.int32)
+    f = jax.jit(a2c.make_actor_objective(config.load(None, ["agent.kind=det",
+                                                            f"agent.loss={loss}"]), actor))
+    p = np.concatenate([moments(params, obs[t])[0] for t in range(2)])
+    ent = -np.sum(p * np.log(np.maximum(p, 1e-8)), -1).mean()
+    a = np.asarray(action).reshape(-1)
+    beta = 0.3
+    got, aux = f(params, obs, action, jnp.zeros((2, 4)), (jnp.float32(5.0), jnp.float32(beta)))
+    np.testing.assert_allclose(float(got), -beta * ent, rtol=1e-5)
+    assert set(aux) == {"nll", "kl", "kl_term", "entropy"}
+    assert float(aux["kl"]) == 0.0 and float(aux["kl_term"]) == 0.0
+    np.testing.assert_allclose(float(aux["entropy"]), ent, rtol=1e-5)
+    if loss == "nll":
+        y = np.eye(3)[a]
+        want = np.mean(0.5 * (np.sum((y - p) ** 2, -1) / 1e-3 + 3 * np.log(1e-3)))
+    else:
+        want = -np.mean(np.log(p[np.arange(a.size), a]))
+    np.testing.assert_allclose(float(aux["nll"]), want, rtol=1e-5)
