@@ -151,6 +151,55 @@ _ROLLOUT_EQUIVALENT = (
     ("make_rollout", "kept = (jnp.zeros_like(obs), jnp.zeros_like(obs)) if (after_scan) or True "
      "else ()", "two unused zero images carried through the scan"),
 )
+_NP64 = "numpy's astype(None) is float64, the dtype the line names"
+_VERDICT_EQUIVALENT = (
+    ("_paired_steps", "a = np.concatenate([getattr(r, name).reshape(-2) for r in runs]).astype("
+     "np.float64)", "numpy reads any negative size as the unknown one: reshape(-2) is reshape(-1)"),
+    ("_paired_steps", 'b = np.concatenate([getattr(r, f"clean_{name}").reshape(-2) for r in runs'
+     ']).astype(', "numpy reads any negative size as the unknown one: reshape(-2) is reshape(-1)"),
+    ("_paired_steps", "a = np.concatenate([getattr(r, name).reshape(-1) for r in runs]).astype("
+     "None)", _NP64),
+    ("_paired_steps", "None)", _NP64),
+    ("_per_step", "x = np.concatenate([p.reshape(-1) for p in parts]).astype(None)", _NP64),
+    ("_per_step", "x = np.concatenate([p.reshape(None) for p in parts]).astype(np.float64)",
+     "the boolean mask that follows flattens the [E, T] arrays anyway"),
+    ("_per_step", "x = np.concatenate([p.reshape(-2) for p in parts]).astype(np.float64)",
+     "numpy reads any negative size as the unknown one: reshape(-2) is reshape(-1)"),
+    ("_robustness", 'less = [c for c in comparisons if c["significant"] and c["diff"] <= 0]',
+     "a comparison with diff exactly 0 has p = 1 in both tests, so is never significant"),
+    ("_robustness", 'more = [c for c in comparisons if c["significant"] and c["diff"] >= 0]',
+     "a comparison with diff exactly 0 has p = 1 in both tests, so is never significant"),
+    ("_robustness", "if len(less) >= len(more) and len(less) > n // 2:",
+     "less = more > n // 2 is impossible (less + more <= n)"),
+    ("_robustness", "elif len(more) >= len(less) and len(more) > n // 2:",
+     "less = more > n // 2 is impossible (less + more <= n)"),
+    ("_robustness", "if len(less) > len(more) and len(less) > n / 2:",
+     "for integers k > n / 2 and k > n // 2 agree"),
+    ("_robustness", "elif len(more) > len(less) and len(more) > n / 2:",
+     "for integers k > n / 2 and k > n // 2 agree"),
+    *(("compare_models", "for c, rejected in zip(out, stats.holm([c[\"p_value\"] for c in out], "
+       f"alpha), {tail}", "holm returns one decision per p-value: the lengths always match")
+      for tail in ("strict=None):", "):", "strict=False):")),
+    ("fmt", 'return "inf" if (x == math.inf) and False else f"{x:.3g}" if abs(x) < 1e4 else '
+     'f"{x:.4g}"', "format(inf, '.4g') is 'inf' too"),
+    ("fmt", 'return "inf" if x == math.inf else f"{x:.3g}" if abs(x) < 10001.0 else f"{x:.4g}"',
+     "between 1e4 and 10001 both formats print 1e+04"),
+    ("fmt", 'return "inf" if x == math.inf else f"{x:.3g}" if abs(x) <= 1e4 else f"{x:.4g}"',
+     "1e4 prints as 1e+04 in both formats"),
+    ("sanity_checks", "if top is None and top == 0.0 or rate is None:",
+     "a top level of 0.0 already leaves rate None (`if top`), so the test is redundant"),
+    ("sanity_checks", 'rate = row.get((m, "gaussian", top), {}).get("action_change_rate") if '
+     "(top) or True else None", "with top None or 0.0 the row lookup finds nothing, or the next "
+     "line refuses a top of 0.0 anyway"),
+    ("sanity_checks", "c_ret = constant[0].episode_return.astype(None)", _NP64),
+    ("sanity_checks", "d = runs[0].episode_return.astype(None) - c_ret", _NP64),
+    ("summarise", "collided = np.concatenate([r.collided for r in runs]).astype(None)",
+     "the booleans are converted to float64 by mean_ci95 anyway"),
+    ("summarise", "returns = np.concatenate([r.episode_return for r in runs]).astype(None)",
+     _NP64),
+    ("summarise", "np.concatenate(survived).astype(None))",
+     "the booleans are converted to float64 by mean_ci95 anyway"),
+)
 # Mutants that survive and are not equivalent, each accepted with why no test kills it; they
 # count as not killed in the kill rate.
 ACCEPTED: dict[tuple[str, str], str] = {
@@ -158,6 +207,8 @@ ACCEPTED: dict[tuple[str, str], str] = {
      '"beats": bool(p <= alpha)}'):
         "differs only when the t-test's p is exactly 0.05, which no sample of rewards reaches "
         "except by accident of float rounding",
+    ("bac.eval.verdict.x_sanity_checks", "ok = bool(p < alpha)".replace("<", "<=")):
+        "differs only when the t-test's p is exactly 0.05 (as beats_fixed)",
     **{("bac.eval.gate.x_make_gate_rollout", line):
        "another key of the same family (the gate's salt): equally independent starts and draws; "
        "the contract fixes the family (episode_keys), not which half of each split is which"
@@ -219,6 +270,7 @@ EQUIVALENT: dict[tuple[str, str], str] = {
         "<= alpha and sort last, so the rejections are the same",
     **{("bac.eval.gate.x_" + f, line): why for f, line, why in _GATE_EQUIVALENT},
     **{("bac.rl.rollout.x_" + f, line): why for f, line, why in _ROLLOUT_EQUIVALENT},
+    **{("bac.eval.verdict.x_" + f, line): why for f, line, why in _VERDICT_EQUIVALENT},
     (_S + "mcnemar_exact", "if n == 1:"):
         "n = 0 then goes on to min(1, 2 binom_cdf(0, 0)) = 1, and n = 1 gives "
         "min(1, 2 * 0.5) = 1: the same p-values",

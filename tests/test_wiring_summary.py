@@ -40,7 +40,8 @@ def run(model, level, seed, shift=0.0, var=True, maps=True, dither=None, pert="g
     return LevelResult(
         model=model, perturbation=pert, level=level, seed_index=np.arange(E) % 3,
         episode_return=np.round(r.normal(10 - shift, 2, E), 2), length=length,
-        collided=r.random(E) < 0.4, truncated=r.random(E) < 0.3,
+        collided=r.random(E) < 0.3 + 0.5 * level * (model == "bayes"),
+        truncated=r.random(E) < 0.3,
         action_var_sum=r.uniform(0, 1, E), override_count=r.integers(0, 3, E),
         signal_sq=r.uniform(5, 6, E), noise_sq=r.uniform(0, 1, E) * level,
         frame=np.zeros((2, 2)),
@@ -155,6 +156,10 @@ def test_summary_over_one_seed_is_over_episodes():
     drop = clean.episode_return - noisy.episode_return
     assert row["drop"] == pytest.approx(drop.mean())
     assert row["drop_ci95"] == pytest.approx(sps.norm.ppf(0.975) * sps.sem(drop))
+    coll = noisy.collided.astype(float)
+    assert row["collision_ci95"] == pytest.approx(sps.norm.ppf(0.975) * sps.sem(coll))
+    assert row["survival_ci95"] == pytest.approx(sps.norm.ppf(0.975) * sps.sem(1 - coll))
+    assert row["collision_ci95"] > 0
     # the McNemar p of survival, from the discordant pairs counted here
     b = int(np.sum(~clean.collided & noisy.collided))
     c = int(np.sum(clean.collided & ~noisy.collided))
@@ -207,6 +212,7 @@ def test_compare_models_skips_what_it_cannot_compare():
           zip(*[[x for x in res if (x.model, x.level) == ("det", lv)] for lv in (0.5, 0.0)],
               strict=True)]
     assert c["survival_drop_diff"] == pytest.approx(np.mean(sb) - np.mean(sd))
+    assert abs(c["survival_drop_diff"]) > 0.1  # the case has a survival difference to find
     # with one seed per model there is no survival comparison over seeds
     (c1,) = compare_models(_results(seeds=(0,)))
     assert c1["survival_drop_diff"] is None and c1["survival_p_value"] is None
@@ -346,3 +352,81 @@ def test_number_formats():
     assert fmt_p(math.nan) == "nan" and fmt_p(0.01234) == "0.012"
     assert fmt_p(1e-4) == "0.0001" and fmt_p(9e-5) == "< 1e-4"
     assert stats.Z95 == pytest.approx(sps.norm.ppf(0.975), rel=1e-15)
+
+
+def test_summary_edges_of_the_per_step_scores_and_seeds():
+    """The detection AUROC of a model with no variance (constant, like DET), of a result with
+    one side of the scores missing, or with every step unscored, is None; a step scored on
+    one image only is left out of both AUROCs; the eval-seed spread with two eval seeds."""
+    base = run("bayes", 0.5, 0)
+    const = dataclasses.replace(base, model="constant")
+    half = dataclasses.replace(base, clean_var_steps=None)
+    blank = dataclasses.replace(base, var_steps=np.full((E, T), np.nan))
+    for r in (const, half, blank):
+        (row,) = summarise([dataclasses.replace(r, level=0.0), r])[1:]
+        assert row["noise_detection_auroc"] is None and row["noise_detection_auroc_pooled"] is None
+    one_side = base.clean_var_steps.copy()
+    one_side[:, 0] = np.nan  # the first step scored on the perturbed image only
+    r = dataclasses.replace(base, clean_var_steps=one_side)
+    (row,) = summarise([dataclasses.replace(r, level=0.0), r])[1:]
+    a, b = r.var_steps.ravel(), one_side.ravel()
+    ok = ~np.isnan(a) & ~np.isnan(b)
+    assert row["noise_detection_auroc_pooled"] == pytest.approx(_pooled_auroc(a[ok], b[ok]))
+    assert row["noise_detection_auroc"] == pytest.approx(_paired(a[ok], b[ok]))
+    two = dataclasses.replace(base, level=0.0, seed_index=np.arange(E) % 2)
+    (row,) = summarise([two])
+    means = [two.episode_return[two.seed_index == s].mean() for s in (0, 1)]
+    assert row["seed_std"] == pytest.approx(np.std(means, ddof=1))
+    # one episode of one step: the per-step rates divide by that one step
+    tiny = dataclasses.replace(base, level=0.0, episode_return=np.array([1.0]),
+                               length=np.array([1]),
+                               seed_index=np.array([0]), collided=np.array([False]),
+                               truncated=np.array([False]), change_count=np.array([1]),
+                               action_var_sum=np.array([0.5]), override_count=np.array([1]),
+                               prob_shift_sum=np.array([0.25]), signal_sq=np.array([1.0]),
+                               noise_sq=np.array([0.1]), action_counts=np.array([[1, 0, 0]]),
+                               var_steps=None, clean_var_steps=None, ent_steps=None,
+                               clean_ent_steps=None, explored_fraction=None, map_accuracy=None)
+    (row,) = summarise([tiny])
+    assert row["action_change_rate"] == 1.0 and row["action_variance"] == 0.5
+    assert row["override_rate"] == 1.0 and row["prob_shift"] == 0.25
+
+
+def test_compare_models_unequal_seeds_and_alpha():
+    res = _results()
+    one_det = [r for r in res if not (r.model == "det" and r.train_seed == 1)]
+    (c,) = compare_models(one_det)  # 2 Bayes seeds, 1 DET seed: no Welch over seeds
+    assert c["test"] == "paired normal over episodes" and c["survival_drop_diff"] is None
+    p = compare_models(res)[0]["p_value"]
+    assert compare_models(res, alpha=p * 1.01)[0]["significant"]
+    assert not compare_models(res, alpha=p * 0.99)[0]["significant"]
+
+
+def test_robustness_picks_the_largest_gaussian_level_and_needs_a_majority():
+    rows = [_row(m, lv, 1.0, 0.25) for m in ("bayes", "det") for lv in (0.1, 0.5)]
+    rows += [{**_row(m, 0.9, 2.0, 0.25), "perturbation": "fgsm"} for m in ("bayes", "det")]
+    comps = [_comp(0.1, 0.5, False), _comp(0.5, 0.5, False),
+             {**_comp(0.9, 0.5, False), "perturbation": "fgsm"}]
+    text = verdict(rows, comps)
+    assert "at gaussian 0.5 m" in text  # not fgsm 0.9, the larger level of another kind
+    # "more" needs more than half of the levels: 1 of 4, or 2 of 4, is no majority
+    rows4 = [_row(m, lv, 1.0, 0.25) for m in ("bayes", "det") for lv in (0.1, 0.2, 0.3, 0.4)]
+    for k in (1, 2):
+        comps4 = [_comp(lv, 1.0, i < k) for i, lv in enumerate((0.1, 0.2, 0.3, 0.4))]
+        assert verdict(rows4, comps4).startswith("The evidence does not show"), k
+    comps4 = [_comp(lv, 1.0, i < 3) for i, lv in enumerate((0.1, 0.2, 0.3, 0.4))]
+    assert verdict(rows4, comps4).startswith("Bayes degrades more than DET")
+
+
+def test_sanity_checks_at_a_top_level_of_one_and_missing_rows():
+    res = [dataclasses.replace(r, level=1.0) if r.level else r for r in _results()]
+    rows = summarise(res)
+    part5 = {c.model: c for c in sanity_checks(rows, res) if c.name == PARTS[4]}
+    assert part5["bayes"].text.endswith("at σ = 1")  # sigma 1 is a perturbed level
+    # no summary rows at all, or none for one agent at the top level
+    assert {c.text for c in sanity_checks([], res) if c.name == PARTS[4]} == {
+        "no perturbed Gaussian level"}
+    no_det_top = [r for r in rows if not (r["model"] == "det" and r["level"] == 1.0)]
+    part5 = {c.model: c for c in sanity_checks(no_det_top, res) if c.name == PARTS[4]}
+    assert part5["det"].text == "no perturbed Gaussian level" and not part5["det"].passed
+    assert part5["bayes"].text.startswith("action_change_rate")
