@@ -19,11 +19,10 @@ from bac.core import variational
 from bac.eval import sweep
 from bac.eval.levels import episode_keys
 from bac.eval.settings import PERTURBATIONS
-from bac.rl import a2c, networks, returns, rollout
+from bac.rl import a2c, returns, rollout
 from envs.contract import EnvContract
 
 LOG_EPS = 1e-8
-NARROW = [4, 4, 4, 4, 4, 4, 4, 8, 8, 8]
 
 # ----------------------------------------------------------------------------- the dither
 
@@ -161,21 +160,21 @@ def test_bayes_paper_objective_against_numpy(objective_batch, kl_mode):
 
 
 def test_det_objective_entropy_is_a_bonus(objective_batch):
-    """The DET arm: mean(-A log pi) - beta H, the entropy term's sign against numpy."""
+    """The DET arm: mean(-A log pi) - beta H, the entropy term's sign against numpy (the
+    stand-in actor's probabilities; tests/test_ablation_losses.py has the real network)."""
     obs, action, adv = objective_batch
-    actor = networks.make_actor("det", "authors", channels=NARROW, batch_norm=False,
-                                mean_std=0.3)
-    params = actor.init(jax.random.PRNGKey(3))
+    actor = TinyBayes()
+    params = actor.init(None)
     f = jax.jit(a2c.make_actor_objective(config.load(None, ["agent.kind=det"]), actor))
-    p = np.asarray(jax.vmap(lambda o: actor.apply(params, o)[0])(obs), np.float64).reshape(-1, 3)
+    p = np.concatenate([moments(params, obs[t])[0] for t in range(obs.shape[0])])
     a, A = np.asarray(action).reshape(-1), np.asarray(adv, np.float64).reshape(-1)
     logp = np.log(np.maximum(p[np.arange(a.size), a], LOG_EPS))
     ent = -np.sum(p * np.log(np.maximum(p, LOG_EPS)), -1).mean()
     for beta in (0.0, 0.3):
         loss, aux = f(params, obs, action, adv, (jnp.float32(1.0), jnp.float32(beta)))
-        np.testing.assert_allclose(float(loss), np.mean(-A * logp) - beta * ent, rtol=1e-4)
+        np.testing.assert_allclose(float(loss), np.mean(-A * logp) - beta * ent, rtol=1e-5)
         assert float(aux["kl"]) == 0.0 and float(aux["kl_term"]) == 0.0
-        np.testing.assert_allclose(float(aux["nll"]), -logp.mean(), rtol=1e-4)
+        np.testing.assert_allclose(float(aux["nll"]), -logp.mean(), rtol=1e-5)
 
 
 # ------------------------------------------------------------------ the critic's bootstrap

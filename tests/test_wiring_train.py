@@ -103,8 +103,13 @@ def _rollout(*sets):
     return env, params, actor, env_state, last_obs, traj, t0
 
 
-def test_transitions_record_what_happened():
-    env, params, actor, env_state, last_obs, traj, t0 = _rollout()
+@pytest.fixture(scope="module")
+def rolled():
+    return _rollout()  # one rollout (one compile) for the tests that read it
+
+
+def test_transitions_record_what_happened(rolled):
+    env, params, actor, env_state, last_obs, traj, t0 = rolled
     k = np.arange(STEPS)[:, None]
     t_before = (np.asarray(t0)[None] + k) % END  # t shown by the observation at step k
     t_after = t_before + 1
@@ -142,8 +147,8 @@ def test_transitions_record_what_happened():
     np.testing.assert_allclose(np.asarray(traj.next_value), t_after / 5.0, rtol=1e-6)
 
 
-def test_trace_is_env_zeros_last_step_and_map():
-    env, params, actor, env_state, _, traj, t0 = _rollout()
+def test_trace_is_env_zeros_last_step_and_map(rolled):
+    env, params, actor, env_state, _, traj, t0 = rolled
     tr = rollout.trace(env, traj, env_state)
     assert set(tr) == {"pose", "done", "depth", "action", "probs", "cov", "lidar",
                        "map_entropy", "explored_fraction", "map_grid"}
