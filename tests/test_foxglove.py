@@ -51,10 +51,14 @@ def test_layout_names_only_logged_topics(layout_path):
             assert cfg["showLegend"] and cfg["foxglovePanelTitle"], k
 
 
+# Decided before the fixtures are set up: without a checker the Studio tests skip without
+# building the shared run and evaluation they would open.
+needs_checker = pytest.mark.skipif(
+    not CHECK, reason="BAC_FOXGLOVE_CHECK is unset (a Foxglove Studio checker's run.sh); "
+                      "docs/foxglove.md has the check by hand")
+
+
 def _check(mcap: Path, layout: Path, out: Path) -> None:
-    if not CHECK:
-        pytest.skip("BAC_FOXGLOVE_CHECK is unset (a Foxglove Studio checker's run.sh); "
-                    "docs/foxglove.md has the check by hand")
     if not Path(CHECK).is_file():
         pytest.skip(f"BAC_FOXGLOVE_CHECK={CHECK}: no such file")
     r = subprocess.run([str(CHECK), "--mcap", str(mcap), "--layout", str(layout),
@@ -67,11 +71,13 @@ def _check(mcap: Path, layout: Path, out: Path) -> None:
 
 
 @pytest.mark.slow
+@needs_checker
 def test_foxglove_studio_shows_every_panel(tmp_path, short_run):
     _check(sorted(short_run.glob("train-*.mcap"))[0], LAYOUT, tmp_path / "fox")
 
 
 @pytest.mark.slow
+@needs_checker
 def test_foxglove_studio_shows_every_eval_panel(tmp_path, tiny_eval):
     out, _, proc = tiny_eval  # the sweep test_evaluate checks; one MCAP for this layout
     assert proc.returncode == 0, proc.stderr[-2000:]
