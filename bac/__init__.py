@@ -21,7 +21,7 @@ def train(config=None, out_dir=None, *, resume=False, quiet=True, overrides=()):
     """Train from a Config, a TOML path, or None (defaults); returns the run directory.
 
     ``resume=True`` continues ``out_dir`` (config None: its own config.toml; ``overrides`` may
-    then set only train.total_env_steps and log.*). Raises ``bac.runner.Stopped`` when SIGINT
+    then set only train.total_env_steps and log.*). Raises ``bac.stopping.Stopped`` when SIGINT
     or SIGTERM ended the run early (its checkpoint is saved).
     """
     from bac.base import config as _config

@@ -51,7 +51,7 @@ def stopped_status(e) -> int:
     Stopped while compiling: the compile is still running in a thread XLA will not let go of,
     so the process ends here at once (``os._exit``, after flushing) instead of waiting for it.
     """
-    from bac.runner import StoppedCompiling
+    from bac.stopping import StoppedCompiling
 
     compiling = isinstance(e, StoppedCompiling)
     again = (f"continue with --resume {e.run_dir}" if not compiling or e.resume
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     from bac.base import cache
 
     cache.enable()  # before anything compiles; children inherit BAC_CACHE_DIR (bac.base.cache)
-    from bac.runner import Stopped
+    from bac.stopping import Stopped
 
     try:
         return int(args.func(args) or 0)

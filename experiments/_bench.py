@@ -113,10 +113,11 @@ def measure_program(cfg, eval_cfg, updates: int, repeats: int) -> dict:
     import jax
     import numpy as np
 
-    from bac import build, runner
+    from bac import build
+    from bac.program import make_program, seed_keys
 
-    program = runner.make_program(cfg, build.build(cfg))
-    keys = runner.seed_keys(cfg)
+    program = make_program(cfg, build.build(cfg))
+    keys = seed_keys(cfg)
     init_low, lower_init = timed(lambda: program.init_program().lower(keys))
     init, row_init = timed(init_low.compile)
     ts = init(keys)

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 from _bench import REPO, lower_sweep  # noqa: E402  (repo root on sys.path)
 
-from bac import build, runner  # noqa: E402
+from bac import build, program  # noqa: E402
 from bac.base import config, draws  # noqa: E402
 from bac.base.errors import UserError  # noqa: E402
 from bac.rl import a2c  # noqa: E402
@@ -52,7 +52,7 @@ def programs(cfg: config.Config, eval_cfg: config.Config) -> dict:
     def trainer_parts():
         comp = build.build(cfg)
         trainer = a2c.make_train(cfg, comp.env, comp.actor, comp.critic)
-        keys = runner.seed_keys(cfg)
+        keys = program.seed_keys(cfg)
         init_s = _compile_s(jax.vmap(trainer.init), keys)
         ts = jax.eval_shape(jax.vmap(trainer.init), keys)
         n = cfg.log.every_updates

@@ -46,6 +46,7 @@ from _bench import REPO  # noqa: E402  (repo root on sys.path)
 
 from bac import build, runner  # noqa: E402
 from bac.base import config  # noqa: E402
+from bac.program import make_program  # noqa: E402
 
 
 class Bench:
@@ -83,7 +84,7 @@ class Bench:
 def _prepare(cfg: config.Config, updates: int):
     """(chunk(ts) -> (ts, metrics), initial state, mesh) of the trainer's own sharded chunk."""
     # The trainer's own sharded chunk: envs split over train.devices devices (0 = all).
-    program = runner.make_program(cfg, build.build(cfg))
+    program = make_program(cfg, build.build(cfg))
     ts, mesh, chunks = program.init_state(cfg), program.mesh, program.chunks
 
     def chunk(ts):

@@ -25,7 +25,7 @@ import pytest
 from _subproc import clean_env
 from test_train import CoinEnv, LinearNet
 
-from bac import build, cli, runner
+from bac import build, cli, program, runner, stopping
 from bac.base import config
 from bac.base.errors import UserError
 from bac.io import checkpoint, rundir
@@ -247,7 +247,7 @@ def test_sigterm_then_extend_past_a_corrupt_checkpoint(toy_long, tmp_path, monke
     monkeypatch.setattr(Progress, "advance", advance_then_signal)
     handler = signal.getsignal(signal.SIGTERM)
     run = tmp_path / "run"
-    with pytest.raises(runner.Stopped) as e:
+    with pytest.raises(stopping.Stopped) as e:
         runner.train(short, run, components=comp, quiet=True)
     assert e.value.signum == signal.SIGTERM and e.value.update == 10
     assert checkpoint.list_steps(run / "checkpoints") == [5, 10]
@@ -276,7 +276,7 @@ def test_sigterm_then_extend_past_a_corrupt_checkpoint(toy_long, tmp_path, monke
 @pytest.mark.parametrize("signum, status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_cli_exit_status_of_a_stopped_run(tmp_path, capsys, monkeypatch, signum, status):
     def stopped(cfg, out, **kw):
-        raise runner.Stopped(signum, Path(out), 7)
+        raise stopping.Stopped(signum, Path(out), 7)
 
     monkeypatch.setattr(runner, "train", stopped)
     code, err = run_cli(["train", "--config", str(REPO / "experiments" / "default.toml"),
@@ -289,7 +289,7 @@ def test_cli_exit_status_of_a_stopped_run(tmp_path, capsys, monkeypatch, signum,
 
 @pytest.mark.parametrize("remaining, every", [(r, e) for r in range(1, 40) for e in (1, 3, 10)])
 def test_chunk_length_divides_the_run(remaining, every):
-    n = runner.chunk_updates(remaining, every)
+    n = program.chunk_updates(remaining, every)
     best = max(d for d in range(1, min(every, remaining) + 1) if remaining % d == 0)
     assert n == best
 

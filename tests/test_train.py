@@ -92,12 +92,12 @@ def test_train_is_pure_and_vmaps_over_seeds(toy):
 def test_seeds_mapped_one_after_another_match_the_vmapped_seeds(toy):
     """train.seeds_loop = "map" (lax.map over the seeds, CPU's default) trains each seed to
     the same parameters and metrics as jax.vmap, and as that seed trained alone."""
-    from bac import runner
+    from bac import program
 
     cfg, train, vtrain = toy
     keys = jnp.stack([jax.random.PRNGKey(s) for s in (3, 4)])
     trainer = a2c.make_train(cfg, CoinEnv(), LinearNet(3), LinearNet(1))
-    ts_m, m_m = jax.jit(runner.over_seeds(trainer.train, "map"))(keys)
+    ts_m, m_m = jax.jit(program.over_seeds(trainer.train, "map"))(keys)
     ts_v, m_v = vtrain(keys)
     for a, b in zip(jax.tree.leaves((ts_m, m_m)), jax.tree.leaves((ts_v, m_v)), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
@@ -113,11 +113,11 @@ def test_seeds_mapped_one_after_another_match_the_vmapped_seeds(toy):
 def test_seeds_loop_resolves_per_backend(seeds, loop, want):
     """auto is map on CPU (the suite's backend) once there are several seeds; one seed always
     keeps the vmapped program of a single run."""
-    from bac import runner
+    from bac import program
 
     assert jax.default_backend() == "cpu"
     cfg = config.load(None, [f"train.seeds={seeds}", f"train.seeds_loop={loop}"])
-    assert runner.seeds_loop(cfg) == want
+    assert program.seeds_loop(cfg) == want
 
 
 def test_seeds_loop_rejects_an_unknown_value():

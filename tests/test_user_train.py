@@ -13,9 +13,10 @@ from pathlib import Path
 import pytest
 from test_train import CoinEnv, LinearNet
 
-from bac import build, cli, runner
+from bac import build, cli, runner, stopping
 from bac.base import config
 from bac.base.errors import UserError
+from bac.program import Chunks
 
 REPO = Path(__file__).resolve().parents[1]
 TOY = ["agent.kind=det", "train.num_envs=4", "agent.rollout_steps=5",  # 20 env steps / update
@@ -64,7 +65,7 @@ def _slow_compile(monkeypatch, seconds=60.0):
         os.kill(os.getpid(), signal.SIGINT)
         time.sleep(seconds)
 
-    monkeypatch.setattr(runner.Chunks, "compile", compile_)
+    monkeypatch.setattr(Chunks, "compile", compile_)
 
 
 def test_sigint_while_compiling_stops_at_once_and_removes_a_fresh_run(tmp_path, monkeypatch,
@@ -73,7 +74,7 @@ def test_sigint_while_compiling_stops_at_once_and_removes_a_fresh_run(tmp_path, 
     out = tmp_path / "new" / "run"
     _slow_compile(monkeypatch)
     t = time.monotonic()
-    with pytest.raises(runner.StoppedCompiling) as e:
+    with pytest.raises(stopping.StoppedCompiling) as e:
         runner.train(cfg, out, components=_comp(), quiet=True)
     assert time.monotonic() - t < 20  # not the 60 s the "compile" takes
     assert e.value.signum == signal.SIGINT and not e.value.resume
@@ -88,14 +89,14 @@ def test_sigint_while_compiling_a_resume_keeps_the_run(tmp_path, monkeypatch):
                        stop_after_updates=5)
     before = sorted(p.relative_to(out) for p in out.rglob("*"))
     _slow_compile(monkeypatch)
-    with pytest.raises(runner.StoppedCompiling) as e:
+    with pytest.raises(stopping.StoppedCompiling) as e:
         runner.train(None, out, resume=True, components=_comp(), quiet=True)
     assert e.value.resume and sorted(p.relative_to(out) for p in out.rglob("*")) == before
 
 
 def test_cli_exits_130_at_once_when_stopped_while_compiling(tmp_path, capsys, monkeypatch):
     def stopped(cfg, out, **kw):
-        raise runner.StoppedCompiling(signal.SIGINT, Path(out), 0, resume=False)
+        raise stopping.StoppedCompiling(signal.SIGINT, Path(out), 0, resume=False)
 
     def exit_now(code):  # os._exit would end pytest too
         raise SystemExit(code)
@@ -112,7 +113,7 @@ def test_cli_exits_130_at_once_when_stopped_while_compiling(tmp_path, capsys, mo
 
 def test_signal_during_the_last_chunk_says_the_run_finished(tmp_path, monkeypatch, capsys):
     cfg = config.load(None, [*TOY, "train.total_env_steps=100"])  # 5 updates: one chunk
-    real = runner.Chunks.__call__
+    real = Chunks.__call__
 
     def signalled(self, n):
         program = real(self, n)
@@ -123,7 +124,7 @@ def test_signal_during_the_last_chunk_says_the_run_finished(tmp_path, monkeypatc
 
         return run
 
-    monkeypatch.setattr(runner.Chunks, "__call__", signalled)
+    monkeypatch.setattr(Chunks, "__call__", signalled)
     out = runner.train(cfg, tmp_path / "run", components=_comp(), quiet=True)
     err = capsys.readouterr().err
     assert "during the last chunk; the run finished anyway" in err
