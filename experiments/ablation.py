@@ -223,8 +223,8 @@ def _clip_of(run: Path) -> float:
 
 
 def cmd_report(args) -> int:
-    from bac.eval import arms as arms_mod
-    from bac.eval.gate import GATE_DEFAULTS
+    from bac.report import arms as arms_mod
+    from bac.report.gate import GATE_DEFAULTS
 
     arms = SUITES[args.suite]
     rows = arms_mod.report(args.out, arms, lambda arm: train_dir(args.out, arm), ENDPOINT_SIGMAS,

@@ -3,7 +3,7 @@
 Each recipe is a list of ``--set`` keys on top of experiments/recipe_base.toml (default.toml
 until 2026-12-19; ``envs8-wide-ar4`` on it is today's default.toml). Every (recipe, arm)
 trains ``--seeds`` seeds in one ``python -m bac train`` process (``train.seeds``), then
-the gate (``bac.eval.gate``) plays clean episodes of every seed under the greedy and the sampled
+the gate (``bac.report.gate``) plays clean episodes of every seed under the greedy and the sampled
 rule, and the fixed actions in the same episodes:
 
   python experiments/recipe_search.py run --out runs/recipes --seeds 5 --parallel 2
@@ -117,7 +117,7 @@ def evaluate_run(run: Path, episodes: int, max_steps: int) -> dict:
     import jax.numpy as jnp
 
     import bac
-    from bac.eval import gate
+    from bac.report import gate
 
     seed_dirs = sorted(run.glob("seed-*"), key=lambda d: int(d.name[5:])) or [run]
     agents = [bac.load(d) for d in seed_dirs]

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bac.eval import stats
+from bac.report import stats
 
 RESULT_FILES = ("results.md", "results.csv", "episodes.csv", "timing.json", "config.toml")
 
@@ -44,7 +44,7 @@ def curve_band(curves: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def learning_curves(arm_curves: dict[str, dict], path: Path) -> bool:
-    from bac.eval import figures
+    from bac.report import figures
 
     if not figures.available() or not arm_curves:
         return False

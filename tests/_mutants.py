@@ -56,12 +56,12 @@ class Target:
 
 _EVAL = "tests/test_evaluate.py"
 TARGETS: dict[str, Target] = {
-    "stats": Target(("bac/eval/stats.py",),
+    "stats": Target(("bac/report/stats.py",),
                     ("tests/test_stats.py", "tests/test_gate.py", _EVAL, WIRING_VERDICT,
                      WIRING_STATS, WIRING_SUMMARY)),
-    "verdict": Target(("bac/eval/verdict.py",),
+    "verdict": Target(("bac/report/verdict.py",),
                       (_EVAL, "tests/test_gate.py", WIRING_VERDICT, WIRING_SUMMARY)),
-    "gate": Target(("bac/eval/gate.py",), ("tests/test_gate.py", WIRING_VERDICT, WIRING_GATE)),
+    "gate": Target(("bac/report/gate.py",), ("tests/test_gate.py", WIRING_VERDICT, WIRING_GATE)),
     "losses": Target(("bac/rl/losses.py",),
                      ("tests/test_losses.py", "tests/test_ablation_losses.py", WIRING_RL,
                       WIRING_LOSSES)),
@@ -94,7 +94,7 @@ TARGETS: dict[str, Target] = {
 # mutant has it, stripped) -> why it computes the same thing. Keyed by the line, not by the
 # mutant's number, so an edit elsewhere in the module does not move the list; checked by hand
 # against the diff (`mutmut show NAME` in the target's work folder).
-_S = "bac.eval.stats.x_"
+_S = "bac.report.stats.x_"
 _X32 = ("with x64 off (JAX's default) an unspecified dtype is float32 / int32, the one the "
         "line names")
 _UNUSED = "the argument is unused on this path"
@@ -203,13 +203,13 @@ _VERDICT_EQUIVALENT = (
 # Mutants that survive and are not equivalent, each accepted with why no test kills it; they
 # count as not killed in the kill rate.
 ACCEPTED: dict[tuple[str, str], str] = {
-    ("bac.eval.gate.x_beats_fixed", 'return {"mean_minus_fixed": float(np.mean(r)), "p": p, '
+    ("bac.report.gate.x_beats_fixed", 'return {"mean_minus_fixed": float(np.mean(r)), "p": p, '
      '"beats": bool(p <= alpha)}'):
         "differs only when the t-test's p is exactly 0.05, which no sample of rewards reaches "
         "except by accident of float rounding",
-    ("bac.eval.verdict.x_sanity_checks", "ok = bool(p < alpha)".replace("<", "<=")):
+    ("bac.report.verdict.x_sanity_checks", "ok = bool(p < alpha)".replace("<", "<=")):
         "differs only when the t-test's p is exactly 0.05 (as beats_fixed)",
-    **{("bac.eval.gate.x_make_gate_rollout", line):
+    **{("bac.report.gate.x_make_gate_rollout", line):
        "another key of the same family (the gate's salt): equally independent starts and draws; "
        "the contract fixes the family (episode_keys), not which half of each split is which"
        for line in ("state, obs = reset(split[:, 1])", "run_key = split[1, 1]")},
@@ -268,9 +268,9 @@ EQUIVALENT: dict[tuple[str, str], str] = {
     (_S + "holm", "p = [2.0 if math.isnan(v) else float(v) for v in p_values]"):
         "a NaN p-value counted as 2 instead of 1: both exceed every threshold alpha / (m - k) "
         "<= alpha and sort last, so the rejections are the same",
-    **{("bac.eval.gate.x_" + f, line): why for f, line, why in _GATE_EQUIVALENT},
+    **{("bac.report.gate.x_" + f, line): why for f, line, why in _GATE_EQUIVALENT},
     **{("bac.rl.rollout.x_" + f, line): why for f, line, why in _ROLLOUT_EQUIVALENT},
-    **{("bac.eval.verdict.x_" + f, line): why for f, line, why in _VERDICT_EQUIVALENT},
+    **{("bac.report.verdict.x_" + f, line): why for f, line, why in _VERDICT_EQUIVALENT},
     (_S + "mcnemar_exact", "if n == 1:"):
         "n = 0 then goes on to min(1, 2 binom_cdf(0, 0)) = 1, and n = 1 gives "
         "min(1, 2 * 0.5) = 1: the same p-values",
@@ -281,19 +281,19 @@ EQUIVALENT: dict[tuple[str, str], str] = {
 # fail). `--issue` applies each in a work copy and runs those tests, which must fail.
 _V, _R = WIRING_VERDICT, WIRING_RL
 ISSUE_MUTANTS = (
-    ("compare_models: the two arms swapped in the seed Welch test", "bac/eval/verdict.py",
+    ("compare_models: the two arms swapped in the seed Welch test", "bac/report/verdict.py",
      "stats.welch([x.mean() for x in b_drops], [x.mean() for x in d_drops])",
      "stats.welch([x.mean() for x in d_drops], [x.mean() for x in b_drops])", _V),
-    ("compare_models: raw p < alpha instead of Holm", "bac/eval/verdict.py",
+    ("compare_models: raw p < alpha instead of Holm", "bac/report/verdict.py",
      'stats.holm([c["p_value"] for c in out], alpha)', '[c["p_value"] < alpha for c in out]', _V),
-    ("survival McNemar fed concordant pairs", "bac/eval/verdict.py",
+    ("survival McNemar fed concordant pairs", "bac/report/verdict.py",
      "b += int(np.sum(base & ~now))", "b += int(np.sum(base & now))", _V),
-    ("summarise: forward_clone_rate by another rule", "bac/eval/verdict.py",
+    ("summarise: forward_clone_rate by another rule", "bac/report/verdict.py",
      "np.mean(r.action_counts[:, 0] == r.length)",
      "np.mean(r.action_counts[:, 0] >= r.length - 1)", _V),
-    ("gate_episodes: forward_clone by another rule", "bac/eval/gate.py",
+    ("gate_episodes: forward_clone by another rule", "bac/report/gate.py",
      "forward_clone=counts[:, 0] == length", "forward_clone=counts[:, 0] >= length - 1", _V),
-    ("seed_rows: forward_clone_rate by another rule", "bac/eval/gate.py",
+    ("seed_rows: forward_clone_rate by another rule", "bac/report/gate.py",
      "np.mean(counts[:, 0] == res.length)", "np.mean(counts[:, 0] >= res.length - 1)", _V),
     ("dither may replace an action by itself", "bac/eval/sweep.py",
      "jax.random.randint(k_other, action.shape, 1, num_actions)",
@@ -309,7 +309,7 @@ ISSUE_MUTANTS = (
     ("sweep: the propagated input variance in metres not rescaled", "bac/eval/sweep.py",
      'sigma = level / max_depth if settings.noise_space == "metres" else level',
      "sigma = level", _R),
-    ("Welch: Student's degrees of freedom", "bac/eval/stats.py",
+    ("Welch: Student's degrees of freedom", "bac/report/stats.py",
      "df = (va + vb) ** 2 / (va**2 / (a.size - 1) + vb**2 / (b.size - 1))",
      "df = a.size + b.size - 2", _V),
 )
@@ -339,7 +339,7 @@ def run_issue_mutants(work_root: Path, cache: Path) -> list[tuple[str, bool, str
 
 
 PRELOAD = ["numpy", "scipy.stats", "jax", "jax.numpy", "optax", "pytest", "jsonschema", "mcap",
-           "envs", "bac.eval", "bac.eval.verdict", "bac.eval.gate", "bac.eval.sweep",
+           "envs", "bac.eval", "bac.report.verdict", "bac.report.gate", "bac.eval.sweep",
            "bac.eval.levels", "bac.rl.a2c", "bac.rl.rollout", "bac.rl.losses", "bac.rl.networks",
            "bac.rl.perturb", "bac.base.config"]
 

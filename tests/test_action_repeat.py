@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import envs
-from bac.eval import gate
+from bac.report import gate
 
 K = 4
 

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from _subproc import clean_env
 
-from bac.eval import bench_report, stats
 from bac.eval.levels import LevelResult
+from bac.report import benchmark, stats
 
 ROOT = Path(__file__).resolve().parents[1]
 CHANNELS = "[4,4,4,4,8,8,8,8,8,8]"
@@ -119,7 +119,7 @@ def test_rows_drop_survival_and_ci_against_hand_computed_values():
         res.append(_result("two", "occlusion", 0.25, noisy[s], [1, 0, 1] if s else [0, 1, 1], s))
     res += [_result("one", "gaussian", 0.0, clean[0], [0, 0, 0]),
             _result("one", "occlusion", 0.25, [7.0, 8.0, 5.0], [1, 0, 0])]
-    rows = bench_report.benchmark_rows(res, ["two", "one"])
+    rows = benchmark.benchmark_rows(res, ["two", "one"])
     two = {r["corruption"]: r for r in rows if r["method"] == "two"}
     assert two["occlusion"]["drop"] == pytest.approx(2.0)
     assert two["occlusion"]["drop_ci95"] == pytest.approx(0.0)  # both seeds dropped 2
@@ -134,7 +134,7 @@ def test_rows_drop_survival_and_ci_against_hand_computed_values():
     s = np.array([-1.0, 0.0, 0.0])
     assert one["occlusion"]["survival_change_ci95"] == pytest.approx(stats.mean_ci95(s)[1])
     assert one["occlusion"]["ci_over"].startswith("episodes")
-    won = bench_report.winners(rows, {"occlusion": 0.25}, ["two", "one"])
+    won = benchmark.winners(rows, {"occlusion": 0.25}, ["two", "one"])
     assert len(won) == 1 and "smallest drop one" in won[0]  # 1.33 vs 2
     assert "intervals overlap two" in won[0]  # 1.33 ± 2.9 reaches 2
 

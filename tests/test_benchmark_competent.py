@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 
 from bac.base import config
-from bac.eval.bench_report import CSV_COLUMNS
 from bac.eval.settings import settings_from
 from bac.io.rundir import packaged_config
+from bac.report.benchmark import CSV_COLUMNS
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""bac.rl.corrupt: each depth-sensor corruption's statistics against its definition, levels
+"""bac.eval.corrupt: each depth-sensor corruption's statistics against its definition, levels
 traced (one compile per family), and numpy references."""
 
 import jax
@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bac.rl import corrupt
+from bac.eval import corrupt
 
 KEY = jax.random.PRNGKey(7)
 

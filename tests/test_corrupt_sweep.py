@@ -1,5 +1,5 @@
 """The depth-sensor corruptions as perturbation kinds of the evaluator (bac.eval.sweep): each
-family changes what the policy sees as bac.rl.corrupt defines it (numpy references and
+family changes what the policy sees as bac.eval.corrupt defines it (numpy references and
 statistics), and every kind runs through the one compilation of a model."""
 
 from typing import NamedTuple

@@ -21,7 +21,8 @@ import pytest
 
 from bac import eval as ev
 from bac.commands import eval_noise as eval_cli
-from bac.eval import stats, sweep
+from bac.eval import sweep
+from bac.report import stats
 from envs.contract import EnvContract
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -756,7 +757,7 @@ def _assert_readable_png(path: Path):
 
 
 def test_wilson_interval_against_closed_form():
-    from bac.eval import figures
+    from bac.report import figures
 
     z = figures.Z95
     lo, hi = figures.wilson(np.array([0, 10, 3]), np.array([10, 10, 10]))
@@ -769,7 +770,7 @@ def test_wilson_interval_against_closed_form():
 
 
 def test_dodge_and_level_axis():
-    from bac.eval import figures
+    from bac.report import figures
 
     x = np.array([0.0, 1e-4, 0.1, 0.5])
     assert figures.spans_decades(x) and not figures.spans_decades(np.array([0.1, 0.5]))
@@ -782,7 +783,7 @@ def test_dodge_and_level_axis():
 
 @pytest.mark.slow
 def test_figures_render_and_leave_out_empty_panels(toy_results, tmp_path):
-    from bac.eval import figures
+    from bac.report import figures
 
     if not figures.available():
         pytest.skip("matplotlib (the 'plot' extra) is not installed")

@@ -36,8 +36,8 @@ def _named_topics(layout: dict) -> set[str]:
 
 @pytest.mark.parametrize("layout_path", [LAYOUT, EVAL_LAYOUT], ids=["train", "eval"])
 def test_layout_names_only_logged_topics(layout_path):
-    from bac.eval.report import EVAL_TOPICS
     from bac.io.mcap_log import TOPICS
+    from bac.report.results import EVAL_TOPICS
 
     topics = TOPICS if layout_path == LAYOUT else EVAL_TOPICS
     layout = json.loads(layout_path.read_text())

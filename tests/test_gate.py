@@ -1,4 +1,4 @@
-"""The competence gate (bac.eval.gate, verdict.gate_checks) on constructed cases whose answers
+"""The competence gate (bac.report.gate, verdict.gate_checks) on constructed cases whose answers
 are known by hand: a blind policy, a policy that reads its image, always-forward episodes."""
 
 from typing import NamedTuple
@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bac.eval import gate
-from bac.eval.verdict import gate_checks
+from bac.report import gate
+from bac.report.verdict import gate_checks
 from envs.contract import EnvContract
 
 
@@ -136,7 +136,7 @@ def test_too_few_episodes_for_the_gate():
 
 
 def test_one_list_of_part_names():
-    from bac.eval.verdict import sanity_checks  # noqa: F401 - parts 1 and 5 live there
+    from bac.report.verdict import sanity_checks  # noqa: F401 - parts 1 and 5 live there
 
     assert len(gate.PARTS) == len(set(gate.PARTS)) == 5 and set(gate.PART_TITLES) == set(
         gate.PARTS)

@@ -20,6 +20,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("bac.build", "bac.agent", "bac.program", "bac.stopping", "bac.runner",
      "bac.side_by_side"),
     ("bac.eval",),
+    ("bac.report",),
     ("bac.cli", "bac.commands", "bac.render"),
     ("bac", "bac.__main__"),
 ]

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from bac.eval import report
 from bac.eval.levels import LevelResult
-from bac.eval.verdict import summarise
 from bac.io import mcap_grid, mcap_log
+from bac.report.results import write_csv, write_mcap
+from bac.report.verdict import summarise
 
 SCHEMA_DIR = Path(__file__).parent / "schemas"
 PUBLISHED = {f"foxglove.{p.stem}": json.loads(p.read_text()) for p in SCHEMA_DIR.glob("*.json")}
@@ -120,8 +120,8 @@ def test_eval_mcap_of_constructed_results(tmp_path):
     the columns results.csv leaves empty (here the map's and the variances DET lacks)."""
     results = [_recorded(m, lv, [5.0, 4.0, 6.0]) for m in ("bayes", "det") for lv in (0.0, 0.5)]
     rows = summarise(results)
-    report.write_csv(rows, tmp_path / "results.csv")
-    path = report.write_mcap(rows, results, "a verdict", tmp_path, start_ns=10**9)
+    write_csv(rows, tmp_path / "results.csv")
+    path = write_mcap(rows, results, "a verdict", tmp_path, start_ns=10**9)
     cells = _csv_rows(tmp_path / "results.csv")
     assert any(v == "" for v in cells[("det", "gaussian", 0.5)].values())  # something to leave out
     seen = validate_file(path, cells)

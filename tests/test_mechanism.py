@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from bac import eval as ev
-from bac.eval import mechanism, sweep
+from bac.eval import sweep
+from bac.report import mechanism
 
 H = W = 32
 LENGTH = 40

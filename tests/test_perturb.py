@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bac.eval import stats
+from bac.report import stats
 from bac.rl import networks, perturb
 
 # Narrow actors: same layouts and moment propagation as the real ones, cheap to compile.

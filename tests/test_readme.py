@@ -55,7 +55,7 @@ def test_readme_is_short_and_links_every_doc():
 
 
 def test_gate_parts_have_one_name_everywhere():
-    from bac.eval.gate import PARTS
+    from bac.report.gate import PARTS
 
     text = (REPO / "docs" / "evaluation.md").read_text()
     at = [text.index(f"{i}. **{name}**") for i, name in enumerate(PARTS, 1)]

@@ -1,4 +1,4 @@
-"""bac.eval.stats: t distribution, tests, Holm's correction and AUROC against closed forms, tables
+"""bac.report.stats: t distribution, tests, Holm's correction and AUROC against closed forms, tables
 and brute-force numpy references."""
 
 import math
@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from bac.eval import stats
+from bac.report import stats
 
 
 def test_t_quantile_matches_tables():

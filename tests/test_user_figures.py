@@ -4,7 +4,7 @@ than the episodes shown, rate axes within [0, 1]."""
 import numpy as np
 import pytest
 
-figures = pytest.importorskip("bac.eval.figures")
+figures = pytest.importorskip("bac.report.figures")
 pytest.importorskip("matplotlib")
 
 

@@ -190,8 +190,8 @@ def test_benchmark_rows_give_no_auroc_without_uncertainty_and_the_rule_rate():
     """det-augmented (zero covariance, as det) has no AUROC while a method with variances has
     the paired one (hand-counted: 3 of 4 states more uncertain when noisy); override_rate is
     the rule's firing share (fired steps / steps)."""
-    from bac.eval import bench_report
     from bac.eval.levels import LevelResult
+    from bac.report import benchmark
 
     def res(model, pert, level, var, clean_var, fired):
         n = 2
@@ -208,7 +208,7 @@ def test_benchmark_rows_give_no_auroc_without_uncertainty_and_the_rule_rate():
         out += [res(m, "gaussian", 0.0, clean, clean, [1, 0]),
                 res(m, "gaussian", 1.0, [[0.2, 0.1], [0.5, 0.6]], clean, [2, 1])]
     rows = {(r["method"], r["corruption"]): r
-            for r in bench_report.benchmark_rows(out, ["bayes-moments", "det-augmented"])}
+            for r in benchmark.benchmark_rows(out, ["bayes-moments", "det-augmented"])}
     assert rows[("bayes-moments", "gaussian")]["noise_detection_auroc"] == pytest.approx(0.75)
     assert rows[("det-augmented", "gaussian")]["noise_detection_auroc"] is None
     assert rows[("bayes-moments", "gaussian")]["override_rate"] == pytest.approx(3 / 4)

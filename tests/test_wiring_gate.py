@@ -1,4 +1,4 @@
-"""The competence gate's wiring (bac.eval.gate) on stand-in episodes whose every number is
+"""The competence gate's wiring (bac.report.gate) on stand-in episodes whose every number is
 known by hand (issue 42's mutation check): which states it keeps for the swap test, when an
 episode counts as survived, the two action rules, the per-seed parts at their thresholds, and
 the lines that report them."""
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from bac import eval as ev
-from bac.eval import gate
+from bac.report import gate
 from envs.contract import EnvContract
 
 T_SCALE = 50.0  # the image's pixel (0, 0) shows t / T_SCALE

@@ -1,4 +1,4 @@
-"""bac.eval.stats at its edges and over grids, against scipy (issue 42's mutation check): the
+"""bac.report.stats at its edges and over grids, against scipy (issue 42's mutation check): the
 empty, single and zero-spread samples every caller can hand it, the boundaries of Holm's
 step-down and of the t quantile's domain, and probabilities that never exceed 1."""
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from bac.eval import stats
+from bac.report import stats
 
 
 @pytest.mark.parametrize("ci", [stats.mean_ci95, stats.mean_ci95_t])
@@ -134,7 +134,9 @@ def test_float32_samples_are_summed_in_float64():
     assert stats.mean_ci95(x)[0] == pytest.approx(1 / 3)
     assert stats.mean_ci95_t(x)[0] == pytest.approx(1 / 3)
     assert stats.mean_ci95_t(x)[1] == pytest.approx(stats.mean_ci95_t(x64)[1], rel=1e-12)
-    assert stats.one_sided_p(x) == pytest.approx(stats.one_sided_p(x64), rel=1e-12)
+    d = np.array([10000.1, 10000.3, 10000.2, 10000.45], np.float32) - np.float32(10000.0)
+    assert stats.one_sided_p(d) == pytest.approx(stats.one_sided_p(d.astype(np.float64)),
+                                                 rel=1e-12)  # float32 sums: 5e-8 off
     assert stats.welch(x, y64) == pytest.approx(stats.welch(x64, y64), rel=1e-12)
     assert stats.welch(x64, y) == pytest.approx(stats.welch(x64, y64), rel=1e-12)
     assert stats.welch(x, y)[0] == pytest.approx(np.mean(x64) - np.mean(y64))

@@ -1,5 +1,5 @@
 """Every column of the summary rows, gate parts 1 and 5, and the verdict's sentences, against
-numpy / scipy written out here (issue 42's mutation check of bac.eval.verdict). The results
+numpy / scipy written out here (issue 42's mutation check of bac.report.verdict). The results
 are built by hand: two training seeds (or one), a clean and a noisy Gaussian level, per-step
 scores with unscored (NaN) steps, action counts and map values."""
 
@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from bac.eval import stats
-from bac.eval.gate import PARTS, Check
 from bac.eval.levels import LevelResult
-from bac.eval.verdict import (
+from bac.report import stats
+from bac.report.gate import PARTS, Check
+from bac.report.verdict import (
     compare_models,
     fmt,
     fmt2,

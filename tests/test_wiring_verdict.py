@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from bac.eval import gate, report, stats
 from bac.eval.levels import LevelResult
-from bac.eval.verdict import compare_models, summarise, verdict
+from bac.report import gate, results, stats
+from bac.report.verdict import compare_models, summarise, verdict
 from envs.contract import EnvContract
 
 E = 6  # episodes per level and training seed
@@ -269,8 +269,8 @@ def test_gate_csv_recomputed_from_episodes_csv(tmp_path):
              for s in (0, 1)]
     rows = gate.seed_rows(ClockEnv(), _Model("bayes", turns_once), [{"at": 10}, {"at": 99}],
                           clean, episodes=4, max_steps=20)
-    report.write_gate_csv(rows, tmp_path / "gate.csv")
-    report.write_episodes_csv(clean, tmp_path / "episodes.csv")
+    results.write_gate_csv(rows, tmp_path / "gate.csv")
+    results.write_episodes_csv(clean, tmp_path / "episodes.csv")
     with open(tmp_path / "gate.csv") as f:
         gate_csv = {int(r["train_seed"]): r for r in csv.DictReader(f)}
     with open(tmp_path / "episodes.csv") as f:

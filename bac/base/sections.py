@@ -168,7 +168,7 @@ class EvalConfig:
     pgd_epsilons: tuple = _spec([1e-3, 0.01, 0.05, 0.1], lo=0.0,
                                 doc="PGD L-inf budgets (normalised [0, 1] units)")
     dropped_pixels_levels: tuple = _spec([], lo=0.0, hi=1.0,
-                                         doc="depth-sensor corruption (bac.rl.corrupt): "
+                                         doc="depth-sensor corruption (bac.eval.corrupt): "
                                          "fraction of pixels reading 0 or max range (glass, "
                                          "black, shiny surfaces); [] = off")
     range_noise_levels: tuple = _spec([], lo=0.0,

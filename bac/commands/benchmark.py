@@ -95,7 +95,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def stated_levels(bench, settings) -> dict[str, float]:
     """{perturbation: the table's level} for every perturbation the sweep evaluates; a
     UserError when a stated level is not among that perturbation's evaluated levels."""
-    from bac.eval.bench_report import KINDS
+    from bac.report.benchmark import KINDS
 
     out = {}
     for kind in KINDS:
@@ -223,10 +223,11 @@ def run(args) -> int:
 
 def _write(out, cfg, settings, built, agents, results, cost, stated, timing, say) -> None:
     """benchmark.csv, benchmark.md, the figures and timing.json; the winners said last."""
-    from bac.eval import bench_report, methods, uses
+    from bac.eval import methods, uses
+    from bac.report import benchmark as table
 
-    rows = bench_report.benchmark_rows(results, list(built), cost)
-    bench_report.write_csv(rows, out / "benchmark.csv")
+    rows = table.benchmark_rows(results, list(built), cost)
+    table.write_csv(rows, out / "benchmark.csv")
     runs_note = "Runs: " + "; ".join(
         f"{flag} = " + ", ".join(str(a.run_dir) for a in runs) for flag, runs in agents.items())
     notes = [runs_note + f". {settings.episodes} episodes per level and training seed (at most "
@@ -235,8 +236,8 @@ def _write(out, cfg, settings, built, agents, results, cost, stated, timing, say
              f"{cfg.benchmark.cost_repeats} calls; total {timing['total_s']:.0f}s on "
              f"{timing['device']}.", methods.SUMMARY,
              uses.note(settings, timing.get("rule_thresholds", {}))]
-    won = bench_report.write_markdown(rows, stated, list(built), out / "benchmark.md", notes)
-    if not bench_report.write_figures(rows, list(built), out):
+    won = table.write_markdown(rows, stated, list(built), out / "benchmark.md", notes)
+    if not table.write_figures(rows, list(built), out):
         say("matplotlib missing (install the 'plot' extra): figures skipped")
     (out / "timing.json").write_text(json.dumps(timing, indent=2) + "\n")
     for line in won:

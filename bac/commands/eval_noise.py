@@ -1,7 +1,7 @@
 """``python -m bac eval-noise``: Bayes vs DET under Gaussian and adversarial observation noise.
 
 Trains both models with the default training config (or loads ``--bayes`` / ``--det`` run
-directories), sweeps them (``bac.eval.levels``), and writes the report (``bac.eval.report``).
+directories), sweeps them (``bac.eval.levels``), and writes the report (``bac.report.results``).
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ from bac.base.config import describe_fields
 from bac.base.config import load as config_load
 from bac.base.errors import UserError
 from bac.commands import flags
-from bac.eval import gate
 from bac.eval.harness import (  # expand_run_dirs / load_model: re-exported (tests, scripts)
     eval_env,
     expand_run_dirs,
@@ -30,8 +29,12 @@ from bac.eval.harness import (  # expand_run_dirs / load_model: re-exported (tes
     run_sweeps,
 )
 from bac.eval.levels import clean_variance_quantile, evaluate_constant, evaluate_model
-from bac.eval.mechanism import write_mechanism_csv
-from bac.eval.report import (
+from bac.eval.settings import MODELS, PERTURBATIONS, settings_from
+from bac.eval.sweep import Model
+from bac.io.rundir import packaged_config, removed_if_left_empty
+from bac.report import gate
+from bac.report.mechanism import write_mechanism_csv
+from bac.report.results import (
     write_csv,
     write_episodes_csv,
     write_figures,
@@ -39,9 +42,7 @@ from bac.eval.report import (
     write_markdown,
     write_mcap,
 )
-from bac.eval.settings import MODELS, PERTURBATIONS, settings_from
-from bac.eval.sweep import Model
-from bac.eval.verdict import (
+from bac.report.verdict import (
     compare_models,
     fmt2,
     gate_checks,
@@ -49,7 +50,6 @@ from bac.eval.verdict import (
     sanity_checks,
     summarise,
 )
-from bac.io.rundir import packaged_config, removed_if_left_empty
 
 # Shipped in the package (bac/configs/; experiments/ links to them): found from any folder.
 DEFAULT_CONFIG = packaged_config("eval_noise.toml")

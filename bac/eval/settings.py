@@ -12,12 +12,13 @@ from typing import Any
 
 from bac.base.config import EvalConfig, check_value
 from bac.base.errors import UserError
-from bac.rl import corrupt, perturb
+from bac.eval import corrupt
+from bac.rl import perturb
 
 # "dither" is the random-dither control: clean images, and with probability q the greedy action
 # replaced by a random other action, q being the action-change rate measured at a Gaussian level
 # (its levels are set at run time from those rates; see bac.eval.levels.evaluate_model).
-# The depth-sensor corruptions (bac.rl.corrupt.FAMILIES) follow, each with its own levels
+# The depth-sensor corruptions (bac.eval.corrupt.FAMILIES) follow, each with its own levels
 # (eval.<family>_levels, default empty) in the units of CORRUPTION_UNITS.
 PERTURBATIONS = ("gaussian", "fgsm", "pgd", "dither", "dropped_pixels", "range_noise",
                  "row_blur", "occlusion")

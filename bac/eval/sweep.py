@@ -10,7 +10,7 @@ decided statically), each first episode's end-of-episode values are recorded too
 
 Levels are data, not code: the evaluation function takes the perturbation kind (a traced
 scalar; one ``lax.switch`` branch runs: Gaussian, the attacks, the dither control, or the
-depth-sensor corruptions of ``bac.rl.corrupt``) and per-group levels, so ONE compilation per
+depth-sensor corruptions of ``bac.eval.corrupt``) and per-group levels, so ONE compilation per
 model serves every perturbation and level.
 The attack branch and the corruption branch are compiled only when the settings give them
 levels (the attacks' gradient through the actor is the dearest part of the program); a kind
@@ -39,10 +39,10 @@ import jax
 import jax.numpy as jnp
 
 from bac.base.errors import UserError
-from bac.eval import episode
+from bac.eval import corrupt, episode
 from bac.eval.episode import EpisodeStats, eval_spawn_poses, level_keys, make_eval_reset  # noqa: F401
 from bac.eval.settings import PERTURBATIONS, EvalSettings
-from bac.rl import corrupt, perturb, policy
+from bac.rl import perturb, policy
 from bac.rl.policy import chosen_variance
 
 if TYPE_CHECKING:  # the annotation only: importing envs starts MuJoCo
@@ -149,7 +149,7 @@ def make_policy_step(
     greedy actions (argmax of the mean probabilities) and probabilities can be compared.
     For the attacks the target action a* is what the policy selects on the clean observation,
     and the attack maximises `perturb.action_loss(..., a*, settings.attack_loss)` through the
-    full actor forward pass. The depth-sensor corruptions (``bac.rl.corrupt``: dropped_pixels,
+    full actor forward pass. The depth-sensor corruptions (``bac.eval.corrupt``: dropped_pixels,
     range_noise, row_blur, occlusion) share one branch that picks the family from the kind.
     max_depth (m): the env's depth normalisation, needed when settings.noise_space is "metres"
     and for range_noise.

@@ -2,7 +2,7 @@
 per perturbation, from the sweep's LevelResults of every method (host-side numpy).
 
 Every number comes from the evaluation's own statistics: reward drops and their CIs and the
-paired noise-detection AUROC from ``bac.eval.verdict.summarise`` (the same code as eval-noise's
+paired noise-detection AUROC from ``bac.report.verdict.summarise`` (the same code as eval-noise's
 results.csv), the survival change with the same rule for its CI: a t interval over training
 seeds when a method has several, else over the paired evaluation episodes (normal
 approximation), named in the ``ci_over`` column.
@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bac.eval import stats
 from bac.eval.levels import LevelResult
 from bac.eval.settings import LEVEL_UNITS
-from bac.eval.verdict import fmt, fmt_level, summarise
+from bac.report import stats
+from bac.report.verdict import fmt, fmt_level, summarise
 
 # The table's perturbations, in order ("clean" is gaussian at level 0).
 KINDS = ("gaussian", "dropped_pixels", "range_noise", "row_blur", "occlusion", "fgsm", "pgd")
@@ -179,7 +179,7 @@ def write_markdown(rows: Sequence[dict], stated: dict[str, float], methods: Sequ
 def write_figures(rows: Sequence[dict], methods: Sequence[str], out: Path) -> list[Path]:
     """drop_<kind>.png per perturbation: reward drop (± its CI) against level, one line per
     method (the clean level is drop 0). Nothing when matplotlib is missing."""
-    from bac.eval import figures
+    from bac.report import figures
 
     if not figures.available():
         return []

@@ -2,8 +2,8 @@
 paired Bayes-vs-DET comparisons, gate parts 1 and 5 and the one-line verdict.
 
 Training seeds are the statistical unit (``summarise`` / ``compare_models``); the competence
-gate (``bac.eval.gate.PARTS``: ``sanity_checks`` here, ``gate.gate_checks``) gates the
-verdict. Pure host-side numpy (``bac.eval.stats``).
+gate (``bac.report.gate.PARTS``: ``sanity_checks`` here, ``gate.gate_checks``) gates the
+verdict. Pure host-side numpy (``bac.report.stats``).
 """
 
 from __future__ import annotations
@@ -13,8 +13,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from bac.eval import stats
-from bac.eval.gate import (  # noqa: F401 - gate_checks, gate_thresholds: re-exported
+from bac.eval.levels import LevelResult
+from bac.eval.settings import LEVEL_UNITS, MAP_COLUMNS, MODELS
+from bac.report import stats
+from bac.report.gate import (  # noqa: F401 - gate_checks, gate_thresholds: re-exported
     MIN_ACTION_CHANGE,
     PARTS,
     Check,
@@ -22,8 +24,6 @@ from bac.eval.gate import (  # noqa: F401 - gate_checks, gate_thresholds: re-exp
     gate_checks,
     gate_thresholds,
 )
-from bac.eval.levels import LevelResult
-from bac.eval.settings import LEVEL_UNITS, MAP_COLUMNS, MODELS
 
 # Statistical tests of the verdict (one-sided / family-wise level).
 ALPHA = 0.05

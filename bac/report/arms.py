@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bac.eval import gate, stats
+from bac.report import gate, stats
 
 
 def read_csv(path: Path) -> list[dict]:
@@ -227,7 +227,7 @@ def flip_figure(mech_of: dict[str, list[dict]], levels: Sequence[float], path: P
         import matplotlib.pyplot as plt
     except ImportError:
         return False
-    from bac.eval.mechanism import margin_flip_curve
+    from bac.report.mechanism import margin_flip_curve
 
     fig, axes = plt.subplots(1, len(levels), figsize=(5 * len(levels), 4), sharey=True)
     for ax, level in zip(np.atleast_1d(axes), levels, strict=True):

@@ -14,7 +14,7 @@ keys) under an action rule and measures, per episode and per state:
 ``gate_row`` condenses one seed's episodes into the gate's columns; ``GATE_DEFAULTS`` are the
 thresholds (config keys ``eval.gate_*``). ``PARTS`` names the gate's five parts, the one list
 results.md, the log and docs/evaluation.md use; ``gate_checks`` judges parts 2-4 per model
-(``bac.eval.verdict.sanity_checks`` parts 1 and 5) and ``too_few`` says when the episodes are
+(``bac.report.verdict.sanity_checks`` parts 1 and 5) and ``too_few`` says when the episodes are
 too few or too short for the gate to mean anything. Pure JAX inside, numpy out.
 """
 
@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bac.eval import stats
 from bac.eval.sweep import make_eval_reset
+from bac.report import stats
 
 RULES = ("greedy", "sample")
 # Thresholds of the gate (also eval.gate_* config keys): image_swap_change >= 10%,

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from bac.eval.columns import CSV_COLUMNS, TEXT_COLUMNS
 from bac.eval.levels import LevelResult
 from bac.eval.settings import LEVEL_UNITS, PERTURBATIONS
-from bac.eval.verdict import fmt_level
+from bac.report.columns import CSV_COLUMNS, TEXT_COLUMNS
+from bac.report.verdict import fmt_level
 
 _EVAL_METRICS_SCHEMA = {
     "title": "bac.EvalMetrics",

@@ -1,5 +1,5 @@
 """Report writers of the evaluation: results CSV, per-episode CSV, gate CSV, results.md and the
-figures (``bac.eval.figures``); the eval MCAP is ``bac.eval.replay`` (``write_mcap`` and
+figures (``bac.report.figures``); the eval MCAP is ``bac.report.replay`` (``write_mcap`` and
 ``EVAL_TOPICS`` are importable from here too, with the other writers)."""
 
 from __future__ import annotations
@@ -11,18 +11,18 @@ from typing import Any
 
 import numpy as np
 
-from bac.eval.columns import CSV_COLUMNS
-from bac.eval.gate import part_lines, too_few
 from bac.eval.levels import LevelResult
-from bac.eval.replay import EVAL_TOPICS, write_mcap  # noqa: F401  (the writers in one place)
 from bac.eval.settings import (
     CORRUPTION_UNITS,
     MAP_COLUMNS,
     MODELS,
     EvalSettings,
 )
-from bac.eval.stats import mean_ci95_t
-from bac.eval.verdict import ALPHA, Check, fmt, fmt_level, fmt_p, summarise, verdict
+from bac.report.columns import CSV_COLUMNS
+from bac.report.gate import part_lines, too_few
+from bac.report.replay import EVAL_TOPICS, write_mcap  # noqa: F401  (the writers in one place)
+from bac.report.stats import mean_ci95_t
+from bac.report.verdict import ALPHA, Check, fmt, fmt_level, fmt_p, summarise, verdict
 
 
 def _cell(x: float | None) -> float | str:
@@ -183,7 +183,7 @@ def _corruption_sentence(rows: Sequence[dict]) -> str:
     """How the depth-sensor corruption rows were made (empty when there are none)."""
     if not any(r["perturbation"] in CORRUPTION_UNITS for r in rows):
         return ""
-    return (" Depth-sensor corruptions (bac.rl.corrupt, on the [0, 1] image, clipped): "
+    return (" Depth-sensor corruptions (bac.eval.corrupt, on the [0, 1] image, clipped): "
             "dropped_pixels: that fraction of pixels reads 0 or max range (half each); "
             "range_noise: N(0, (k·d²)²) metres at depth d, level = k in 1/m; row_blur: causal "
             "box mean of that many pixels along each row; occlusion: a centred square whose "
@@ -306,7 +306,7 @@ def write_figures(
     seeds the level figures draw each seed's summary thinly. Returns the paths written (none
     when matplotlib, the 'plot' extra, is missing; a level figure without data is skipped).
     """
-    from bac.eval import figures
+    from bac.report import figures
 
     if not figures.available():
         return []

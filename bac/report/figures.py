@@ -1,8 +1,8 @@
 """Figures of the noise evaluation (matplotlib, optional extra 'plot'; imported lazily).
 
 Colours follow the paper's Fig. 3: Bayes green, DET red; dashed = clean, solid = perturbed.
-All functions take host-side numbers (numpy arrays / the summary rows of bac.eval.verdict) and write
-one PNG each. Conventions, so that a reader can read them:
+All functions take host-side numbers (numpy arrays / the summary rows of bac.report.verdict)
+and write one PNG each. Conventions, so that a reader can read them:
 
 - every panel has a legend and axes with units (σ in metres on the raw depth or normalised, as
   the rows' ``level_space`` says; ε always normalised);
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bac.eval import stats
+from bac.report import stats
 
 COLOURS = {"bayes": "tab:green", "det": "tab:red"}
 WIDTHS = {"bayes": 2.2, "det": 2.2}
@@ -29,7 +29,7 @@ LABELS = {"bayes": "Bayes", "det": "DET"}
 PERTURBATION_TITLES = {"gaussian": "Gaussian noise", "fgsm": "FGSM attack", "pgd": "PGD attack",
                        "dropped_pixels": "Dropped pixels", "range_noise": "Range noise (σ = k·d²)",
                        "row_blur": "Row blur", "occlusion": "Occlusion (lens smudge)"}
-# x-axis labels of the depth-sensor corruptions (bac.rl.corrupt), with their units.
+# x-axis labels of the depth-sensor corruptions (bac.eval.corrupt), with their units.
 CORRUPTION_LABELS = {"dropped_pixels": "dropped fraction of pixels (read 0 or max range)",
                      "range_noise": "k (1/m): σ = k·d² metres at depth d",
                      "row_blur": "blur length along rows (pixels)",
@@ -344,7 +344,7 @@ METHOD_COLOURS = {"det": "tab:red", "bayes-moments": "tab:green", "bayes-samplin
 def drop_vs_level(rows: Sequence[dict], kind: str, methods: Sequence[str], path: Path) -> None:
     """The benchmark's figure of one perturbation: reward drop (± the row's 95% CI) against
     level, one line per method, starting from the clean level (drop 0). rows: benchmark rows
-    (bac.eval.bench_report.CSV_COLUMNS)."""
+    (bac.report.benchmark.CSV_COLUMNS)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.2, 3.6))
     sel_all = [r for r in rows if r["corruption"] == kind]
