@@ -1,4 +1,5 @@
-"""Several ``bac train`` runs at once, one process each (eval-noise's two agents on a CPU).
+"""Several ``bac train`` runs at once, one process each (eval-noise's two agents on a CPU), and
+a queue of child processes a few at a time (the experiment scripts' stages).
 
 On the 2-core CPU box one training process kept 1.3 cores busy (user 409 s over 305 s wall for
 120 updates of default.toml, Bayes), and Bayes and DET side by side took 317 s: about the time
@@ -120,6 +121,73 @@ def run_all(cmds: dict[str, list[str]], logs: dict[str, Path], *, env: dict | No
                 status[name] = p.wait()
             wall.setdefault(name, time.monotonic() - start)
     return Ran(status, wall, list(got))
+
+
+class Job(NamedTuple):
+    """One child process of ``run_queue``.
+
+    ``skip``: the job is skipped when this path exists (its output is already there).
+    ``marker``: written (``{"wall_s": ...}``) only when the job succeeds; usually ``skip`` too.
+    ``alone``: the job starts only after every job before it ended, and no later job starts
+    before it ends (a stage that needs the stage before it).
+    """
+
+    name: str
+    cmd: list[str]
+    log: Path
+    skip: Path | None = None
+    marker: Path | None = None
+    alone: bool = False
+
+
+def run_queue(jobs: list[Job], parallel: int, *, stop_on_failure: bool = False,
+              env: dict | None = None, env_defaults: dict | None = None,
+              cwd: Path | None = None,
+              on_done: Callable[[Job, int], None] | None = None,
+              say: Callable[[str], None] = print) -> int:
+    """Run ``jobs`` in order, at most ``parallel`` at a time, each in its own session with its
+    output appended to its log after a ``$ command`` line; SIGINT/SIGTERM are passed on to the
+    running children. After a failure, ``stop_on_failure`` starts no further job. ``on_done``
+    is called with each finished job and its exit status. Returns 0 if every job that ran
+    succeeded, else 1 (128 + the signal when one stopped the queue). ``env``, ``env_defaults``:
+    the children's variables set and set where unset (``child_env``)."""
+    env = child_env(env, env_defaults)
+    todo = [j for j in jobs if j.skip is None or not j.skip.exists()]
+    running: dict[str, tuple[Job, subprocess.Popen, float]] = {}
+    procs: dict[str, subprocess.Popen] = {}
+    failed, t0 = False, time.monotonic()
+    with _forward_signals(procs) as got:
+        while (todo and not got and not (failed and stop_on_failure)) or running:
+            while (todo and len(running) < parallel and not got
+                   and not (failed and stop_on_failure)
+                   and not (running and (todo[0].alone
+                                         or any(j.alone for j, _, _ in running.values())))):
+                job = todo.pop(0)
+                job.log.parent.mkdir(parents=True, exist_ok=True)
+                with open(job.log, "a") as log:
+                    log.write(f"$ {' '.join(map(str, job.cmd))}\n")
+                    log.flush()
+                    proc = subprocess.Popen(job.cmd, stdout=log, stderr=subprocess.STDOUT,
+                                            env=env, cwd=cwd, start_new_session=True)
+                running[job.name], procs[job.name] = (job, proc, time.monotonic()), proc
+                say(f"[{time.monotonic() - t0:6.0f}s] started {job.name} (log {job.log})")
+            for name, (job, proc, start) in list(running.items()):
+                if proc.poll() is None:
+                    continue
+                del running[name], procs[name]
+                wall = time.monotonic() - start
+                say(f"[{time.monotonic() - t0:6.0f}s] {name} rc={proc.returncode} "
+                    f"({wall:.0f}s)")
+                if proc.returncode == 0 and job.marker is not None:
+                    job.marker.parent.mkdir(parents=True, exist_ok=True)
+                    job.marker.write_text(f'{{"wall_s": {round(wall, 1)}}}\n')
+                failed |= proc.returncode != 0
+                if on_done is not None:
+                    on_done(job, proc.returncode)
+            time.sleep(0.2)
+    if got:
+        return 128 + got[0]
+    return 1 if failed else 0
 
 
 def train_all(cfgs: dict[str, Config], dirs: dict[str, Path],

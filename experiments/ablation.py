@@ -19,15 +19,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shlex
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from bac.side_by_side import Job, run_queue  # noqa: E402  (the repo root on sys.path)
 
 BASE = REPO / "experiments/default.toml"
 EVAL_CONFIG = REPO / "experiments/ablation_eval.toml"
@@ -98,12 +96,10 @@ def base_of(arm: str) -> Path:
     return PAPER_BASE[kind_of(arm)] if arm in PAPER_ARMS else BASE
 
 
-def _env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
-    env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # several runs share one GPU
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
+def _queue(jobs: list[Job], parallel: int) -> int:
+    return run_queue(jobs, parallel, cwd=REPO, say=lambda line: print(line, flush=True),
+                     env={"PYTHONUNBUFFERED": "1"},
+                     env_defaults={"XLA_PYTHON_CLIENT_PREALLOCATE": "false"})  # runs share a GPU
 
 
 def train_cmd(arm: str, seeds: int, first_seed: int, scale: float, out: Path) -> list[str]:
@@ -125,39 +121,6 @@ def eval_cmd(arm: str, run: Path, out: Path, config: Path, sets: list[str]) -> l
     return [sys.executable, "-m", "bac", "eval-noise", "--quiet", "--config", str(config),
             f"--{kind_of(arm)}", str(run), "--out", str(out),
             *[a for k in sets for a in ("--set", k)]]
-
-
-def run_queue(jobs: list[tuple[str, list[str], Path, Path]], parallel: int) -> int:
-    """Run (name, cmd, log, done_marker) jobs, ``parallel`` at a time; a job whose marker
-    exists is skipped, and a job writes its marker (its wall seconds) only when it succeeds."""
-    running, failed, t0 = [], 0, time.monotonic()
-    jobs = [j for j in jobs if not j[3].exists()]
-    while jobs or running:
-        while jobs and len(running) < parallel:
-            name, cmd, log, done = jobs.pop(0)
-            log.parent.mkdir(parents=True, exist_ok=True)
-            fh = open(log, "a")  # noqa: SIM115 - closed when the job ends
-            fh.write(f"$ {shlex.join(cmd)}\n")
-            fh.flush()
-            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=_env(),
-                                    cwd=REPO)
-            running.append((name, fh, proc, done, time.monotonic()))
-            print(f"[{time.monotonic() - t0:6.0f}s] started {name}", flush=True)
-        for item in list(running):
-            name, fh, proc, done, start = item
-            if proc.poll() is None:
-                continue
-            fh.close()
-            running.remove(item)
-            wall = time.monotonic() - start
-            if proc.returncode == 0:
-                done.write_text(json.dumps({"wall_s": round(wall, 1)}) + "\n")
-            else:
-                failed += 1
-            print(f"[{time.monotonic() - t0:6.0f}s] {name} rc={proc.returncode} "
-                  f"({wall:.0f}s)", flush=True)
-        time.sleep(2)
-    return 1 if failed else 0
 
 
 def _arms(text: str | None, suite: str = "default") -> list[str]:
@@ -192,11 +155,11 @@ def cmd_train(args) -> int:
         reuse[arm] = str(Path(path).resolve())
     if reuse:
         (out / "reuse.json").write_text(json.dumps(reuse, indent=1) + "\n")
-    jobs = [(f"train {arm}", train_cmd(arm, args.seeds, args.first_seed, args.updates_scale,
-                                      out / f"train-{arm}"),
-             out / f"train-{arm}.log", out / f"train-{arm}.done")
+    jobs = [Job(f"train {arm}", train_cmd(arm, args.seeds, args.first_seed, args.updates_scale,
+                                          out / f"train-{arm}"),
+                out / f"train-{arm}.log", *[out / f"train-{arm}.done"] * 2)
             for arm in _arms(args.arms, args.suite) if arm not in reuse]
-    return run_queue(jobs, args.parallel)
+    return _queue(jobs, args.parallel)
 
 
 def cmd_eval(args) -> int:
@@ -207,10 +170,10 @@ def cmd_eval(args) -> int:
         if not run.is_dir():
             print(f"ablation: {arm}: no training in {run}; skipped", file=sys.stderr)
             continue
-        jobs.append((f"eval {arm}", eval_cmd(arm, run, out / f"eval-{arm}", args.config,
-                                            args.overrides),
-                     out / f"eval-{arm}.log", out / f"eval-{arm}.done"))
-    return run_queue(jobs, args.parallel)
+        jobs.append(Job(f"eval {arm}", eval_cmd(arm, run, out / f"eval-{arm}", args.config,
+                                                args.overrides),
+                        out / f"eval-{arm}.log", *[out / f"eval-{arm}.done"] * 2))
+    return _queue(jobs, args.parallel)
 
 
 def _clip_of(run: Path) -> float:

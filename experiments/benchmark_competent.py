@@ -30,16 +30,16 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
-import os
 import shlex
-import subprocess
 import sys
-import time
 import tomllib
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from bac.side_by_side import Job, run_queue  # noqa: E402  (the repo root on sys.path)
+
 BASE = REPO / "experiments/default.toml"
 CPU5 = REPO / "experiments/results/cpu-5seeds"
 ARMS = {"dropout": ["agent.kind=det", "agent.dropout=0.1"],
@@ -73,7 +73,7 @@ def _bac(*args) -> list[str]:
 
 
 def jobs(out: Path, runs: Path, toy: bool, quantiles, rules, bayes: Path, det: Path):
-    """[(name, command, log, done marker)] of every stage in order."""
+    """Every stage in order, as run_queue's jobs (each skipped once its marker is written)."""
     train_keys = TOY_TRAIN if toy else []
     eval_keys = TOY_EVAL if toy else []
     out_jobs = []
@@ -81,18 +81,20 @@ def jobs(out: Path, runs: Path, toy: bool, quantiles, rules, bayes: Path, det: P
         cmd = _bac("train", "--quiet", "--config", str(BASE), "--out", str(runs / f"train-{arm}"),
                    *_sets([*keys, "train.seed=0", "train.seeds=5", "log.mcap=false",
                            *train_keys]))
-        out_jobs.append((f"train {arm}", cmd, runs / f"train-{arm}.log",
-                         runs / f"train-{arm}.done"))
+        out_jobs.append(Job(f"train {arm}", cmd, runs / f"train-{arm}.log",
+                            *[runs / f"train-{arm}.done"] * 2))
     for arm in ARMS:
         cmd = _bac("eval-noise", "--quiet", "--det", str(runs / f"train-{arm}"),
                    "--out", str(out / f"gate-{arm}"), *_sets(TOY_GATE if toy else GATE))
-        out_jobs.append((f"gate {arm}", cmd, out / f"gate-{arm}.log", out / f"gate-{arm}.done"))
+        out_jobs.append(Job(f"gate {arm}", cmd, out / f"gate-{arm}.log",
+                            *[out / f"gate-{arm}.done"] * 2, alone=True))
     agents = ["--bayes", str(bayes), "--det", str(det),  # --augmented last (uses: not read)
               *[a for arm in ARMS for a in (FLAG[arm], str(runs / f"train-{arm}"))]]
     methods = "benchmark.methods=[" + ",".join(f'"{m}"' for m in METHODS) + "]"
     cmd = _bac("benchmark", "--quiet", *agents, "--out", str(out / "main"),
                *_sets([methods, *eval_keys]))
-    out_jobs.append(("benchmark main", cmd, out / "main.log", out / "main.done"))
+    out_jobs.append(Job("benchmark main", cmd, out / "main.log", *[out / "main.done"] * 2,
+                        alone=True))
     uncertain = "benchmark.methods=[" + ",".join(f'"{m}"' for m in UNCERTAIN) + "]"
     for rule in rules:
         for q in quantiles:
@@ -101,51 +103,16 @@ def jobs(out: Path, runs: Path, toy: bool, quantiles, rules, bayes: Path, det: P
             name = f"{rule}-q{q:g}"
             cmd = _bac("benchmark", "--quiet", *agents[:-2], "--out", str(out / "uses" / name),
                        *_sets([uncertain, *keys, *eval_keys]))
-            out_jobs.append((f"benchmark {name}", cmd, out / "uses" / f"{name}.log",
-                             out / "uses" / f"{name}.done"))
+            out_jobs.append(Job(f"benchmark {name}", cmd, out / "uses" / f"{name}.log",
+                                *[out / "uses" / f"{name}.done"] * 2, alone=True))
     return out_jobs
 
 
-def _env() -> dict:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), env.get("PYTHONPATH")) if p)
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
-
-
-def run_jobs(todo, parallel: int) -> int:
-    """Run the jobs in order, ``parallel`` trainings at a time (every later stage waits for the
-    ones before it); a job whose marker exists is skipped, a job writes its marker (its wall
-    seconds) only when it succeeds; the first failure stops the queue."""
-    t0 = time.monotonic()
-    todo = [j for j in todo if not j[3].exists()]
-    while todo:
-        batch = [todo.pop(0)]
-        while (todo and len(batch) < parallel and batch[0][0].startswith("train")
-               and todo[0][0].startswith("train")):
-            batch.append(todo.pop(0))
-        procs = []
-        for name, cmd, log, done in batch:
-            log.parent.mkdir(parents=True, exist_ok=True)
-            fh = open(log, "a")  # noqa: SIM115 - closed when the job ends
-            fh.write(f"$ {shlex.join(cmd)}\n")
-            fh.flush()
-            procs.append((name, fh, done, time.monotonic(),
-                          subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT,
-                                           env=_env(), cwd=REPO)))
-            print(f"[{time.monotonic() - t0:6.0f}s] started {name} (log {log})", flush=True)
-        failed = False
-        for name, fh, done, start, proc in procs:
-            rc = proc.wait()
-            fh.close()
-            wall = time.monotonic() - start
-            print(f"[{time.monotonic() - t0:6.0f}s] {name} rc={rc} ({wall:.0f}s)", flush=True)
-            if rc == 0:
-                done.write_text(json.dumps({"wall_s": round(wall, 1)}) + "\n")
-            failed |= rc != 0
-        if failed:
-            return 1
-    return 0
+def run_jobs(todo: list[Job], parallel: int) -> int:
+    """The stages in order: the trainings ``parallel`` at a time, every later stage alone (it
+    needs the ones before it); a done stage is skipped, the first failure stops the queue."""
+    return run_queue(todo, parallel, stop_on_failure=True, cwd=REPO,
+                     env={"PYTHONUNBUFFERED": "1"}, say=lambda line: print(line, flush=True))
 
 
 # ------------------------------------------------------------------------------ the report
@@ -312,8 +279,9 @@ def main(argv=None) -> int:
     runs = args.runs or (args.out / "runs" if args.toy else REPO / "runs/competent")
     todo = jobs(args.out, runs, args.toy, quantiles, rules, args.bayes, args.det)
     if args.dry_run:
-        for name, cmd, _, done in todo:
-            print(f"# {name}{' (done)' if done.exists() else ''}\n{shlex.join(cmd)}")
+        for job in todo:
+            print(f"# {job.name}{' (done)' if job.marker.exists() else ''}\n"
+                  f"{shlex.join(job.cmd)}")
         return 0
     if not args.report_only:
         args.out.mkdir(parents=True, exist_ok=True)

@@ -18,13 +18,13 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+
+from bac.side_by_side import Job, run_queue  # noqa: E402  (the repo root on sys.path)
 
 BASE = REPO / "experiments/recipe_base.toml"  # the default.toml the recipes were defined on
 ANNEAL = ["agent.entropy_anneal=linear"]
@@ -77,12 +77,6 @@ RECIPES: dict[str, tuple[list[str], int]] = {
     "envs8-wide16-ar4": (["train.num_envs=8", WIDE16, "env.action_repeat=4", *ANNEAL], 3000),
 }
 ARMS = ("bayes", "det")
-
-
-def _env_vars() -> dict:
-    from bac.side_by_side import child_env
-
-    return child_env(defaults={"XLA_PYTHON_CLIENT_PREALLOCATE": "false"})  # runs share a GPU
 
 
 def steps_per_update(sets: list[str]) -> int:
@@ -226,35 +220,20 @@ def run_search(args) -> int:
             print(f"recipe_search: unknown recipe {r!r} (known: {', '.join(RECIPES)})",
                   file=sys.stderr)
             return 2
-    running: list = []
-    t0 = time.monotonic()
-    while jobs or running:
-        while jobs and len(running) < args.parallel:
-            r, a = jobs.pop(0)
-            name = f"{r}-{a}"
-            if (out / f"{name}.gate.json").is_file():
-                continue
-            run = out / name
-            script = (" ".join(map(_q, train_cmd(r, a, args.seeds, args.updates_scale, run,
-                                                  args.first_seed)))
-                      + f" && echo {{\\\"train_s\\\": $SECONDS}} > {_q(str(out / name))}"
-                      ".time.json && "
-                      + " ".join(map(_q, gate_cmd(run, args.episodes, args.max_steps,
-                                                  out / f"{name}.gate.json"))))
-            log = open(out / f"{name}.log", "w")  # noqa: SIM115 - closed when it ends
-            running.append((name, log, subprocess.Popen(
-                ["bash", "-c", script], stdout=log, stderr=subprocess.STDOUT,
-                env=_env_vars(), cwd=REPO)))
-            print(f"[{time.monotonic() - t0:6.0f}s] started {name}", flush=True)
-        for item in list(running):
-            name, log, proc = item
-            if proc.poll() is not None:
-                log.close()
-                running.remove(item)
-                print(f"[{time.monotonic() - t0:6.0f}s] {name} rc={proc.returncode}",
-                      flush=True)
-                print(write_table(out), flush=True)
-        time.sleep(2)
+    queue = []
+    for r, a in jobs:
+        name, run = f"{r}-{a}", out / f"{r}-{a}"
+        script = (" ".join(map(_q, train_cmd(r, a, args.seeds, args.updates_scale, run,
+                                              args.first_seed)))
+                  + f" && echo {{\\\"train_s\\\": $SECONDS}} > {_q(str(out / name))}"
+                  ".time.json && "
+                  + " ".join(map(_q, gate_cmd(run, args.episodes, args.max_steps,
+                                              out / f"{name}.gate.json"))))
+        queue.append(Job(name, ["bash", "-c", script], out / f"{name}.log",
+                         skip=out / f"{name}.gate.json"))
+    run_queue(queue, args.parallel, cwd=REPO, say=lambda line: print(line, flush=True),
+              env_defaults={"XLA_PYTHON_CLIENT_PREALLOCATE": "false"},  # runs share a GPU
+              on_done=lambda job, rc: print(write_table(out), flush=True))
     print(write_table(out))
     return 0
 

@@ -38,12 +38,15 @@ def test_every_command_is_valid(script, tmp_path, toy):
     q = (0.9,) if toy else script.QUANTILES
     jobs = script.jobs(out, runs, toy, q, script.RULES, script.CPU5 / "train-bayes",
                        script.CPU5 / "train-det")
-    names = [j[0] for j in jobs]
+    names = [j.name for j in jobs]
     assert names[:5] == ["train dropout", "train augmented", "gate dropout", "gate augmented",
                          "benchmark main"]
     assert len(names) == 5 + 2 * len(q)
-    for name, cmd, log, done in jobs:
+    for name, cmd, log, done, skip, alone in ((j.name, j.cmd, j.log, j.marker, j.skip, j.alone)
+                                              for j in jobs):
         assert log.parent in (out, runs, out / "uses") and done.suffix == ".done"
+        # a stage is skipped once done; the trainings run side by side, every later stage alone
+        assert skip == done and alone == (not name.startswith("train"))
         sets = _sets(cmd)
         if name.startswith("train"):
             cfg = config.load(script.BASE, sets)
