@@ -170,19 +170,19 @@ def newest_intact(cfg: Config, dirs: list[Path]) -> Intact:
                     f"{skipped[0]})")
 
 
-def load_all(cfg: Config, dirs: list[Path], template, found=None):
+def load_all(cfg: Config, dirs: list[Path], template, found: Intact | None = None):
     """Newest intact common checkpoint of every seed, stacked like ``template``.
 
     ``found``: a ``newest_intact`` result already read. Returns (ts, meta).
     """
-    step, arrays, metas, _ = found if found is not None else newest_intact(cfg, dirs)
+    found = found if found is not None else newest_intact(cfg, dirs)
     trees = []
     for i, d in enumerate(dirs):
-        _check_meta(cfg, i, d, metas[i])
-        tree = checkpoint.unflatten(seed_slice(template, i)._asdict(), arrays[i])
+        _check_meta(cfg, i, d, found.metas[i])
+        tree = checkpoint.unflatten(seed_slice(template, i)._asdict(), found.arrays[i])
         trees.append(type(template)(**tree))
     ts = jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
-    return ts, metas[0]
+    return ts, found.metas[0]
 
 
 def packaged_config(name: str) -> Path:
