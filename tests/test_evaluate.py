@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from bac import eval as ev
+from bac import report as rp
 from bac.commands import eval_noise as eval_cli
 from bac.eval import sweep
 from bac.report import stats
@@ -179,11 +180,11 @@ def test_action_variance_and_override_against_numpy(toy_results):
             over = var[a] > 0.1 and var.min() < 0.1
             var_sum += var[int(np.argmin(var))] if over else var[a]
             over_sum += over
-    row = [x for x in ev.summarise(toy_results) if x["model"] == "bayes" and x["level"] == 0.0][0]
+    row = [x for x in rp.summarise(toy_results) if x["model"] == "bayes" and x["level"] == 0.0][0]
     assert row["action_variance"] == pytest.approx(var_sum / r.length.sum(), rel=1e-4)
     assert row["override_rate"] == pytest.approx(over_sum / r.length.sum(), abs=1e-9)
     assert 0 < row["override_rate"] < 1  # the override really is exercised
-    det = [x for x in ev.summarise(toy_results) if x["model"] == "det"]
+    det = [x for x in rp.summarise(toy_results) if x["model"] == "det"]
     assert all(x["action_variance"] == 0 and x["override_rate"] == 0 for x in det)
 
 
@@ -197,10 +198,10 @@ def test_snr_matches_unclipped_noise_power(toy_results):
     )
     assert r.signal_sq.sum() == pytest.approx(sig, rel=1e-5)
     expected = 10 * math.log10(sig / (0.5**2 * 16 * r.length.sum()))
-    row = [x for x in ev.summarise(toy_results)
+    row = [x for x in rp.summarise(toy_results)
            if (x["model"], x["perturbation"], x["level"]) == ("det", "gaussian", 0.5)][0]
     assert row["snr_db"] == pytest.approx(expected, abs=0.5)
-    clean = [x for x in ev.summarise(toy_results) if x["level"] == 0.0][0]
+    clean = [x for x in rp.summarise(toy_results) if x["level"] == 0.0][0]
     assert clean["snr_db"] == math.inf
 
 
@@ -242,12 +243,12 @@ def _metrics_messages(out: Path) -> list[dict]:
 def _write_all(results, out: Path) -> tuple[list[dict], list[dict], str]:
     """summarise + every table and the MCAP; returns (results.csv rows, episodes.csv rows, md)."""
     out.mkdir()
-    rows = ev.summarise(results)
-    ev.write_csv(rows, out / "results.csv")
-    ev.write_episodes_csv(results, out / "episodes.csv")
-    ev.write_markdown(rows, ev.compare_models(results), SETTINGS, out / "results.md",
-                      ev.sanity_checks(rows, results))
-    ev.write_mcap(rows, results, "verdict", out)
+    rows = rp.summarise(results)
+    rp.write_csv(rows, out / "results.csv")
+    rp.write_episodes_csv(results, out / "episodes.csv")
+    rp.write_markdown(rows, rp.compare_models(results), SETTINGS, out / "results.md",
+                      rp.sanity_checks(rows, results))
+    rp.write_mcap(rows, results, "verdict", out)
     read = [list(csv.DictReader(open(out / n))) for n in ("results.csv", "episodes.csv")]
     return read[0], read[1], (out / "results.md").read_text()
 
@@ -261,7 +262,7 @@ def test_map_metrics_at_end_of_first_episode(tmp_path):
     np.testing.assert_allclose(r.explored_fraction, steps / 10, rtol=1e-6)
     np.testing.assert_allclose(r.map_accuracy, 1 - steps / 20, rtol=1e-6)
     rows, episodes, md = _write_all([r], tmp_path / "out")
-    assert tuple(rows[0]) == ev.CSV_COLUMNS
+    assert tuple(rows[0]) == rp.CSV_COLUMNS
     assert float(rows[0]["explored_fraction"]) == pytest.approx(np.mean(steps / 10))
     assert float(rows[0]["map_accuracy"]) == pytest.approx(np.mean(1 - steps / 20))
     for e in episodes:
@@ -291,7 +292,7 @@ def test_map_metrics_empty_without_map(toy_results, tmp_path):
 
 
 def test_summary_ci_and_curves_against_numpy(toy_results):
-    rows = ev.summarise(toy_results)
+    rows = rp.summarise(toy_results)
     r = _get(toy_results, "bayes", "fgsm", 0.2)
     row = [x for x in rows if (x["model"], x["perturbation"]) == ("bayes", "fgsm")][0]
     x = r.episode_return.astype(np.float64)
@@ -316,15 +317,15 @@ def test_verdict_follows_the_numbers():
     base = np.linspace(10, 20, 40)
     res = [_fake("bayes", "gaussian", 0.0, base), _fake("det", "gaussian", 0.0, base),
            _fake("bayes", "gaussian", 0.5, base - 1), _fake("det", "gaussian", 0.5, base - 8)]
-    rows, comp = ev.summarise(res), ev.compare_models(res)
-    assert ev.verdict(rows, comp).startswith("Bayes degrades less than DET")
+    rows, comp = rp.summarise(res), rp.compare_models(res)
+    assert rp.verdict(rows, comp).startswith("Bayes degrades less than DET")
     res[3] = _fake("det", "gaussian", 0.5, base - 1 + np.sin(np.arange(40)))
-    assert ev.verdict(ev.summarise(res), ev.compare_models(res)).startswith(
+    assert rp.verdict(rp.summarise(res), rp.compare_models(res)).startswith(
         "The evidence does not show")
-    assert "raised" not in ev.verdict(rows, comp)
+    assert "raised" not in rp.verdict(rows, comp)
     # DET gains 8 under noise (a negative drop), Bayes does not move: the verdict says so
     res[3] = _fake("det", "gaussian", 0.5, base + 8)
-    text = ev.verdict(ev.summarise(res), ev.compare_models(res))
+    text = rp.verdict(rp.summarise(res), rp.compare_models(res))
     assert text.startswith("Bayes degrades more than DET")
     assert "raised DET's mean reward" in text and "Bayes and" not in text
 
@@ -348,7 +349,7 @@ def _row(rows, model, pert, level):
 
 
 def test_no_action_change_or_shift_when_clean(toy_results):
-    rows = ev.summarise(toy_results)
+    rows = rp.summarise(toy_results)
     for m in ("bayes", "det"):
         clean = _row(rows, m, "gaussian", 0.0)
         assert clean["action_change_rate"] == 0.0 and clean["prob_shift"] == 0.0
@@ -364,7 +365,7 @@ def test_variance_quantiles_against_numpy(toy_results):
     # the median / p90 columns are its quantiles.
     r = _get(toy_results, "bayes", "gaussian", 0.0)
     vals = _numpy_chosen_vars(W.astype(np.float64), r.length)
-    row = _row(ev.summarise(toy_results), "bayes", "gaussian", 0.0)
+    row = _row(rp.summarise(toy_results), "bayes", "gaussian", 0.0)
     assert row["action_variance_median"] == pytest.approx(np.median(vals), rel=1e-4)
     assert row["action_variance_p90"] == pytest.approx(np.quantile(vals, 0.9), rel=1e-4)
 
@@ -425,7 +426,7 @@ def test_metres_noise_in_evaluator_and_env_truncations():
     assert noisy.length.max() < settings.max_steps
     np.testing.assert_array_equal(clean.truncated, ~clean.collided)
     assert clean.truncated.any() and not clean.truncated.all()
-    row = ev.summarise([clean, noisy])[0]
+    row = rp.summarise([clean, noisy])[0]
     assert row["truncated_rate"] == pytest.approx(np.mean(~clean.collided))
     with pytest.raises(ValueError, match="noise_space"):
         ev.evaluate_model(ToyEnv(), toy_model("det", 0.0), settings)  # no max_depth
@@ -479,8 +480,8 @@ def _fake_run(model, level, returns, change=0.0, seed=0):
 
 
 def _verdict_of(results):
-    rows = ev.summarise(results)
-    return ev.verdict(rows, ev.compare_models(results), ev.sanity_checks(rows, results))
+    rows = rp.summarise(results)
+    return rp.verdict(rows, rp.compare_models(results), rp.sanity_checks(rows, results))
 
 
 def test_verdict_checks_in_order():
@@ -503,8 +504,8 @@ def test_verdict_checks_in_order():
     assert "(det: reacts to the noise)" in text and "bayes:" not in text
     assert "no claim about robustness" in text and "degrades less" not in text
     # too few episodes: the gate says so instead of failing anyone
-    rows = ev.summarise(bad2)
-    text = ev.verdict(rows, ev.compare_models(bad2), ev.sanity_checks(rows, bad2),
+    rows = rp.summarise(bad2)
+    text = rp.verdict(rows, rp.compare_models(bad2), rp.sanity_checks(rows, bad2),
                       too_few="too few episodes for the gate (eval.episodes = 4 < 20)")
     assert text.startswith("Too few episodes for the gate (eval.episodes = 4 < 20), so these")
     assert "FAILS" not in text and "det:" not in text
@@ -515,7 +516,7 @@ def test_seed_is_the_unit():
     base = np.linspace(10, 20, 40)
     res = [_fake_run("bayes", 0.0, base, seed=0), _fake_run("bayes", 0.0, base + 2, seed=1),
            _fake_run("bayes", 0.5, base - 1, seed=0), _fake_run("bayes", 0.5, base - 2, seed=1)]
-    rows = ev.summarise(res)
+    rows = rp.summarise(res)
     clean, noisy = _row(rows, "bayes", "gaussian", 0.0), _row(rows, "bayes", "gaussian", 0.5)
     assert clean["train_seeds"] == 2 and clean["ci_method"] == "t over training seeds"
     assert clean["mean_reward"] == pytest.approx(16.0)
@@ -611,7 +612,7 @@ def test_cli_writes_every_output(tiny_eval):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     with open(out / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert tuple(rows[0].keys()) == ev.CSV_COLUMNS
+    assert tuple(rows[0].keys()) == rp.CSV_COLUMNS
     keys = {(r["model"], r["perturbation"], float(r["level"])) for r in rows}
     assert keys == {(m, p, lv) for m in ("bayes", "det")
                     for p, lv in (("gaussian", 0.0), ("gaussian", 0.5), ("fgsm", 0.2),
@@ -624,8 +625,8 @@ def test_cli_writes_every_output(tiny_eval):
         assert (r["survival_mcnemar_p"] == "") == clean
         assert (r["dither_rate"] == "") == (r["perturbation"] != "dither")
         assert r["ci_method"] == "normal over episodes" and r["train_seeds"] == "1"
-        for c in ev.CSV_COLUMNS[3:]:
-            if c in ev.TEXT_COLUMNS:
+        for c in rp.CSV_COLUMNS[3:]:
+            if c in rp.TEXT_COLUMNS:
                 continue
             if c.startswith("noise_detection_auroc") and r["model"] != "bayes":
                 assert r[c] == ""  # no predictive variance: no detection score
@@ -787,9 +788,9 @@ def test_figures_render_and_leave_out_empty_panels(toy_results, tmp_path):
 
     if not figures.available():
         pytest.skip("matplotlib (the 'plot' extra) is not installed")
-    rows = ev.summarise(toy_results)
+    rows = rp.summarise(toy_results)
     two_seeds = [*toy_results, *(dataclasses.replace(r, train_seed=1) for r in toy_results)]
-    paths = ev.write_figures(ev.summarise(two_seeds), two_seeds, SETTINGS, tmp_path)
+    paths = rp.write_figures(rp.summarise(two_seeds), two_seeds, SETTINGS, tmp_path)
     assert [p.name for p in paths] == ["fig3_moving_average.png", "fig3_cumulative.png",
                                        "robustness_vs_level.png", "uncertainty_vs_level.png"]
     for p in paths:
@@ -824,7 +825,7 @@ def test_paired_detection_auroc_on_constructed_cases():
     same = _with_steps(_fake("bayes", "gaussian", 1.0, base), clean, clean)
     det = _with_steps(_with_steps(_fake("det", "gaussian", 0.5, base), clean, clean),
                       clean + 1.0, clean, "ent_steps")
-    rows = ev.summarise([clean_res, _fake("det", "gaussian", 0.0, base), rise, same, det])
+    rows = rp.summarise([clean_res, _fake("det", "gaussian", 0.0, base), rise, same, det])
     r = _row(rows, "bayes", "gaussian", 0.5)
     assert r["noise_detection_auroc"] == 1.0
     assert abs(r["noise_detection_auroc_pooled"] - 0.5) < 0.05
