@@ -21,7 +21,7 @@ another. With ``mapping=False`` ``state.map_state`` is ``()`` and ``state.map_en
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -29,8 +29,9 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from envs import action_repeat, render, rewards, robot, sensors, worlds
 from envs import mapper as map_hook
-from envs import render, rewards, robot, sensors, worlds
+from envs.action_repeat import ControlStep
 from envs.config import ACTION_PRESETS, EnvConfig, resolve_config
 from envs.contract import EnvContract, SensorGeometry
 from envs.spaces import ACTION_NAMES, Box, Discrete, check_action
@@ -75,24 +76,6 @@ def _make_world(cfg: EnvConfig) -> worlds.World:
         return worlds.fixed_world("empty", worlds.room_walls(cfg.size), (0.0, 0.0, 0.0),
                                   cfg.clearance)
     return worlds.maze_world(cfg.maze_cells, cfg.maze_cell, cfg.clearance)
-
-
-class ControlStep(NamedTuple):
-    """What one control step (or ``action_repeat`` of them) leaves: the base's joints, the
-    last physics ``mjx.Data`` (None where nothing reads it), the lidar [beams] m, the collision,
-    the turn history, the map state and entropy, the map metrics, the reward terms and their sum."""
-
-    qpos: jax.Array
-    qvel: jax.Array
-    d: Any
-    lidar: jax.Array
-    collision: jax.Array
-    history: jax.Array
-    map_state: Any
-    entropy: jax.Array
-    map_metrics: dict
-    terms: dict
-    reward: jax.Array
 
 
 class Env(EnvContract):
@@ -335,46 +318,12 @@ class Env(EnvContract):
                            map_metrics, terms, rewards.total(terms))
 
     def _repeated_steps(self, state: EnvState, action, k_map) -> tuple[ControlStep, jax.Array]:
-        """``action_repeat`` control steps as one ``ControlStep``, and the episode's control
-        steps after them. The steps after a collision or after the episode's last one
-        (max_steps) are not taken: the state stays and they add nothing. Rewards, reward terms
-        and map_info_gain are summed; lidar and the other map metrics are the last step's."""
-        walls = state.walls
-        # zeros shaped like one step's outputs (eval_shape traces, it runs nothing)
-        zeros = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(
-            self._control_step, state.qpos, state.qvel, walls, state.turn_history, state.map_state,
-            state.map_entropy, action, k_map))
-        # the collision accumulates from False; d is rebuilt after the loop where it is read
-        acc0 = ControlStep(state.qpos, state.qvel, None, zeros.lidar, jnp.bool_(False),
-                           state.turn_history, state.map_state, state.map_entropy,
-                           zeros.map_metrics, zeros.terms, zeros.reward)
-
-        def body(carry, key):
-            live, t, acc = carry
-
-            def kept(new, old):  # a step not taken leaves the old value
-                return jax.tree.map(lambda n, o: jnp.where(live, n, o), new, old)
-
-            def added(new, old):  # ... and adds nothing
-                return jax.tree.map(lambda n, o: o + jnp.where(live, n, 0), new, old)
-
-            new = self._control_step(acc.qpos, acc.qvel, walls, acc.history, acc.map_state,
-                                     acc.entropy, action, key)
-            metrics = {k: (added if k == "map_info_gain" else kept)(v, acc.map_metrics[k])
-                       for k, v in new.map_metrics.items()}
-            acc = ControlStep(
-                *kept((new.qpos, new.qvel), (acc.qpos, acc.qvel)), None,
-                kept(new.lidar, acc.lidar), acc.collision | (live & new.collision),
-                *kept((new.history, new.map_state, new.entropy),
-                      (acc.history, acc.map_state, acc.entropy)),
-                metrics, added(new.terms, acc.terms), added(new.reward, acc.reward))
-            t = t + live.astype(t.dtype)
-            return (live & ~new.collision & (t < self.config.max_steps), t, acc), None
-
-        keys = jax.random.split(k_map, self.config.action_repeat)
-        (_, t, acc), _ = jax.lax.scan(body, (jnp.bool_(True), state.t, acc0), keys)
+        """``action_repeat`` control steps as one ``ControlStep`` (``action_repeat.repeat``),
+        and the episode's control steps after them; the Data rebuilt where the sensors read it."""
+        acc, t = action_repeat.repeat(self._control_step, state, action, k_map,
+                                      self.config.action_repeat, self.config.max_steps)
         d = None if self.planar_scene is not None else mjx.kinematics(
-            self.mjx_model, self.mjx_data(acc.qpos, acc.qvel, walls))
+            self.mjx_model, self.mjx_data(acc.qpos, acc.qvel, state.walls))
         return acc._replace(d=d), t
 
     def _step(self, state: EnvState, action):
