@@ -13,6 +13,7 @@ from bac.base import config as config_mod
 from bac.base.config import Config
 from bac.base.errors import UserError
 from bac.rl import networks
+from bac.rl.critic import make_critic
 
 if TYPE_CHECKING:  # the annotation only: importing envs starts MuJoCo
     from envs.contract import EnvContract
@@ -68,7 +69,7 @@ def build_networks(cfg: Config):
         critic_opts = {"channels": a.critic_channels or None, **speed}
         if a.critic_hidden:
             critic_opts["hidden"] = tuple(a.critic_hidden)
-        critic = networks.make_critic(kind=a.critic_kind, **critic_opts)
+        critic = make_critic(kind=a.critic_kind, **critic_opts)
     except (TypeError, ValueError) as e:
         raise UserError(f"agent: {str(e).splitlines()[0]}") from None
     return actor, critic

@@ -31,7 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from bac.core import gaussian, variational
-from bac.rl import losses, networks
+from bac.rl import convnet, losses, networks
 
 GPU_SIZES = (16, 64, 256, 1024, 4096, 16384, 32768)
 FUSIONS = ("none", "grouped", "block")
@@ -73,7 +73,7 @@ def parse_args(argv=None):
         args.sizes = QUICK_SIZES if args.quick else GPU_SIZES
     if args.reps is None:
         args.reps = 3 if args.quick else 20
-    args.compute_dtypes = _names(args.compute_dtypes, tuple(networks.COMPUTE_DTYPES),
+    args.compute_dtypes = _names(args.compute_dtypes, tuple(convnet.COMPUTE_DTYPES),
                                  "--compute-dtypes")
     args.fusions = ("none",) if args.no_fused else _names(args.fusions, FUSIONS, "--fusions")
     if "none" not in args.fusions:

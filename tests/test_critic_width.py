@@ -6,7 +6,7 @@ import pytest
 
 from bac import build
 from bac.base import config
-from bac.rl import networks
+from bac.rl.critic import make_critic
 
 
 def _count(tree) -> int:
@@ -35,4 +35,4 @@ def test_default_critic_is_the_authors():
 
 def test_critic_channels_must_be_three_widths():
     with pytest.raises(ValueError, match="3 convs"):
-        networks.make_critic("det", channels=(8, 16))
+        make_critic("det", channels=(8, 16))

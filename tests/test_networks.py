@@ -9,6 +9,7 @@ import pytest
 
 from bac.core import gaussian, variational
 from bac.rl import networks
+from bac.rl.critic import make_critic
 
 NARROW = (4, 4, 4, 4, 6, 6, 6, 8, 8, 8)  # the authors' layout, narrower channels
 
@@ -287,7 +288,7 @@ def test_dropout_in_train_mode(authors):
 
 def test_critics():
     obs = _images("random")
-    det, bayes = networks.make_critic("det"), networks.make_critic("bayes")
+    det, bayes = make_critic("det"), make_critic("bayes")
     pd, pb = det.init(jax.random.PRNGKey(0)), bayes.init(jax.random.PRNGKey(0))
     assert pd["dense1"]["w"].shape == (64, 400)  # VALID: 32→15→6→2, pool → 1×1×64
     vm, vv = jax.jit(det.apply)(pd, obs)
@@ -308,7 +309,7 @@ def test_bad_inputs():
     with pytest.raises(ValueError, match="channels"):
         networks.make_actor("bayes", channels=(4, 4))
     with pytest.raises(ValueError, match="bogus"):
-        networks.make_critic("det", bogus=1)
+        make_critic("det", bogus=1)
     net = networks.make_actor("det")
     with pytest.raises(ValueError, match="obs"):
         net.apply(net.init(jax.random.PRNGKey(0)), jnp.zeros((2, 28, 28, 1)))
@@ -318,7 +319,7 @@ def test_jit_grad_through_actors_and_critics():
     """Reverse mode under jit (reduce_window needs constant inits for its VJP), params and obs."""
     obs = jnp.asarray(_images("random", b=2))
     for net in (networks.make_actor("bayes", channels=NARROW), networks.make_actor(
-            "det", channels=NARROW), networks.make_critic("bayes"), networks.make_critic("det")):
+            "det", channels=NARROW), make_critic("bayes"), make_critic("det")):
         params = net.init(jax.random.PRNGKey(0))
 
         def f(p, o, n=net):

@@ -18,6 +18,7 @@ from bac.base import config
 from bac.core import variational
 from bac.rl import a2c, losses, networks
 from bac.rl import rollout as rollout_mod
+from bac.rl.critic import make_critic
 
 EIGHTH = [4, 4, 4, 4, 8, 8, 8, 16, 16, 16]  # the authors' layout at an eighth of the width
 
@@ -130,7 +131,7 @@ def rollout_setup():
     cfg = config.load(None, ["agent.kind=bayes", "train.num_envs=4", "agent.rollout_steps=4"])
     env = NoiseEnv()
     actor = networks.make_actor("bayes", "authors", channels=[4] * 7 + [8] * 3)
-    critic = networks.make_critic("det")
+    critic = make_critic("det")
     a_par = actor.init(jax.random.PRNGKey(0))
     c_par = critic.init(jax.random.PRNGKey(1))
     state, obs = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(2), 4))

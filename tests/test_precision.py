@@ -17,6 +17,7 @@ from bac.base import config
 from bac.base.errors import UserError
 from bac.core import gaussian, linear
 from bac.rl import networks
+from bac.rl.critic import make_critic
 
 BF16 = jnp.bfloat16
 # bfloat16 keeps 8 significant bits (7 stored + the implicit one): its unit roundoff is 2^-8, the
@@ -229,7 +230,7 @@ def test_compute_dtype_config_is_validated_and_bound_at_build():
     assert actor.config.fuse == critic.config.fuse == "block"
     assert config.load(None).agent.compute_dtype == "float32"  # CPU has no fast bfloat16
     with pytest.raises(ValueError, match="compute_dtype"):
-        networks.make_critic("det", compute_dtype="half")
+        make_critic("det", compute_dtype="half")
 
 
 # ----------------------------------------------------------------------------- training

@@ -1,4 +1,5 @@
-"""The paper's actor and critic, Bayesian (moment-propagating) and deterministic.
+"""The paper's actor, Bayesian (moment-propagating) and deterministic (the critic:
+``bac.rl.critic``; what both are built of: ``bac.rl.convnet``).
 
 Layouts (``make_actor(layout=...)``), input [B, 32, 32, 1]:
 - "authors" (their TF code): 10 convs, channels [32,32,32,32,64,64,64,128,128,128],
@@ -14,51 +15,38 @@ Actors return (probs_mean [B, 3], probs_cov [B, 3, 3]); the deterministic actor 
 layout with plain weights and returns a zero covariance. Batch norm always uses the batch's own
 statistics (as the authors), so outputs depend on the whole batch.
 
-Critics return (value_mean [B], value_var [B]): "det" is the authors' critic (32 4×4/2, 64 4×4/2,
-64 3×3/2 convs, 2×2 max-pool, dense 400, 200, 1; ReLU; biases; VALID padding as Keras'
-default: 32→15→6→2→1); "bayes" is the same layout with Bayesian weights (per-unit variance) and
-deterministic biases.
-
-Speed options (``agent.compute_dtype``, ``agent.conv_fusion``; both configs): ``compute_dtype``
-"bfloat16" gives every conv and dense product of either network bfloat16 operands with float32
-accumulation (``bac.core.linear``); the activations, variances, batch norm and softmax moments
-between them stay float32, and so do the parameters (cast at use). ``fuse`` picks how a Bayesian
-conv computes its mean and variance convs ("none" | "grouped" | "block", the same sums), and
-``conv_impl`` how every conv is computed: "lax" (XLA's convolution) or "im2col" (window patches
-@ kernel as one matrix product: far cheaper on CPU for the few-channel convs of narrow networks).
+Speed options (``agent.compute_dtype``, ``agent.conv_fusion``; the critic takes them too):
+``compute_dtype`` "bfloat16" gives every conv and dense product of either network bfloat16
+operands with float32 accumulation (``bac.core.linear``); the activations, variances, batch norm
+and softmax moments between them stay float32, and so do the parameters (cast at use). ``fuse``
+picks how a Bayesian conv computes its mean and variance convs ("none" | "grouped" | "block",
+the same sums), and ``conv_impl`` how every conv is computed: "lax" (XLA's convolution) or
+"im2col" (window patches @ kernel as one matrix product: far cheaper on CPU for the
+few-channel convs of narrow networks).
 
 Parameters: Bayesian layers are ``{"mean", "rho"}`` (see ``bac.core.variational``), deterministic
-layers ``{"w"}`` (critic: also ``"b"``); ``variational.sample(key, bayes_params)`` gives valid
-parameters for the deterministic network of the same config.
+layers ``{"w"}``; ``variational.sample(key, bayes_params)`` gives valid parameters for the
+deterministic network of the same config.
 """
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from bac.base import draws
 from bac.core import gaussian, linear, variational
-
-OBS_SHAPE = (32, 32, 1)
-
-
-@dataclass(frozen=True)
-class ConvSpec:
-    """One conv layer: features, square kernel, stride, padding; then optional pool / dropout."""
-
-    features: int
-    kernel: int
-    stride: int = 1
-    padding: str = "SAME"
-    pool: bool = False
-    dropout: float = 0.0
+from bac.rl.convnet import (
+    COMPUTE_DTYPES,
+    OBS_SHAPE,
+    ConvSpec,
+    Network,
+    check_obs,
+    configured,
+    conv_out_size,
+    weight_moments,
+)
 
 
 @dataclass(frozen=True)
@@ -79,33 +67,6 @@ class ActorConfig:
     compute_dtype: str = "float32"  # conv / dense operands: "float32" | "bfloat16"
     input_noise_var: float = 0.0  # known variance of every input pixel (normalised units²)
     obs_shape: tuple[int, int, int] = OBS_SHAPE
-
-
-@dataclass(frozen=True)
-class CriticConfig:
-    """Static configuration of a critic."""
-
-    convs: tuple[ConvSpec, ...]
-    hidden: tuple[int, ...] = (400, 200)
-    pool: int = 2
-    activation: str = "relu"
-    variance: str = "kernel"
-    mean_std: float = 0.05
-    rho_init: float = -6.9
-    fuse: str = "none"
-    conv_impl: str = "lax"
-    compute_dtype: str = "float32"
-    obs_shape: tuple[int, int, int] = OBS_SHAPE
-
-
-@dataclass(frozen=True)
-class Network:
-    """``init(key) -> params``; ``apply(params, obs, *, key=None, train=False) -> (mean, var)``."""
-
-    kind: str
-    config: Any
-    init: Callable = field(repr=False)
-    apply: Callable = field(repr=False)
 
 
 def _layout(name: str, channels=None, dropout=None) -> tuple[ConvSpec, ...]:
@@ -132,45 +93,6 @@ def _layout(name: str, channels=None, dropout=None) -> tuple[ConvSpec, ...]:
     )
 
 
-COMPUTE_DTYPES = {"float32": None, "bfloat16": jnp.bfloat16}
-"""``compute_dtype`` names -> the operand dtype given to bac.core.gaussian (None: the inputs')."""
-
-
-def _replace(cfg, opts: dict, what: str):
-    names = {f.name for f in dataclasses.fields(cfg)}
-    for k in opts:
-        if k not in names:
-            raise ValueError(f"{what}: unknown option {k!r}")
-    cfg = dataclasses.replace(cfg, **opts)
-    if cfg.compute_dtype not in COMPUTE_DTYPES:
-        raise ValueError(f"compute_dtype: must be one of {tuple(COMPUTE_DTYPES)}, "
-                         f"got {cfg.compute_dtype!r}")
-    if cfg.conv_impl not in linear.CONV_IMPLS:
-        raise ValueError(f"conv_impl: must be one of {linear.CONV_IMPLS}, got {cfg.conv_impl!r}")
-    return dataclasses.replace(cfg, fuse=linear.fuse_mode(cfg.fuse))
-
-
-def _spatial_out(cfg) -> tuple[int, int]:
-    """Spatial size after the conv stack (static shape arithmetic)."""
-    h, w = cfg.obs_shape[:2]
-    for s in cfg.convs:
-        if s.padding == "VALID":
-            h, w = (h - s.kernel) // s.stride + 1, (w - s.kernel) // s.stride + 1
-        else:
-            h, w = -(-h // s.stride), -(-w // s.stride)
-        if s.pool:
-            h, w = -(-h // 2), -(-w // 2)
-    if isinstance(cfg, CriticConfig) and cfg.pool:
-        h, w = h // cfg.pool, w // cfg.pool
-    return h, w
-
-
-def _check_obs(obs, cfg):
-    if obs.ndim != 4 or tuple(obs.shape[1:]) != tuple(cfg.obs_shape):
-        raise ValueError(f"obs: expected shape [B, {', '.join(map(str, cfg.obs_shape))}], "
-                         f"got {tuple(obs.shape)}")
-
-
 def _layer_keys(key, train, n):
     if not train:
         return [None] * n
@@ -179,16 +101,13 @@ def _layer_keys(key, train, n):
     return list(jax.random.split(key, n))
 
 
-# ----------------------------------------------------------------------------- actor
-
-
 def _init_actor(cfg: ActorConfig, bayes: bool, key):
     keys = jax.random.split(key, len(cfg.convs) + 1)
     shapes, c_in = [], cfg.obs_shape[-1]
     for s in cfg.convs:
         shapes.append((s.kernel, s.kernel, c_in, s.features))
         c_in = s.features
-    h, w = _spatial_out(cfg)
+    h, w = conv_out_size(cfg)
     shapes.append((h * w * c_in, cfg.num_actions))
     names = [f"conv{i + 1}" for i in range(len(cfg.convs))] + ["fc"]
     params = {}
@@ -197,14 +116,6 @@ def _init_actor(cfg: ActorConfig, bayes: bool, key):
                                rho_init=cfg.rho_init)
         params[name] = lay if bayes else {"w": lay["mean"]}
     return params
-
-
-def _weights(layer):
-    """(w_mean, w_var) of a layer's parameters: Bayesian ``{"mean", "rho"}`` give the posterior
-    variance, deterministic ``{"w"}`` give None (exactly zero)."""
-    if "w" in layer:
-        return layer["w"], None
-    return layer["mean"], variational.variance(layer)
 
 
 def actor_forward(cfg: ActorConfig, params, obs, *, key=None, train=False, bn_stats=None,
@@ -228,14 +139,14 @@ def actor_forward(cfg: ActorConfig, params, obs, *, key=None, train=False, bn_st
       (probs_mean [B, A], probs_cov [B, A, A]) [, bn_stats]; the covariance is zero for
       deterministic parameters without input variance.
     """
-    _check_obs(obs, cfg)
+    check_obs(obs, cfg)
     keys = _layer_keys(key, train, len(cfg.convs))
     cd = COMPUTE_DTYPES[cfg.compute_dtype]
-    m = obs.astype(_weights(params["conv1"])[0].dtype)
+    m = obs.astype(weight_moments(params["conv1"])[0].dtype)
     v = _input_variance(cfg.input_noise_var if input_var is None else input_var, m)
     used = []
     for i, s in enumerate(cfg.convs):
-        w_mean, w_var = _weights(params[f"conv{i + 1}"])
+        w_mean, w_var = weight_moments(params[f"conv{i + 1}"])
         m, v = gaussian.conv2d(m, v, w_mean, w_var, s.stride, s.padding, fuse=cfg.fuse,
                                compute_dtype=cd, impl=cfg.conv_impl)
         m, v = gaussian.activation(cfg.activation, m, v)
@@ -248,7 +159,7 @@ def actor_forward(cfg: ActorConfig, params, obs, *, key=None, train=False, bn_st
         if train and s.dropout > 0:
             m, v = gaussian.dropout(keys[i], m, v, s.dropout)
     m = m.reshape(m.shape[0], -1)
-    w_mean, w_var = _weights(params["fc"])
+    w_mean, w_var = weight_moments(params["fc"])
     if w_var is None and v is None:  # deterministic: a plain softmax, zero covariance
         logit_m = linear.matmul(m, w_mean, cd)
         if return_logits:
@@ -299,7 +210,7 @@ def make_actor(kind="bayes", layout="authors", **opts) -> Network:
         raise ValueError(f"kind: must be 'bayes' or 'det', got {kind!r}")
     opts = dict(opts)
     convs = _layout(layout, opts.pop("channels", None), opts.pop("dropout", None))
-    cfg = _replace(ActorConfig(convs=convs), opts, "make_actor")
+    cfg = configured(ActorConfig(convs=convs), opts, "make_actor")
     if cfg.variance not in variational.VARIANCE_MODES:
         raise ValueError(f"variance: must be one of {variational.VARIANCE_MODES}")
     if cfg.softmax not in gaussian.SOFTMAX_MOMENTS:
@@ -312,99 +223,5 @@ def make_actor(kind="bayes", layout="authors", **opts) -> Network:
 
     def apply(params, obs, *, key=None, train=False):
         return actor_forward(cfg, params, obs, key=key, train=train)
-
-    return Network(kind, cfg, init, apply)
-
-
-# ----------------------------------------------------------------------------- critic
-
-
-def _critic_shapes(cfg: CriticConfig):
-    shapes, c_in = [], cfg.obs_shape[-1]
-    for s in cfg.convs:
-        shapes.append((f"conv{len(shapes) + 1}", (s.kernel, s.kernel, c_in, s.features)))
-        c_in = s.features
-    h, w = _spatial_out(cfg)
-    n_in = h * w * c_in
-    for i, n in enumerate((*cfg.hidden, 1)):
-        shapes.append((f"dense{i + 1}", (n_in, n)))
-        n_in = n
-    return shapes
-
-
-def _init_critic(cfg: CriticConfig, bayes: bool, key):
-    shapes = _critic_shapes(cfg)
-    keys = jax.random.split(key, len(shapes))
-    params = {}
-    for (name, shape), k in zip(shapes, keys, strict=True):
-        bias = jnp.zeros((shape[-1],), jnp.float32)
-        if bayes:
-            lay = variational.init(k, shape, variance=cfg.variance, mean_std=cfg.mean_std,
-                                   rho_init=cfg.rho_init)
-            params[name] = {**lay, "b": bias}
-        else:
-            # Glorot-uniform (Keras' default) for the deterministic critic.
-            receptive = int(np.prod(shape[:-2]))
-            limit = (6.0 / (receptive * (shape[-2] + shape[-1]))) ** 0.5
-            w = draws.uniform(k, shape, jnp.float32, -limit, limit)
-            params[name] = {"w": w, "b": bias}
-    return params
-
-
-def critic_forward(cfg: CriticConfig, params, obs):
-    """Critic forward pass: (value_mean [B], value_var [B]) (deterministic params: var zeros)."""
-    _check_obs(obs, cfg)
-    cd = COMPUTE_DTYPES[cfg.compute_dtype]
-    m, v = obs.astype(_weights(params["conv1"])[0].dtype), None
-    for i, s in enumerate(cfg.convs):
-        lay = params[f"conv{i + 1}"]
-        m, v = gaussian.conv2d(m, v, *_weights(lay), s.stride, s.padding, fuse=cfg.fuse,
-                               compute_dtype=cd, impl=cfg.conv_impl)
-        m, v = gaussian.activation(cfg.activation, m + lay["b"], v)
-    if cfg.pool:
-        m, v = gaussian.max_pool(m, v, cfg.pool, cfg.pool, "VALID")
-    m = m.reshape(m.shape[0], -1)
-    v = None if v is None else v.reshape(v.shape[0], -1)
-    n_dense = len(cfg.hidden) + 1
-    for i in range(n_dense):
-        lay = params[f"dense{i + 1}"]
-        m, v = gaussian.dense(m, v, *_weights(lay), compute_dtype=cd)
-        m = m + lay["b"]
-        if i < n_dense - 1:
-            m, v = gaussian.activation(cfg.activation, m, v)
-    value = m[:, 0]
-    return value, (jnp.zeros_like(value) if v is None else v[:, 0])
-
-
-CRITIC_CHANNELS = (32, 64, 64)  # the authors' critic: 4x4/2, 4x4/2, 3x3/2 VALID convs
-_CRITIC_KERNELS = ((4, 2), (4, 2), (3, 2))
-
-
-def make_critic(kind="det", channels=None, **opts) -> Network:
-    """Build a critic: "det" (the authors' CNN) or "bayes" (same layout, Bayesian weights).
-
-    Args:
-      channels: widths of its three convs (default the authors' 32, 64, 64); a narrower critic
-        keeps small CPU runs cheap, since the critic costs more than a narrow actor there.
-      **opts: CriticConfig fields (hidden, pool, activation, variance, mean_std, rho_init, fuse,
-        compute_dtype).
-    """
-    if kind not in ("bayes", "det"):
-        raise ValueError(f"kind: must be 'bayes' or 'det', got {kind!r}")
-    channels = tuple(channels or CRITIC_CHANNELS)
-    if len(channels) != len(_CRITIC_KERNELS) or min(channels) < 1:
-        raise ValueError(f"channels: the critic has {len(_CRITIC_KERNELS)} convs, expected "
-                         f"{len(_CRITIC_KERNELS)} positive widths, got {list(channels)}")
-    convs = tuple(ConvSpec(c, k, st, "VALID")
-                  for c, (k, st) in zip(channels, _CRITIC_KERNELS, strict=True))
-    cfg = _replace(CriticConfig(convs=convs), dict(opts), "make_critic")
-    bayes = kind == "bayes"
-
-    def init(key):
-        return _init_critic(cfg, bayes, key)
-
-    def apply(params, obs, *, key=None, train=False):
-        del key, train  # the critic has no dropout
-        return critic_forward(cfg, params, obs)
 
     return Network(kind, cfg, init, apply)
