@@ -7,6 +7,10 @@ runs from a plain checkout, PYTHONPATH unset, project not installed).
 - ``side_by_side_args``: the command line of the side-by-side benchmarks (``bench_xla_flags``,
   ``bench_physics``, ``bench_seeds``);
 - ``lower_sweep`` and ``measure_program``: the programs they compile, as ``bac`` builds them;
+- ``Bench``: one configuration's training chunk, timed in turn with others (``bench_train``,
+  ``bench_seeds``);
+- ``spawn_observations``: the evaluation's start observations (``check_uncertainty``,
+  ``entropy_check``);
 - ``rel_diffs``: how far two runs' metrics are apart.
 """
 
@@ -142,3 +146,70 @@ def measure_program(cfg, eval_cfg, updates: int, repeats: int) -> dict:
             "train_trace_lower_s": round(lower_init + lower_chunk, 2),
             "eval_sweep_trace_lower_s": lower_sweep_s,
             "env_steps_per_s": round(steps / min(times), 1), "first_chunk_metrics": first}
+
+
+class Bench:
+    """One configuration's compiled training chunk and state, as ``bac train`` builds them
+    (``bac.program.make_program``): ``time_chunk()`` runs and times a chunk, ``result()`` is
+    the row of the best chunk. Each script times several in turn, so a load that comes and
+    goes on a shared machine touches all alike."""
+
+    def __init__(self, cfg, updates: int):
+        import jax
+
+        self.cfg, self.updates = cfg, updates
+        self.chunk, self.ts, self.mesh = _prepare(cfg, updates)
+        t = time.perf_counter()
+        self.ts, m = self.chunk(self.ts)
+        jax.block_until_ready(m)
+        self.compile_s = time.perf_counter() - t
+        self.times, self.metrics = [], m
+
+    def time_chunk(self) -> None:
+        import jax
+
+        t = time.perf_counter()
+        self.ts, self.metrics = self.chunk(self.ts)
+        jax.block_until_ready(self.metrics)
+        self.times.append(time.perf_counter() - t)
+
+    def result(self) -> dict:
+        import numpy as np
+
+        cfg, times = self.cfg, self.times
+        steps = self.updates * cfg.steps_per_update * cfg.train.seeds
+        best = min(times)
+        return {"kind": cfg.agent.kind, "compute_dtype": cfg.agent.compute_dtype,
+                "conv_fusion": cfg.agent.conv_fusion, "num_envs": cfg.train.num_envs,
+                "devices": self.mesh.size, "rollout_steps": cfg.agent.rollout_steps,
+                "updates_per_chunk": self.updates, "chunks_timed": len(times),
+                "compile_s": round(self.compile_s, 2), "chunk_s_best": round(best, 4),
+                "chunk_s_median": round(float(np.median(times)), 4),
+                "env_steps_per_s": round(steps / best, 1),
+                "reward_per_step": float(np.asarray(self.metrics["reward_per_step"]).mean())}
+
+
+def _prepare(cfg, updates: int):
+    """(chunk(ts) -> (ts, metrics), initial state, mesh) of the trainer's own sharded chunk."""
+    from bac import build
+    from bac.program import make_program
+
+    # The trainer's own sharded chunk: envs split over train.devices devices (0 = all).
+    program = make_program(cfg, build.build(cfg))
+    ts, mesh, chunks = program.init_state(cfg), program.mesh, program.chunks
+
+    def chunk(ts):
+        ts, metrics, _ = chunks(updates)(ts)
+        return ts, metrics
+
+    return chunk, ts, mesh
+
+
+def spawn_observations(env, batch: int, seed: int = 0):
+    """obs [batch, 32, 32, 1]: the evaluation's starts (its spawn table), one env per key."""
+    import jax
+
+    from bac.eval.sweep import make_eval_reset
+
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
+    return jax.jit(jax.vmap(make_eval_reset(env)))(keys)[1]

@@ -4,7 +4,7 @@
 
 For each kind, three trainers of ``--config`` (experiments/default.toml unless given): one seed,
 and ``--seeds`` seeds with the seeds vmapped and mapped (``bac.runner.seeds_loop``). Each is the
-trainer's own chunk (``bench_train.Bench``); after every trainer has compiled and run once, the
+trainer's own chunk (``_bench.Bench``); after every trainer has compiled and run once, the
 timed chunks go round them in turn, so a load that comes and goes touches all alike. The rate is
 the env-steps of all seeds per second (best chunk); ``map_over_vmap`` > 1 means mapping is
 faster, ``*_over_one_seed`` compares the total rate with a single seed's.
@@ -17,8 +17,7 @@ import sys
 
 import jax
 import numpy as np
-from _bench import side_by_side_args  # noqa: E402  (repo root on sys.path)
-from bench_train import Bench  # noqa: E402  (experiments/)
+from _bench import Bench, side_by_side_args  # noqa: E402  (repo root on sys.path)
 
 from bac.base import config  # noqa: E402
 from bac.base.errors import UserError  # noqa: E402

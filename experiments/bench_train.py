@@ -25,7 +25,6 @@ import argparse
 import json
 import os
 import sys
-import time
 from pathlib import Path
 
 
@@ -41,57 +40,10 @@ def _simulated_cpu_devices(argv: list[str]) -> None:
 _simulated_cpu_devices(sys.argv)
 
 import jax  # noqa: E402
-import numpy as np  # noqa: E402
-from _bench import REPO  # noqa: E402  (repo root on sys.path)
+from _bench import REPO, Bench  # noqa: E402  (repo root on sys.path)
 
-from bac import build, runner  # noqa: E402
+from bac import runner  # noqa: E402
 from bac.base import config  # noqa: E402
-from bac.program import make_program  # noqa: E402
-
-
-class Bench:
-    """One configuration's compiled chunk and state: ``time_chunk()`` runs and times a chunk."""
-
-    def __init__(self, cfg: config.Config, updates: int):
-        self.cfg, self.updates = cfg, updates
-        self.chunk, self.ts, self.mesh = _prepare(cfg, updates)
-        t = time.perf_counter()
-        self.ts, m = self.chunk(self.ts)
-        jax.block_until_ready(m)
-        self.compile_s = time.perf_counter() - t
-        self.times, self.metrics = [], m
-
-    def time_chunk(self) -> None:
-        t = time.perf_counter()
-        self.ts, self.metrics = self.chunk(self.ts)
-        jax.block_until_ready(self.metrics)
-        self.times.append(time.perf_counter() - t)
-
-    def result(self) -> dict:
-        cfg, times = self.cfg, self.times
-        steps = self.updates * cfg.steps_per_update * cfg.train.seeds
-        best = min(times)
-        return {"kind": cfg.agent.kind, "compute_dtype": cfg.agent.compute_dtype,
-                "conv_fusion": cfg.agent.conv_fusion, "num_envs": cfg.train.num_envs,
-                "devices": self.mesh.size, "rollout_steps": cfg.agent.rollout_steps,
-                "updates_per_chunk": self.updates, "chunks_timed": len(times),
-                "compile_s": round(self.compile_s, 2), "chunk_s_best": round(best, 4),
-                "chunk_s_median": round(float(np.median(times)), 4),
-                "env_steps_per_s": round(steps / best, 1),
-                "reward_per_step": float(np.asarray(self.metrics["reward_per_step"]).mean())}
-
-
-def _prepare(cfg: config.Config, updates: int):
-    """(chunk(ts) -> (ts, metrics), initial state, mesh) of the trainer's own sharded chunk."""
-    # The trainer's own sharded chunk: envs split over train.devices devices (0 = all).
-    program = make_program(cfg, build.build(cfg))
-    ts, mesh, chunks = program.init_state(cfg), program.mesh, program.chunks
-
-    def chunk(ts):
-        ts, metrics, _ = chunks(updates)(ts)
-        return ts, metrics
-
-    return chunk, ts, mesh
 
 
 def make_cfg(args, kind: str, dtype: str | None = None) -> config.Config:

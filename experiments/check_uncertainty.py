@@ -35,6 +35,7 @@ import time
 import jax
 import jax.numpy as jnp
 import numpy as np
+from _bench import spawn_observations  # experiments/_bench.py (the repository root on sys.path)
 
 from bac.core import gaussian, variational
 from bac.rl import networks
@@ -117,14 +118,6 @@ def spearman(a, b) -> float:
     ra, rb = ra - ra.mean(), rb - rb.mean()
     denom = np.sqrt((ra * ra).sum() * (rb * rb).sum())
     return float((ra * rb).sum() / denom) if denom > 0 else float("nan")
-
-
-def spawn_observations(env, batch, seed=0):
-    """obs [batch, 32, 32, 1]: the evaluation's starts (its spawn table), one env per key."""
-    from bac.eval.sweep import make_eval_reset
-
-    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
-    return jax.jit(jax.vmap(make_eval_reset(env)))(keys)[1]
 
 
 def pick_all(a):

@@ -10,7 +10,7 @@ import _bench  # noqa: F401  (the repository root on sys.path)
 import jax
 import jax.numpy as jnp
 import numpy as np
-from check_uncertainty import spawn_observations  # experiments/, beside this script
+from _bench import spawn_observations
 
 import bac
 from bac.rl import perturb
