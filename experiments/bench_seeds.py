@@ -3,7 +3,7 @@
   python experiments/bench_seeds.py --seeds 5 --json experiments/results/benchmarks/cpu/seeds.json
 
 For each kind, three trainers of ``--config`` (experiments/default.toml unless given): one seed,
-and ``--seeds`` seeds with the seeds vmapped and mapped (``bac.runner.seeds_loop``). Each is the
+and ``--seeds`` seeds with the seeds vmapped and mapped (``bac.program.seeds_loop``). Each is the
 trainer's own chunk (``_bench.Bench``); after every trainer has compiled and run once, the
 timed chunks go round them in turn, so a load that comes and goes touches all alike. The rate is
 the env-steps of all seeds per second (best chunk); ``map_over_vmap`` > 1 means mapping is
