@@ -262,12 +262,12 @@ def eval_stage(out: Path, scale: dict, budget_s: float) -> dict:
 
 
 def report_stage(out: Path) -> dict:
-    from experiments import reproduce_report
+    from bac.report import reproduction
 
     if not _read_json(out / "eval" / "progress.json").get("done"):
         return _record(out, "report", {"done": False, "waiting_for": ["eval"]}, None)
     t0 = time.monotonic()
-    reproduce_report.write(out, out / "report", TRAIN_STAGES, EVALS)
+    reproduction.write(out, out / "report", TRAIN_STAGES, EVALS)
     return _record(out, "report", {"done": True},
                    {"wall_s": time.monotonic() - t0, "rc": 0})
 

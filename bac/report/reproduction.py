@@ -1,4 +1,5 @@
-"""The ``report`` stage of experiments/reproduce.py: one folder with everything a reader needs.
+"""The report of a paper reproduction (the ``report`` stage of experiments/reproduce.py): one
+folder with everything a reader needs.
 
 ``write(out, dest, arms, evals)`` copies the sweeps' results (results.md/csv, episodes.csv,
 figures), every seed's metrics.csv and each arm's resolved config, draws the learning curves
