@@ -120,3 +120,11 @@ def test_envs_never_imports_bac():
     bad = [f"{a} imports {b}" for a, deps in graph().items() if a.startswith("envs")
            for b in deps if b.split(".")[0] == "bac"]
     assert not bad, bad
+
+
+def test_no_module_over_400_lines():
+    """One idea per module: a module that grows past 400 lines holds more than one (split it by
+    idea, as CONTRIBUTING.md says)."""
+    long = {name: n for name, path in modules().items()
+            if (n := len(path.read_text().splitlines())) > 400}
+    assert not long, f"modules over 400 lines: {long}"
