@@ -45,20 +45,26 @@ def test_near_identical_images_give_finite_loss_and_gradients():
     Cholesky this exact case gave NaN for both), and so is the training objective."""
     cfg = config.load(None, ["agent.kind=bayes", "agent.loss=paper"])
     actor = networks.make_actor("bayes", "authors", channels=EIGHTH)
-    params = actor.init(jax.random.PRNGKey(0))
+    params = jax.jit(actor.init)(jax.random.PRNGKey(0))  # the eager draws, one compile
     obs = _near_identical(jax.random.PRNGKey(1))
     action = jnp.array([0, 1, 2, 0, 1, 2, 0, 1], jnp.int32)
-    _, cov = actor.apply(params, obs)
-    assert float(jnp.max(jnp.diagonal(cov, axis1=1, axis2=2))) > 1e4
-    nll, grads = jax.jit(jax.value_and_grad(
-        lambda prm, x: jnp.mean(losses.action_nll(*actor.apply(prm, x), action))))(params, obs)
-    assert np.isfinite(float(nll))
-    assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
     adv = jnp.linspace(-1.0, 1.0, 8)
     coefs = (jnp.float32(1e-5), jnp.float32(0.0))
-    loss, aux = a2c.make_actor_objective(cfg, actor)(params, obs[None], action[None],
-                                                     adv[None], coefs)
-    assert np.isfinite(float(loss)) and np.isfinite(float(aux["nll"]))
+    objective = a2c.make_actor_objective(cfg, actor)
+
+    @jax.jit  # one program for the covariance, the NLL's gradient and the objective
+    def run(prm, x):
+        _, cov = actor.apply(prm, x)
+        nll, grads = jax.value_and_grad(
+            lambda p: jnp.mean(losses.action_nll(*actor.apply(p, x), action)))(prm)
+        loss, aux = objective(prm, x[None], action[None], adv[None], coefs)
+        return cov, nll, grads, loss, aux["nll"]
+
+    cov, nll, grads, loss, aux_nll = run(params, obs)
+    assert float(jnp.max(jnp.diagonal(cov, axis1=1, axis2=2))) > 1e4
+    assert np.isfinite(float(nll))
+    assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
+    assert np.isfinite(float(loss)) and np.isfinite(float(aux_nll))
 
 
 def test_simplex_nll_matches_float64_reference_at_huge_scale():
