@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from _tiny_actor import TinyBayes
 
 from bac.base import config
 from bac.base.errors import UserError
@@ -39,7 +40,18 @@ def _actors(rho):
 
 
 def _np_probs(det, params, obs):
-    return np.asarray(jax.vmap(lambda o: det.apply(params, o)[0])(obs), np.float64)
+    probs = jax.jit(jax.vmap(lambda o, prm: det.apply(prm, o)[0], in_axes=(0, None)))
+    return np.asarray(probs(obs, params), np.float64)
+
+
+def _init(actor, seed):
+    """actor.init jitted (the same draws as eagerly; one compile instead of one per op)."""
+    return jax.jit(actor.init)(jax.random.PRNGKey(seed))
+
+
+def _value_and_grad(f, *args):
+    """jit(value_and_grad(f)) at args: one compiled program instead of op-by-op dispatch."""
+    return jax.jit(jax.value_and_grad(f, has_aux=True))(*args)
 
 
 def test_pg_with_vanishing_variance_is_det_loss_and_gradients():
@@ -47,15 +59,15 @@ def test_pg_with_vanishing_variance_is_det_loss_and_gradients():
     and the gradient with respect to every weight mean equal DET's objective (and gradient)
     on the posterior-mean weights, and the loss equals a numpy −A·log π − β·H."""
     bayes_actor, det_actor = _actors(rho=-40.0)
-    bparams = bayes_actor.init(jax.random.PRNGKey(3))
+    bparams = _init(bayes_actor, 3)
     dparams = _det_params_like(det_actor, bparams)
     obs, action, adv = _batch()
     beta = jnp.float32(0.07)
     coefs = (jnp.float32(0.0), beta)  # no KL: DET has none
     f_bayes = a2c.make_actor_objective(_cfg("bayes", "pg"), bayes_actor)
     f_det = a2c.make_actor_objective(_cfg("det", "paper"), det_actor)
-    (lb, auxb), gb = jax.value_and_grad(f_bayes, has_aux=True)(bparams, obs, action, adv, coefs)
-    (ld, auxd), gd = jax.value_and_grad(f_det, has_aux=True)(dparams, obs, action, adv, coefs)
+    (lb, auxb), gb = _value_and_grad(f_bayes, bparams, obs, action, adv, coefs)
+    (ld, auxd), gd = _value_and_grad(f_det, dparams, obs, action, adv, coefs)
     p = _np_probs(det_actor, dparams, obs).reshape(-1, 3)
     a, A = np.asarray(action).reshape(-1), np.asarray(adv, np.float64).reshape(-1)
     logp = np.log(np.maximum(p[np.arange(len(a)), a], LOG_EPS))
@@ -74,7 +86,7 @@ def test_pg_with_vanishing_variance_is_det_loss_and_gradients():
 def _det_params_like(det_actor, bparams):
     """The DET actor's params holding the Bayes actor's weight means, leaf by leaf."""
     means = [lay["mean"] for lay in variational.layers(bparams)]
-    template = det_actor.init(jax.random.PRNGKey(0))
+    template = jax.eval_shape(det_actor.init, jax.random.PRNGKey(0))
     leaves, tree = jax.tree.flatten(template)
     assert [x.shape for x in leaves] == [m.shape for m in means]
     return jax.tree.unflatten(tree, means)
@@ -88,12 +100,12 @@ def _mean_grads(grads):
 def test_pg_adds_the_kl_once():
     """Bayes "pg": loss(kl_coef) − loss(0) = kl_coef · KL(params), whatever the advantages."""
     bayes_actor, _ = _actors(rho=-5.0)
-    params = bayes_actor.init(jax.random.PRNGKey(1))
+    params = _init(bayes_actor, 1)
     obs, action, adv = _batch(seed=2)
-    f = a2c.make_actor_objective(_cfg("bayes", "pg"), bayes_actor)
+    f = jax.jit(a2c.make_actor_objective(_cfg("bayes", "pg"), bayes_actor))
     l0, _ = f(params, obs, action, adv, (jnp.float32(0.0), jnp.float32(0.0)))
     l1, aux = f(params, obs, action, adv, (jnp.float32(1e-3), jnp.float32(0.0)))
-    kl = float(variational.kl(params))
+    kl = float(jax.jit(variational.kl)(params))
     assert kl > 0
     np.testing.assert_allclose(float(l1) - float(l0), 1e-3 * kl, rtol=1e-3)
     np.testing.assert_allclose(float(aux["kl"]), kl, rtol=1e-5)
@@ -103,12 +115,12 @@ def test_det_nll_matches_numpy_formula():
     """DET "nll": mean_t(A_t · 0.5·[‖y_t − π_t‖²/j + 3·log j]) − β·H with j = 1e-3, against
     numpy on the DET actor's own probabilities; its gradient is finite and non-zero."""
     _, det_actor = _actors(rho=-6.9)
-    params = det_actor.init(jax.random.PRNGKey(4))
+    params = _init(det_actor, 4)
     obs, action, adv = _batch(seed=5)
     beta, j = 0.05, 1e-3
     f = a2c.make_actor_objective(_cfg("det", "nll"), det_actor)
-    (loss, aux), grads = jax.value_and_grad(f, has_aux=True)(
-        params, obs, action, adv, (jnp.float32(0.0), jnp.float32(beta)))
+    (loss, aux), grads = _value_and_grad(
+        f, params, obs, action, adv, (jnp.float32(0.0), jnp.float32(beta)))
     p = _np_probs(det_actor, params, obs).reshape(-1, 3)
     a, A = np.asarray(action).reshape(-1), np.asarray(adv, np.float64).reshape(-1)
     y = np.eye(3)[a]
@@ -164,24 +176,27 @@ def test_nll_without_covariance_gradient_treats_s_as_a_constant():
     that of A·0.5·[(y − p)ᵀ S₀⁻¹ (y − p) + log det S₀] with S₀ the forward pass's covariance
     fed in as a numpy constant (so no gradient reaches it); with the gradient on, the
     gradients differ (the covariance carries one)."""
-    bayes_actor, _ = _actors(rho=-3.0)  # σ² ≈ 0.05: a covariance that matters
-    params = bayes_actor.init(jax.random.PRNGKey(8))
+    # the objective's stop-gradient, not the network: the stand-in actor (cheap to compile)
+    bayes_actor = TinyBayes()
+    params = bayes_actor.init(None)
+    params["layer"]["rho"] = jnp.full((3,), -3.0)  # σ² ≈ 0.05: a covariance that matters
     obs, action, adv = _batch(seed=9)
     coefs = (jnp.float32(0.0), jnp.float32(0.0))
     on = a2c.make_actor_objective(_cfg("bayes", "paper"), bayes_actor)
     off = a2c.make_actor_objective(_cfg("bayes", "paper", "agent.nll_cov_gradient=false"),
                                    bayes_actor)
-    (l_on, _), g_on = jax.value_and_grad(on, has_aux=True)(params, obs, action, adv, coefs)
-    (l_off, _), g_off = jax.value_and_grad(off, has_aux=True)(params, obs, action, adv, coefs)
+    (l_on, _), g_on = _value_and_grad(on, params, obs, action, adv, coefs)
+    (l_off, _), g_off = _value_and_grad(off, params, obs, action, adv, coefs)
     np.testing.assert_allclose(float(l_off), float(l_on), rtol=1e-6)
-    cov0 = np.asarray(jax.vmap(lambda o: bayes_actor.apply(params, o)[1])(obs))
+    covs = jax.jit(jax.vmap(lambda o, prm: bayes_actor.apply(prm, o)[1], in_axes=(0, None)))
+    cov0 = np.asarray(covs(obs, params))
 
     def reference(prm):
         p = jax.vmap(lambda o: bayes_actor.apply(prm, o)[0])(obs).reshape(-1, 3)
         nll = losses.action_nll(p, jnp.asarray(cov0.reshape(-1, 3, 3)), action.reshape(-1))
         return jnp.mean(nll * adv.reshape(-1))
 
-    g_ref = jax.grad(reference)(params)
+    g_ref = jax.jit(jax.grad(reference))(params)
     for a, b in zip(jax.tree.leaves(g_off), jax.tree.leaves(g_ref), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4,
                                    atol=1e-6 * (float(np.max(np.abs(b))) + 1e-12))
