@@ -49,6 +49,11 @@ def room_truth(size, cfg):
     return occ
 
 
+# The tests of this fixture are one xdist group: one worker computes it (a compiled 120-step
+# MJX rollout) and runs them all, instead of each worker that takes one computing its own.
+ON_TURNING = pytest.mark.xdist_group("mapping-env-turning")
+
+
 @pytest.fixture(scope="module")
 def turning():
     env = envs.make("empty", odometry_noise=0.0)
@@ -58,6 +63,7 @@ def turning():
 
 
 @pytest.mark.slow
+@ON_TURNING
 def test_info_has_map_signals_in_range(turning):
     _, _, _, info = turning
     for k in MAP_KEYS:
@@ -71,6 +77,7 @@ def test_info_has_map_signals_in_range(turning):
 
 
 @pytest.mark.slow
+@ON_TURNING
 def test_turning_in_empty_room_agrees_with_truth(turning):
     env, final, _, info = turning
     cfg = env.mapper.config
@@ -86,6 +93,7 @@ def test_turning_in_empty_room_agrees_with_truth(turning):
 
 
 @pytest.mark.slow
+@ON_TURNING
 def test_paper_reward_uses_the_map_entropy(turning):
     _, _, rewards, info = turning
     terms = info["reward_terms"]
@@ -95,11 +103,15 @@ def test_paper_reward_uses_the_map_entropy(turning):
     np.testing.assert_allclose(rewards, -0.1 + expected, rtol=1e-5, atol=1e-6)  # turns only
 
 
+ON_EXPLORE = pytest.mark.xdist_group("mapping-env-explore")  # the env and its rollout, shared
+
+
 @pytest.fixture(scope="module")
 def explore_env():
     return envs.make("empty", rewards="explore", odometry_noise=0.2, map_cell_size=0.1)
 
 
+@ON_EXPLORE
 def test_vmap_step_equals_single_steps(explore_env):
     env = explore_env
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
@@ -114,6 +126,7 @@ def test_vmap_step_equals_single_steps(explore_env):
     assert np.asarray(batched[0].map_state.map.grid).any()
 
 
+@ON_EXPLORE
 def test_explore_reward_is_information_gain(explore_env):
     env = explore_env
     state, _ = env.reset(jax.random.PRNGKey(5))
