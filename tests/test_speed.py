@@ -188,10 +188,14 @@ GRADIENT_SCRIPT = """
 import sys
 import jax, jax.numpy as jnp, numpy as np
 from bac.rl import networks
-obs = jax.random.uniform(jax.random.PRNGKey(1), (8, 32, 32, 1))
+rng = np.random.default_rng(0)
+obs = jnp.asarray(rng.uniform(size=(8, 32, 32, 1)), jnp.float32)
 actor = networks.make_actor("bayes", "authors", channels=[4] * 7 + [8] * 3, batch_norm=False,
                             mean_std=0.2)
-params = actor.init(jax.random.PRNGKey(0))
+# weights drawn in numpy (actor.init's random ops compile one by one, in each process)
+shapes = jax.eval_shape(actor.init, jax.random.PRNGKey(0))
+params = {k: {"mean": jnp.asarray(0.2 * rng.normal(size=v["mean"].shape), jnp.float32),
+              "rho": jnp.full(v["rho"].shape, -4.0, jnp.float32)} for k, v in shapes.items()}
 def loss(p, o):
     probs, cov = actor.apply(p, o)
     var = jnp.diagonal(cov, 0, 1, 2)
