@@ -132,6 +132,10 @@ def test_kl_term_is_on_the_scale_of_the_nll_at_init():
 # ------------------------------------------------------------------------------ one policy
 
 
+# the fixture's tests are one xdist group: one worker computes the rollout for both
+ON_ROLLOUT = pytest.mark.xdist_group("numerics-rollout")
+
+
 @pytest.fixture(scope="module")
 def rollout_setup():
     cfg = config.load(None, ["agent.kind=bayes", "train.num_envs=4", "agent.rollout_steps=4"])
@@ -146,6 +150,7 @@ def rollout_setup():
     return cfg, actor, a_par, traj
 
 
+@ON_ROLLOUT
 def test_update_scores_the_moments_the_rollout_acted_on(rollout_setup):
     """With batch norm, the update's moments of the rollout's observations equal the ones the
     actions were drawn from (float tolerance); scoring the flattened T·N batch, as before,
@@ -160,6 +165,7 @@ def test_update_scores_the_moments_the_rollout_acted_on(rollout_setup):
 
 
 @pytest.mark.slow
+@ON_ROLLOUT
 def test_microbatches_along_steps_equal_the_full_gradient_with_batch_norm(rollout_setup):
     """Parts of whole rollout steps keep each step's batch-norm statistics, so the accumulated
     gradient equals the unsplit one (DET batch-norm actor: the same batch norm, cheaper)."""
@@ -168,11 +174,12 @@ def test_microbatches_along_steps_equal_the_full_gradient_with_batch_norm(rollou
     cfg2 = config.load(None, ["agent.kind=det", "train.num_envs=4", "agent.rollout_steps=4",
                               "agent.actor_microbatches=2"])
     actor = networks.make_actor("det", "authors", channels=[4] * 7 + [8] * 3)
-    params = actor.init(jax.random.PRNGKey(4))
+    params = jax.jit(actor.init)(jax.random.PRNGKey(4))
     adv = jax.random.normal(jax.random.PRNGKey(5), traj.action.shape)
     coef = (jnp.float32(1e-4), jnp.float32(0.0))
-    (l1, _), g1 = a2c.make_actor_grads(cfg, actor)(params, traj.obs, traj.action, adv, coef)
-    (l2, _), g2 = a2c.make_actor_grads(cfg2, actor)(params, traj.obs, traj.action, adv, coef)
+    args = (params, traj.obs, traj.action, adv, coef)
+    (l1, _), g1 = jax.jit(a2c.make_actor_grads(cfg, actor))(*args)  # as the update runs them
+    (l2, _), g2 = jax.jit(a2c.make_actor_grads(cfg2, actor))(*args)
     assert float(l1) == pytest.approx(float(l2), rel=1e-4)
     for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-3,
