@@ -115,6 +115,11 @@ SETTINGS = ev.EvalSettings(
 )
 
 
+# The fixture's tests are one xdist group: the slow figures test, scheduled first, would
+# otherwise compute it on one worker and the others again on theirs.
+ON_TOY = pytest.mark.xdist_group("evaluate-toy-results")
+
+
 @pytest.fixture(scope="module")
 def toy_results():
     """Results of both stand-in models; bayes with a covariance large enough to override."""
@@ -132,6 +137,7 @@ def _get(results, model, pert, level):
 # --------------------------------------------------------------------------------- protocol
 
 
+@ON_TOY
 def test_only_first_episode_counts(toy_results):
     for r in toy_results:
         assert r.length.shape == (12,)
@@ -142,6 +148,7 @@ def test_only_first_episode_counts(toy_results):
         assert not r.truncated.any()
 
 
+@ON_TOY
 def test_same_episodes_at_every_level(toy_results):
     # the toy env ignores actions, so common random numbers give identical episodes everywhere
     ref = _get(toy_results, "bayes", "gaussian", 0.0).length
@@ -165,6 +172,7 @@ def _fields(settings):
     return {f: getattr(settings, f) for f in settings.__dataclass_fields__}
 
 
+@ON_TOY
 def test_action_variance_and_override_against_numpy(toy_results):
     # At sigma = 0 the observation at step t is obs_at(t); recompute the policy in numpy.
     r = _get(toy_results, "bayes", "gaussian", 0.0)
@@ -188,6 +196,7 @@ def test_action_variance_and_override_against_numpy(toy_results):
     assert all(x["action_variance"] == 0 and x["override_rate"] == 0 for x in det)
 
 
+@ON_TOY
 def test_snr_matches_unclipped_noise_power(toy_results):
     # E[sum n^2] = sigma^2 * pixels * steps; sum x^2 from the known clean observations.
     r = _get(toy_results, "det", "gaussian", 0.5)
@@ -205,6 +214,7 @@ def test_snr_matches_unclipped_noise_power(toy_results):
     assert clean["snr_db"] == math.inf
 
 
+@ON_TOY
 def test_attacks_stay_in_budget_and_no_nan(toy_results):
     for pert in ("fgsm", "pgd"):
         r = _get(toy_results, "bayes", pert, 0.2)
@@ -275,6 +285,7 @@ def test_map_metrics_at_end_of_first_episode(tmp_path):
     assert msg["explored_fraction"] == pytest.approx(float(rows[0]["explored_fraction"]))
 
 
+@ON_TOY
 def test_map_metrics_empty_without_map(toy_results, tmp_path):
     # ToyEnv's info has no map metrics (as an env made with mapping=False)
     assert all(r.explored_fraction is None and r.map_accuracy is None for r in toy_results)
@@ -291,6 +302,7 @@ def test_map_metrics_empty_without_map(toy_results, tmp_path):
 # ------------------------------------------------------------------------------ statistics
 
 
+@ON_TOY
 def test_summary_ci_and_curves_against_numpy(toy_results):
     rows = rp.summarise(toy_results)
     r = _get(toy_results, "bayes", "fgsm", 0.2)
@@ -348,6 +360,7 @@ def _row(rows, model, pert, level):
     return r
 
 
+@ON_TOY
 def test_no_action_change_or_shift_when_clean(toy_results):
     rows = rp.summarise(toy_results)
     for m in ("bayes", "det"):
@@ -360,6 +373,7 @@ def test_no_action_change_or_shift_when_clean(toy_results):
     assert all(r["noise_detection_auroc"] is None for r in rows if r["model"] == "det")
 
 
+@ON_TOY
 def test_variance_quantiles_against_numpy(toy_results):
     # At sigma = 0 the chosen action's variance of every scored step is known (numpy policy);
     # the median / p90 columns are its quantiles.
@@ -370,6 +384,7 @@ def test_variance_quantiles_against_numpy(toy_results):
     assert row["action_variance_p90"] == pytest.approx(np.quantile(vals, 0.9), rel=1e-4)
 
 
+@ON_TOY
 def test_each_level_draws_its_own_noise(toy_results):
     """Same episodes, independent noise: the level-0.5 noise is not the level-0.05 noise
     scaled (a single draw scaled across levels would make the levels one event)."""
@@ -385,6 +400,7 @@ def test_each_level_draws_its_own_noise(toy_results):
     assert not np.array_equal(np.asarray(g), np.asarray(g2))  # the kind matters too
 
 
+@ON_TOY
 def test_dither_control_changes_actions_at_the_measured_rate(toy_results):
     """The dither rows mirror each perturbed Gaussian level: clean images (no noise), and the
     greedy action replaced by another at that level's measured change rate."""
@@ -783,6 +799,7 @@ def test_dodge_and_level_axis():
 
 
 @pytest.mark.slow
+@ON_TOY
 def test_figures_render_and_leave_out_empty_panels(toy_results, tmp_path):
     from bac.report import figures
 
