@@ -239,7 +239,7 @@ def test_update_gradient_is_that_of_the_masked_networks_the_actions_came_from(dr
             total = total + jnp.sum(-adv[t] * jnp.log(jnp.maximum(chosen, 1e-8)))
         return total / adv.size
 
-    want = jax.grad(by_hand)(params)
+    want = jax.jit(jax.grad(by_hand))(params)  # one program, not op-by-op dispatch
     for m in (1, 2):
         c = dataclasses.replace(cfg, agent=dataclasses.replace(cfg.agent, actor_microbatches=m))
         (_, _), got = jax.jit(a2c.make_actor_grads(c, actor))(params, traj.actor_in,
