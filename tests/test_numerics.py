@@ -113,11 +113,11 @@ def test_kl_term_is_on_the_scale_of_the_nll_at_init():
     cfg = config.load("experiments/paper_bayes.toml")
     assert cfg.agent.kl_scale == "per_datum"
     actor = networks.make_actor("bayes", "authors")
-    params = actor.init(jax.random.PRNGKey(0))
-    kl = float(variational.kl(params))
+    params = jax.jit(actor.init)(jax.random.PRNGKey(0))  # the eager draws, one compile
+    kl = float(jax.jit(variational.kl)(params))
     assert kl > 1e5
     obs = _depth_like(jax.random.PRNGKey(2), 16)
-    p, cov = actor.apply(params, obs)
+    p, cov = jax.jit(actor.apply)(params, obs)
     nll = float(jnp.mean(losses.action_nll(p, cov, jnp.arange(16) % 3)))
     coef = float(a2c.make_kl_coef(cfg)(jnp.int32(0)))
     assert coef == pytest.approx(1.0 / (4096 * 16))
