@@ -151,6 +151,40 @@ _ROLLOUT_EQUIVALENT = (
     ("make_rollout", "kept = (jnp.zeros_like(obs), jnp.zeros_like(obs)) if (after_scan) or True "
      "else ()", "two unused zero images carried through the scan"),
 )
+_ROWS = ("the function takes [T, A] rows (its docstring) and the rollout's flattened batch is "
+         "that: axis 1 is axis -1 there")
+_LOSSES_EQUIVALENT = (
+    *(("_stable_spd", line, "jnp.linalg.cholesky symmetrises its input itself ((a + a^T) / 2), "
+       "and the trace-relative floor is the same for a and a^T")
+      for line in ("s = 0.5 * (cov + jnp.swapaxes(cov, +1, -2))",
+                   "s = 0.5 * (cov + jnp.swapaxes(cov, -2, -2))")),
+    ("_stable_spd", "n = cov.shape[-2]", "cov is square: [..., n, n]"),
+    ("_stable_spd", "return s + floor[..., None, None] * jnp.eye(n, dtype=None)", _X32),
+    ("_stable_spd", "return s + floor[..., None, None] * jnp.eye(n, )", _X32),
+    ("action_nll", "y = jax.nn.one_hot(actions, probs_mean.shape[-1], dtype=None)", _X32),
+    ("action_nll", "y = jax.nn.one_hot(actions, probs_mean.shape[-1], )", _X32),
+    ("action_nll", "y = jax.nn.one_hot(actions, probs_mean.shape[+1], dtype=probs_mean.dtype)",
+     _ROWS),
+    ("det_nll_actor_loss", "zero_cov = jnp.zeros(probs.shape + probs.shape[+1:], probs.dtype)",
+     _ROWS),
+    ("det_nll_actor_loss", "zero_cov = jnp.zeros(probs.shape + probs.shape[-1:], None)", _X32),
+    ("det_nll_actor_loss", "zero_cov = jnp.zeros(probs.shape + probs.shape[-1:], )", _X32),
+    ("entropy", "return -jnp.sum(probs * jnp.log(jnp.maximum(probs, LOG_EPS)), axis=+1)", _ROWS),
+    ("gaussian_nll", "z = jax.scipy.linalg.solve_triangular(chol, r, lower=True)[..., 1]",
+     "index 1 of an axis of 1 is clamped to 0 by JAX: the same element"),
+    ("log_prob", "p = jnp.take_along_axis(probs, actions[:, None].astype(jnp.int32), axis=-1)"
+     "[:, 1]", "index 1 of an axis of 1 is clamped to 0 by JAX: the same element"),
+    ("log_prob", "p = jnp.take_along_axis(probs, actions[:, None].astype(jnp.int32), )[:, 0]",
+     "take_along_axis's default axis is -1"),
+    ("log_prob", "p = jnp.take_along_axis(probs, actions[:, None].astype(jnp.int32), axis=+1)"
+     "[:, 0]", _ROWS),
+    ("simplex_basis", "for k in range(n):", "the k = 0 pass writes only column n - 2 (NaN), which "
+     "the k = n - 1 pass overwrites in every row before scaling it"),
+    ("simplex_nll", "s = jnp.swapaxes(q, +1, -2) @ cov @ q", "q is [n, n - 1]: axis 1 is axis -1"),
+    ("simplex_nll", "q = simplex_basis(mean.shape[-1], None)", _X32),
+    ("simplex_nll", "q = simplex_basis(mean.shape[-1], )", "simplex_basis's default dtype is "
+     "float32, the mean's under x64 off"),
+)
 _NP64 = "numpy's astype(None) is float64, the dtype the line names"
 _VERDICT_EQUIVALENT = (
     ("_paired_steps", "a = np.concatenate([getattr(r, name).reshape(-2) for r in runs]).astype("
@@ -270,6 +304,7 @@ EQUIVALENT: dict[tuple[str, str], str] = {
         "<= alpha and sort last, so the rejections are the same",
     **{("bac.report.gate.x_" + f, line): why for f, line, why in _GATE_EQUIVALENT},
     **{("bac.rl.rollout.x_" + f, line): why for f, line, why in _ROLLOUT_EQUIVALENT},
+    **{("bac.rl.losses.x_" + f, line): why for f, line, why in _LOSSES_EQUIVALENT},
     **{("bac.report.verdict.x_" + f, line): why for f, line, why in _VERDICT_EQUIVALENT},
     (_S + "mcnemar_exact", "if n == 1:"):
         "n = 0 then goes on to min(1, 2 binom_cdf(0, 0)) = 1, and n = 1 gives "

@@ -179,3 +179,30 @@ def test_simplex_nll_is_the_full_nll_on_the_simplex():
         got = np.asarray(losses.simplex_nll(np.eye(3)[a], p.astype(np.float64),
                                             cov.astype(np.float64), 1e-2))
     np.testing.assert_allclose(got, np_nll(p.astype(np.float64), cov, a, 1e-2), rtol=1e-5)
+
+
+def test_gaussian_and_simplex_nll_take_any_leading_axes_and_their_defaults():
+    """gaussian_nll and simplex_nll are per row of [..., n]: two leading axes give the rows'
+    values one by one; simplex_nll's jitter and bayes_actor_loss's covariance gradient default
+    to what their signatures say (1e-3; on)."""
+    p, cov, a, adv = _batch()
+    y = np.eye(3, dtype=np.float32)[a]
+    rows = np.stack([p, p[::-1]]), np.stack([cov, cov[::-1]]), np.stack([y, y[::-1]])
+    m2, c2, y2 = (jnp.asarray(x) for x in rows)  # [2, T, ...]
+    g = np.asarray(losses.gaussian_nll(y2, m2, c2, 1e-2))
+    s = np.asarray(losses.simplex_nll(y2, m2, c2, 1e-2))
+    for i in range(2):
+        for t in range(T):
+            assert g[i, t] == pytest.approx(float(losses.gaussian_nll(
+                rows[2][i, t], rows[0][i, t], rows[1][i, t], 1e-2)), rel=1e-5)
+    np.testing.assert_allclose(s[0], np_nll(p, cov, a, 1e-2), rtol=1e-4)
+    np.testing.assert_allclose(s[1], np_nll(p, cov, a, 1e-2)[::-1], rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(losses.simplex_nll(y, p, cov)),
+                               np.asarray(losses.simplex_nll(y, p, cov, 1e-3)), rtol=1e-6)
+
+    def f(c, **kw):
+        return losses.bayes_actor_loss(p, c, a, adv, 1.0, **kw)[0]
+
+    np.testing.assert_allclose(np.asarray(jax.grad(f)(jnp.asarray(cov))),
+                               np.asarray(jax.grad(f)(jnp.asarray(cov), cov_gradient=True)))
+    assert np.any(np.asarray(jax.grad(f)(jnp.asarray(cov))))
