@@ -36,6 +36,8 @@ from envs.config import ACTION_PRESETS, EnvConfig, resolve_config
 from envs.contract import EnvContract, SensorGeometry
 from envs.spaces import ACTION_NAMES, Box, Discrete, check_action
 
+_SPAWN_TABLES: dict = {}  # (EnvConfig, walls bytes) -> spawn table, oldest first
+
 RESOLUTION = 32
 FOVY_DEG = 60.0
 NEAR, FAR = 0.05, 8.0
@@ -223,15 +225,22 @@ class Env(EnvContract):
     # --- spawns ------------------------------------------------------------------------------
 
     def _spawn_table(self):
-        """(poses [N, 3], obs [N, 32, 32, 1]) drawn and rendered once (fixed worlds), or None."""
-        cfg = self.config
-        if self.walls is None or (cfg.spawn == "random" and cfg.spawn_table == 0):
+        """(poses [N, 3], obs [N, 32, 32, 1]) drawn (fixed key) and rendered once per config
+        and walls in a process, which keeps the last 8 (fixed worlds), or None."""
+        if self.walls is None or (self.config.spawn == "random" and self.config.spawn_table == 0):
             return None
-        walls = jnp.asarray(self.walls)
-        if cfg.spawn == "start":
+        key = (self.config, np.asarray(self.walls).tobytes())
+        if key not in _SPAWN_TABLES:
+            while len(_SPAWN_TABLES) >= 8:  # the oldest out
+                _SPAWN_TABLES.pop(next(iter(_SPAWN_TABLES)))
+            _SPAWN_TABLES[key] = self._draw_spawn_table(jnp.asarray(self.walls))
+        return _SPAWN_TABLES[key]
+
+    def _draw_spawn_table(self, walls):
+        if self.config.spawn == "start":
             poses = jnp.asarray([self.world.start], jnp.float32)
         else:
-            keys = jax.random.split(jax.random.key(0), cfg.spawn_table)
+            keys = jax.random.split(jax.random.key(0), self.config.spawn_table)
             poses = jax.vmap(lambda k: self.world.spawn(k, walls))(keys)
         render = jax.jit(lambda ps: jax.lax.map(lambda p: self._render(p, walls)[1], ps,
                                                 batch_size=256))

@@ -548,3 +548,19 @@ def test_circuit2_start_is_origin_in_a_corridor():
     state, _ = env.reset(jax.random.key(0))
     np.testing.assert_allclose(np.asarray(state.qpos), 0.0)
     assert 0.6 < distance_to_walls((0.0, 0.0), env.walls) < 0.8  # a ~1.6 m wide corridor
+
+
+def test_spawn_table_is_drawn_once_per_config_and_walls(monkeypatch):
+    """Two envs of one config share one spawn table (it is drawn with a fixed key), equal to a
+    fresh draw; another config draws its own; a process keeps the newest 8."""
+    from envs import env as env_mod
+
+    monkeypatch.setattr(env_mod, "_SPAWN_TABLES", {("old", i): None for i in range(10)})
+    a, b = (envs.make("empty", mapping=False, spawn_table=8) for _ in range(2))
+    assert a._spawns is b._spawns and len(env_mod._SPAWN_TABLES) == 8
+    assert ("old", 0) not in env_mod._SPAWN_TABLES and ("old", 9) in env_mod._SPAWN_TABLES
+    fresh = a._draw_spawn_table(jnp.asarray(a.walls))
+    for got, want in zip(a._spawns, fresh, strict=True):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    c = envs.make("empty", mapping=False, spawn_table=4)
+    assert c._spawns[0].shape == (4, 3) and c._spawns is not a._spawns
