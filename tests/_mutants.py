@@ -186,6 +186,21 @@ _LOSSES_EQUIVALENT = (
      "float32, the mean's under x64 off"),
 )
 _NP64 = "numpy's astype(None) is float64, the dtype the line names"
+_SWEEP_EQUIVALENT = (  # (module prefix, function, mutated line)
+    *(("bac.rl.perturb.x_", "gaussian", line, _X32) for line in (
+        "raw = _per_sample(sigma, obs).astype(obs.dtype) * draws.normal(key, obs.shape, None)",
+        "raw = _per_sample(sigma, obs).astype(obs.dtype) * draws.normal(key, obs.shape, )",
+        "raw = _per_sample(sigma, obs).astype(None) * draws.normal(key, obs.shape, obs.dtype)")),
+    *(("bac.rl.perturb.x_", "gaussian_metres", line, _X32) for line in (
+        "depth = obs * jnp.asarray(max_depth, None)", "depth = obs * jnp.asarray(max_depth, )",
+        "noisy_depth = depth + sigma_m * draws.normal(key, obs.shape, None)",
+        "noisy_depth = depth + sigma_m * draws.normal(key, obs.shape, )",
+        "sigma_m = _per_sample(sigma, obs).astype(None)",
+        "perturbed = depth_to_obs(noisy_depth, jnp.asarray(max_depth, None))",
+        "perturbed = depth_to_obs(noisy_depth, jnp.asarray(max_depth, ))")),
+    ("bac.eval.sweep.x_", "make_policy_step",
+     "return jnp.where(kind == 0, jnp.square(sigma), 0.0).astype(None)", _X32),
+)
 _VERDICT_EQUIVALENT = (
     ("_paired_steps", "a = np.concatenate([getattr(r, name).reshape(-2) for r in runs]).astype("
      "np.float64)", "numpy reads any negative size as the unknown one: reshape(-2) is reshape(-1)"),
@@ -243,6 +258,25 @@ ACCEPTED: dict[tuple[str, str], str] = {
         "except by accident of float rounding",
     ("bac.report.verdict.x_sanity_checks", "ok = bool(p < alpha)".replace("<", "<=")):
         "differs only when the t-test's p is exactly 0.05 (as beats_fixed)",
+    **{("bac.rl.perturb.x_" + f, line): "the noise is a zero-mean Gaussian: obs - sigma z has "
+       "the law of obs + sigma z; only which value a given key draws changes (the tests check its "
+       "law, not one draw)" for f, line in (
+           ("gaussian", "perturbed = obs - raw"),
+           ("gaussian_metres", "noisy_depth = depth - sigma_m * draws.normal(key, obs.shape, "
+                               "obs.dtype)"))},
+    ("bac.eval.sweep.x_dither", "other = (action - jax.random.randint(k_other, action.shape, 1, "
+     "num_actions)) % num_actions"): "the replacement is uniform over the other actions either "
+     "way; only which draw maps to which action changes",
+    ("bac.eval.sweep.x_dither", "flip = jax.random.uniform(k_flip, action.shape) <= rate"):
+        "a float32 uniform draw equals the rate with probability about 2^-23",
+    **{("bac.eval.sweep.x_make_policy_step", line): "the wording of an error message (the "
+       "error is still raised)" for line in (
+           "raise UserError(\"XXeval.noise_space = 'metres' needs an env with max_depth (metres); "
+           "XX\"", "raise UserError(\"EVAL.NOISE_SPACE = 'METRES' NEEDS AN ENV WITH MAX_DEPTH "
+           "(METRES); \"", "\"XXuse eval.noise_space = 'normalised'XX\")",
+           "\"USE EVAL.NOISE_SPACE = 'NORMALISED'\")")},
+    ("bac.rl.perturb.x_gaussian", "key: jax.Array, obs: jax.Array, sigma: jax.Array, clip: bool = "
+     "False"): "a default no caller uses: the sweep and augment pass clip explicitly",
     **{("bac.report.gate.x_make_gate_rollout", line):
        "another key of the same family (the gate's salt): equally independent starts and draws; "
        "the contract fixes the family (episode_keys), not which half of each split is which"
@@ -305,6 +339,10 @@ EQUIVALENT: dict[tuple[str, str], str] = {
     **{("bac.report.gate.x_" + f, line): why for f, line, why in _GATE_EQUIVALENT},
     **{("bac.rl.rollout.x_" + f, line): why for f, line, why in _ROLLOUT_EQUIVALENT},
     **{("bac.rl.losses.x_" + f, line): why for f, line, why in _LOSSES_EQUIVALENT},
+    **{(m + f, line): why for m, f, line, why in _SWEEP_EQUIVALENT},
+    ("bac.report.verdict.x__paired_drop", "return clean.episode_return.astype(None) - "
+     "noisy.episode_return"): "episode returns are float64 (the rollout's episode statistics): "
+     "numpy's astype(None) is float64 too",
     **{("bac.report.verdict.x_" + f, line): why for f, line, why in _VERDICT_EQUIVALENT},
     (_S + "mcnemar_exact", "if n == 1:"):
         "n = 0 then goes on to min(1, 2 binom_cdf(0, 0)) = 1, and n = 1 gives "
