@@ -188,6 +188,15 @@ def test_summary_without_optional_fields():
     assert row["reward_std"] == 0.0 and row["seed_std"] == 0.0
     assert row["forward_share"] is None and row["forward_clone_rate"] is None
     assert row["action_change_rate"] is None
+    # two episodes: the sample std (ddof 1); a one-step forward episode: forward share 1
+    two = dataclasses.replace(one, episode_return=np.array([3.0, 5.0]), length=np.array([1, 3]),
+                              seed_index=np.array([0, 0]), collided=np.array([False, False]),
+                              truncated=np.array([False, False]))
+    (row,) = summarise([two])
+    assert row["reward_std"] == pytest.approx(np.std([3.0, 5.0], ddof=1))
+    step = dataclasses.replace(one, length=np.array([1]), action_counts=np.array([[1, 0, 0]]))
+    (row,) = summarise([step])
+    assert row["forward_share"] == 1.0 and row["forward_clone_rate"] == 1.0
 
 
 def test_compare_models_skips_what_it_cannot_compare():
