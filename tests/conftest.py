@@ -29,8 +29,10 @@ import fcntl
 import json
 import os
 import subprocess
+import zlib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -87,6 +89,18 @@ def _once_per_suite(tmp_path_factory, name: str, compute):
             folder.mkdir(exist_ok=True)
             done.write_text(json.dumps(compute(folder)))
         return json.loads(done.read_text())
+
+
+@pytest.fixture(autouse=True)
+def _module_rng_fixed_per_test(request):
+    """A module's `RNG` generator restarts from a seed of the test's name before each test.
+
+    Under xdist a worker runs its tests in an order that changes from run to run, so a generator
+    shared by a module would hand a test different inputs each run (a tolerance met by one draw and
+    missed by the next is a flaky test). Seeded by name, a test draws the same inputs however run.
+    """
+    if isinstance(getattr(request.module, "RNG", None), np.random.Generator):
+        request.module.RNG = np.random.default_rng(zlib.crc32(request.node.name.encode()))
 
 
 @pytest.fixture(scope="session")

@@ -10,7 +10,7 @@ from jax.test_util import check_grads
 
 from bac.core import gaussian
 
-RNG = np.random.default_rng(0)
+RNG = np.random.default_rng(0)  # reseeded per test (conftest)
 
 
 def _rand(*shape, scale=1.0):
@@ -291,7 +291,10 @@ def test_softmax_monte_carlo_small_cov():
     samples = e / e.sum(-1, keepdims=True)
     p, c = gaussian.softmax(m[None], cov[None].astype(np.float32))
     np.testing.assert_allclose(samples.mean(0), p[0], atol=2e-3)
-    np.testing.assert_allclose(np.cov(samples.T), c[0], rtol=0.1, atol=2e-6)
+    # First order in the covariance: its error is a share of the matrix's scale, so the tolerance is
+    # too (off-diagonal entries can be 100x smaller than the largest and carry the same error).
+    mc = np.cov(samples.T)
+    np.testing.assert_allclose(mc, c[0], rtol=0.1, atol=0.05 * np.abs(mc).max())
 
 
 # ----------------------------------------------------------------------------- robustness, grads

@@ -23,7 +23,7 @@ BF16 = jnp.bfloat16
 # bfloat16 keeps 8 significant bits (7 stored + the implicit one): its unit roundoff is 2^-8, the
 # largest relative error of rounding a float32 to it.
 U = 2.0**-8
-RNG = np.random.default_rng(0)
+RNG = np.random.default_rng(0)  # reseeded per test (conftest)
 
 
 def _rand(*shape):
