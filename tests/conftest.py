@@ -43,6 +43,16 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 # No size bound: JAX needs the `filelock` package for one, and without it every cache read
 # fails with a warning on stderr (which the CLI tests read). `make clean` empties the folder.
 Path(os.environ["JAX_COMPILATION_CACHE_DIR"]).mkdir(parents=True, exist_ok=True)
+# LLVM at -O1 for the tests' programs: most of a test's time is XLA:CPU compiling programs it
+# runs for a few steps, and at -O1 they compile about 2x faster (the benchmark CLI's eval sweep:
+# 73 -> 37 s). XLA's own graph passes (fusion, layout) still run; only the machine code is less
+# tuned. Not -O0 (4x faster still): its code rounds the same image's forward pass differently in
+# two fusions, and the sweep's sigma = 0 rows must equal the clean ones bit for bit
+# (test_evaluate's noise-detection AUROC of 1/2). BAC_TEST_XLA_OPT=1 runs the suite at XLA's
+# default level, the one users run.
+if os.environ.get("BAC_TEST_XLA_OPT", "0").strip() != "1":
+    os.environ["XLA_FLAGS"] = " ".join([*os.environ.get("XLA_FLAGS", "").split(),
+                                        "--xla_backend_optimization_level=1"])
 
 
 def pytest_configure(config):
