@@ -31,9 +31,9 @@ venv: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q -n $(WORKERS) --dist loadgroup --durations=25 $(PYTEST_ARGS)
 
-# quick: lint, then every test not marked slow
+# quick: lint, then every test not marked slow or heavy
 check: lint
-	$(PY) -m pytest -q -n $(WORKERS) -m "not slow" --durations=10 $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n $(WORKERS) -m "not slow and not heavy" --durations=10 $(PYTEST_ARGS)
 
 # mutation testing of the modules behind the verdict (about an hour on 2 cores; not in CI):
 # MUTANTS= picks targets (tests/_mutants.py --help), e.g. MUTANTS="stats verdict" or "--issue"

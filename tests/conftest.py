@@ -71,8 +71,9 @@ SHARED_RUNS = ("short_run", "tiny_eval")
 def pytest_collection_modifyitems(config, items):
     """Order and group the tests for pytest-xdist (`make test` runs 2 workers).
 
-    The slow tests go first, so that the short ones fill the workers' idle ends instead of one
-    long test running alone at the end (a stable sort: the order is otherwise unchanged). The
+    The slow tests go first, then the heavy ones, so that the short ones fill the workers' idle
+    ends instead of one long test running alone at the end (a stable sort: the order is
+    otherwise unchanged). The
     tests of one shared run form one xdist group (``--dist loadgroup``): one worker computes
     the run and uses it, while the others go on with other tests instead of waiting for it.
     A test that needs a shared run is end to end, so it is marked slow too (``make check``
@@ -84,7 +85,8 @@ def pytest_collection_modifyitems(config, items):
                 item.add_marker(pytest.mark.xdist_group(name))
                 item.add_marker(pytest.mark.slow)
                 break
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+    items.sort(key=lambda item: (item.get_closest_marker("slow") is None,
+                                 item.get_closest_marker("heavy") is None))
 
 
 def _once_per_suite(tmp_path_factory, name: str, compute):

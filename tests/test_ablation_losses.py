@@ -54,7 +54,7 @@ def _value_and_grad(f, *args):
     return jax.jit(jax.value_and_grad(f, has_aux=True))(*args)
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_pg_with_vanishing_variance_is_det_loss_and_gradients():
     """Bayes "pg" with σ² = softplus(−40) ≈ 4e-18 and no KL term: the loss, its entropy term
     and the gradient with respect to every weight mean equal DET's objective (and gradient)

@@ -70,7 +70,7 @@ def test_one_call_is_k_control_steps_up_to_the_collision(mapping):
     assert done1 and bool(info["collision"]) and calls > 3, "the episode should end in the wall"
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_episode_limit_counts_control_steps():
     env1, envk = _envs(mapping=False, max_steps=10)
     assert (env1.max_steps, envk.max_steps) == (10, 3)  # step calls: 4 + 4 + 2 control steps

@@ -110,7 +110,7 @@ def _bitwise(a, b):
     return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb, strict=True))
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_dropout_off_trains_bitwise_as_before_the_issue(monkeypatch):
     """agent.dropout = 0 (and no noise): two updates give bitwise the parameters, optimiser
     states and metrics of the trainer whose rollout is the pre-issue-38 code; the actor is the
@@ -225,7 +225,7 @@ def test_rollout_acts_on_masked_probabilities_and_the_update_scores_the_same(dro
     np.testing.assert_array_equal(np.asarray(inp.obs), np.asarray(traj.obs))  # no noise
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_update_gradient_is_that_of_the_masked_networks_the_actions_came_from(dropout_rollout):
     """The actor's gradient (also split in two microbatches of steps) equals jax.grad of
     -mean(A log p(a)) written out here over each step's masked network (same keys)."""

@@ -134,7 +134,7 @@ def test_cli_bad_inputs_one_line_exit_2(tmp_path, good_toml, capsys):
     assert (nonempty / "keep.txt").read_text() == "precious"
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_cli_subprocess_exit_code_and_help(tmp_path):
     r = subprocess.run([sys.executable, "-m", "bac", "train", "--config",
                         str(tmp_path / "none.toml")], capture_output=True, text=True, cwd=REPO)

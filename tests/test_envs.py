@@ -106,7 +106,7 @@ def tree_index(tree, i):
 # --- sensors ---------------------------------------------------------------------------------
 
 # the open world in make check; the two with walls at every angle (the dearest) in CI
-@pytest.mark.parametrize("name", [pytest.param(w, marks=() if w == "empty" else pytest.mark.slow)
+@pytest.mark.parametrize("name", [pytest.param(w, marks=() if w == "empty" else pytest.mark.heavy)
                                   for w in WORLDS])
 def test_depth_and_lidar_match_cpu_mj_ray(compiled, name):
     c = compiled(name)
@@ -407,7 +407,7 @@ def test_kinematic_physics_is_mujocos_free_space_motion():
     assert d.ncon == 0
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_kinematic_and_mjx_physics_play_the_same_episodes():
     """Whole env steps in circuit 2 under both physics, the same random actions from the same
     spawns: the same poses, rewards and episode ends (the lidar ends an episode before the
@@ -444,7 +444,7 @@ def test_truncation_at_max_steps(compiled):
 
 # --- batching and determinism ----------------------------------------------------------------
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_vmap_step_equals_single_steps(compiled):
     c = compiled("maze")
     keys = jax.random.split(jax.random.key(7), 3)

@@ -737,7 +737,7 @@ def _assert_one_line_error(proc, *needles):
         assert n in lines[0], lines[0]
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_cli_missing_and_empty_run_dir(tmp_path, runs):
     _assert_one_line_error(
         _cli("--bayes", str(tmp_path / "nope"), "--det", str(runs["det"]), "--quiet"),
@@ -748,7 +748,7 @@ def test_cli_missing_and_empty_run_dir(tmp_path, runs):
         "--det", "empty")
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_cli_wrong_architecture(tmp_path, runs):
     # a det checkpoint given as the Bayesian agent, and a checkpoint whose layers do not match
     # the architecture its config names

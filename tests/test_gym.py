@@ -26,7 +26,7 @@ def _can_render(env) -> bool:
         return False
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_single_env_passes_gymnasiums_checker():
     # a registered id: the "module:" part imports envs.gym, which registers bac/*-v0
     env = gymnasium.make("envs.gym:bac/Empty-v0", render_size=(64, 48), **SMALL)
@@ -69,7 +69,7 @@ def test_every_world_is_registered_with_a_vector_entry_point():
         AutoresetMode.NEXT_STEP
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_vector_env_1000_random_steps_next_step_autoreset():
     n, max_steps = 4, SMALL["max_steps"]
     env = egym.make("empty", num_envs=n, **SMALL)

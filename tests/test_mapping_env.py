@@ -111,7 +111,7 @@ def explore_env():
     return envs.make("empty", rewards="explore", odometry_noise=0.2, map_cell_size=0.1)
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 @ON_EXPLORE
 def test_vmap_step_equals_single_steps(explore_env):
     env = explore_env

@@ -315,7 +315,7 @@ def test_bad_inputs():
         net.apply(net.init(jax.random.PRNGKey(0)), jnp.zeros((2, 28, 28, 1)))
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_jit_grad_through_actors_and_critics():
     """Reverse mode under jit (reduce_window needs constant inits for its VJP), params and obs."""
     obs = jnp.asarray(_images("random", b=2))

@@ -150,7 +150,7 @@ def rollout_setup():
     return cfg, actor, a_par, traj
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 @ON_ROLLOUT
 def test_update_scores_the_moments_the_rollout_acted_on(rollout_setup):
     """With batch norm, the update's moments of the rollout's observations equal the ones the

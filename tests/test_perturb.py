@@ -145,7 +145,7 @@ def test_fgsm_matches_closed_form_on_linear_softmax():
 
 # the NLL attack is meant for the Bayesian actor: DET gets the cross-entropy one only
 @pytest.mark.parametrize("actor,loss_kind", [("bayes", "ce"),
-                                             pytest.param("bayes", "nll", marks=pytest.mark.slow),
+                                             pytest.param("bayes", "nll", marks=pytest.mark.heavy),
                                              ("det", "ce")], indirect=["actor"])
 def test_fgsm_raises_loss_within_eps(actor, loss_kind):
     kind, apply, params, fns = actor

@@ -205,7 +205,7 @@ np.savez(sys.argv[1], *[np.asarray(x) for x in jax.tree.leaves(out)])
 """
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_actor_gradient_is_the_same_with_fusion_emitters_on_and_off(tmp_path):
     """The default turns XLA:CPU's fusion emitters off; the other code generator must compute
     the same Bayes actor outputs and parameter gradients (within float32 rounding). XLA reads

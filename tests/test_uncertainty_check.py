@@ -53,7 +53,7 @@ def test_check_runs_on_the_pilot_checkpoint(tmp_path):
                                 "--chunk", "100"])
 
 
-@pytest.mark.slow
+@pytest.mark.heavy
 def test_eval_moments_keep_the_acting_probabilities():
     """Every uncertainty_moments choice leaves the mean probabilities the actor acts on as they
     were; mean-field and MC variances are ≤ 1/4; MC (weight samples, an independent
