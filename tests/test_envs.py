@@ -316,6 +316,7 @@ def _drive(c, pose, action, n):
     return np.asarray(poses)
 
 
+@pytest.mark.heavy
 def test_forward_speed(compiled):
     c = compiled("empty")
     poses = _drive(c, [-1.0, 0.0, 0.3], 0, 6)
@@ -464,6 +465,7 @@ def test_vmap_step_equals_single_steps(compiled):
             assert float(rew[i]) == pytest.approx(float(r)) and bool(done[i]) == bool(d)
 
 
+@pytest.mark.heavy
 def test_same_key_same_trajectory(compiled):
     c = compiled("maze")
 
