@@ -344,28 +344,26 @@ class Env(EnvContract):
                                           state.map_entropy, action, k_map), state.t + 1
         else:
             moved, t = self._repeated_steps(state, action, k_map)
-        (qpos, qvel, d, lidar, collision, history, map_state, entropy, map_metrics, terms,
-         reward) = moved
-        depth = self._depth(d, qpos, state.walls)
+        depth = self._depth(moved.d, moved.qpos, state.walls)
 
-        terminated = collision
+        terminated = moved.collision
         truncated = (t >= self.config.max_steps) & ~terminated
         done = terminated | truncated
-        episode_return = state.episode_return + reward
-        stepped = EnvState(qpos=qpos, qvel=qvel, walls=state.walls, key=key, t=t,
-                           episode_return=episode_return, turn_history=history,
-                           map_state=map_state, map_entropy=entropy)
+        episode_return = state.episode_return + moved.reward
+        stepped = EnvState(qpos=moved.qpos, qvel=moved.qvel, walls=state.walls, key=key, t=t,
+                           episode_return=episode_return, turn_history=moved.history,
+                           map_state=moved.map_state, map_entropy=moved.entropy)
         obs = self._obs(depth)
 
         fresh, fresh_obs = self.reset(k_reset)
         new_state = jax.tree.map(lambda a, b: jnp.where(done, a, b), fresh, stepped)
         info = {
-            "pose": qpos, "collision": collision, "depth": depth, "final_obs": obs,
-            "terminated": terminated, "truncated": truncated, "lidar": lidar,
-            "reward_terms": terms, "episode_return": episode_return, "episode_length": t,
-            **map_metrics,
+            "pose": moved.qpos, "collision": moved.collision, "depth": depth, "final_obs": obs,
+            "terminated": terminated, "truncated": truncated, "lidar": moved.lidar,
+            "reward_terms": moved.terms, "episode_return": episode_return, "episode_length": t,
+            **moved.map_metrics,
         }
-        return new_state, jnp.where(done, fresh_obs, obs), reward, done, info
+        return new_state, jnp.where(done, fresh_obs, obs), moved.reward, done, info
 
     def to_mujoco(self, state: EnvState) -> mujoco.MjData:
         """A CPU ``mujoco.MjData`` of one (unbatched) state, mocap set, after ``mj_forward``."""
