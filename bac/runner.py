@@ -116,7 +116,7 @@ def as_run(cfg: Config, done: int = 0, say=None) -> Config:
             say(f"train.total_env_steps = {cfg.train.total_env_steps} runs as {total} "
                 f"({cfg.num_updates} whole updates of {cfg.steps_per_update} env steps); "
                 "config.toml records that")
-        cfg = replace_train(cfg, total_env_steps=total)
+        cfg = config_mod.with_train(cfg, total_env_steps=total)
     remaining = max(1, cfg.num_updates - done)
     chunk = chunk_updates(remaining, cfg.log.every_updates)
     if chunk != cfg.log.every_updates:
@@ -126,11 +126,6 @@ def as_run(cfg: Config, done: int = 0, say=None) -> Config:
                 "compile once; config.toml records that)")
         cfg = dataclasses.replace(cfg, log=dataclasses.replace(cfg.log, every_updates=chunk))
     return cfg
-
-
-def replace_train(cfg: Config, **kw) -> Config:
-    """``cfg`` with train fields replaced (helper for scripts)."""
-    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **kw))
 
 
 def _remove_fresh(out: Path, missing: list[Path]) -> None:

@@ -42,7 +42,6 @@ _simulated_cpu_devices(sys.argv)
 import jax  # noqa: E402
 from _bench import REPO, Bench  # noqa: E402  (repo root on sys.path)
 
-from bac import runner  # noqa: E402
 from bac.base import config  # noqa: E402
 
 
@@ -165,7 +164,7 @@ def main(argv=None) -> int:
     for kind in kinds:  # compile each configuration and time its first chunk
         for dt in dtypes:
             for d in device_counts:
-                cfg = runner.replace_train(make_cfg(args, kind, dt), devices=d)
+                cfg = config.with_train(make_cfg(args, kind, dt), devices=d)
                 b = Bench(cfg, updates)
                 b.time_chunk()
                 benches.append((b, d))

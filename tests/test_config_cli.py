@@ -145,3 +145,18 @@ def test_cli_subprocess_exit_code_and_help(tmp_path):
     for word in ("--config", "--out", "--set", "--resume", "--quiet", "agent.learning_rate",
                  "train.num_envs", "examples:"):
         assert word in r.stdout
+
+
+def test_with_train_checks_the_new_values_like_a_config_file():
+    base = config.load(None)
+    moved = config.with_train(base, seed=3, num_envs=8)
+    assert moved == config.load(None, ["train.seed=3", "train.num_envs=8"])
+    assert moved.agent == base.agent and base.train.seed != 3  # the rest as it was, base kept
+    with pytest.raises(UserError, match="train.total_env_steps"):
+        config.with_train(base, total_env_steps=-5)
+    with pytest.raises(UserError, match="did you mean train.seed"):
+        config.with_train(base, sede=1)
+    with pytest.raises(UserError, match="less than one update"):  # checks across sections too
+        config.with_train(base, total_env_steps=1)
+    assert config.with_seed(config.load(None, ["train.seeds=4"]), 2) == config.load(
+        None, ["train.seed=2"])

@@ -244,9 +244,16 @@ def config_hash(cfg: Config) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+def with_train(cfg: Config, **fields) -> Config:
+    """``cfg`` with these ``[train]`` fields replaced, checked as a config file's would be
+    (``dataclasses.replace`` alone would take any value: the sections check in ``from_dict``)."""
+    data = to_dict(cfg)
+    return from_dict({**data, "train": {**data["train"], **fields}})
+
+
 def with_seed(cfg: Config, seed: int) -> Config:
     """The single-seed config of one member of a ``train.seeds = N`` run."""
-    return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, seed=seed, seeds=1))
+    return with_train(cfg, seed=seed, seeds=1)
 
 
 def describe_fields(sections=SECTIONS, defaults: Config | None = None) -> str:
