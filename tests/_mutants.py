@@ -248,6 +248,10 @@ _VERDICT_EQUIVALENT = (
      _NP64),
     ("summarise", "np.concatenate(survived).astype(None))",
      "the booleans are converted to float64 by mean_ci95 anyway"),
+    ("summarise", '"noise_detection_auroc_pooled": _detection_auroc(runs, paired=None),',
+     "None is falsy: _detection_auroc takes the pooled stats.auroc for it, as for False"),
+    ("summarise", "paired=None),",
+     "None is falsy: _detection_auroc takes the pooled stats.auroc for it, as for False"),
 )
 # Mutants that survive and are not equivalent, each accepted with why no test kills it; they
 # count as not killed in the kill rate.

@@ -158,3 +158,11 @@ def test_too_few_episodes_for_the_seeds_names_eval_seeds():
         settings_from({"episodes": 2, "seeds": 5})
     with pytest.raises(UserError, match=r"multiple of the number of eval.seeds \(2\)"):
         settings_from({"episodes": 3, "seeds": 2})
+
+
+def test_beats_fixed_subtracts_in_float64_whatever_the_rewards_dtype():
+    # float32 rewards (as a sweep returns them) near 1e7, where float32's spacing is 1: the best
+    # fixed reward 1e7 + 0.5 would round to 1e7 in float32 and every difference would move by 0.5
+    rewards = np.float32([1e7 + 1, 1e7 + 2, 1e7 + 4])
+    got = gate.beats_fixed(rewards, 1e7 + 0.5)
+    assert got["mean_minus_fixed"] == pytest.approx((0.5 + 1.5 + 3.5) / 3, abs=1e-9)
