@@ -199,6 +199,12 @@ _SWEEP_EQUIVALENT = (  # (module prefix, function, mutated line)
         "perturbed = depth_to_obs(noisy_depth, jnp.asarray(max_depth, None))",
         "perturbed = depth_to_obs(noisy_depth, jnp.asarray(max_depth, ))")),
     ("bac.eval.sweep.x_", "make_policy_step",
+     "dithered = (dither(noise_key, clean_action, pm.shape[+1], level) if transition is None",
+     "pm is [B, A] in the policy step: shape[+1] is shape[-1]"),
+    ("bac.eval.sweep.x_", "make_policy_step",
+     "new_choice = jnp.where(is_dither, action, jnp.argmax(pm, +1)).astype(jnp.int32)",
+     "pm is [B, A] in the policy step: axis +1 is axis -1"),
+    ("bac.eval.sweep.x_", "make_policy_step",
      "return jnp.where(kind == 0, jnp.square(sigma), 0.0).astype(None)", _X32),
 )
 _VERDICT_EQUIVALENT = (

@@ -418,3 +418,77 @@ def test_returns_keep_the_rewards_dtype():
     td = returns.td_targets(r, v, term, 0.5)
     assert td.dtype == jnp.bfloat16
     np.testing.assert_allclose(np.asarray(td, np.float32), [[2.0, 1.0], [2.0, 2.0], [1.0, 2.0]])
+
+
+# ------------------------------------------------------ the policy step's branches, by hand
+
+W_LIN = np.random.default_rng(7).normal(size=(16 * 16, 3)).astype(np.float32) * 0.5
+
+
+def lin_apply(params, obs, input_var=None):
+    """A linear softmax: the greedy action differs between images. The chosen action's
+    variance reports the known input variance (0 when none is given)."""
+    b = obs.shape[0]
+    p = jax.nn.softmax(obs.reshape(b, -1) @ jnp.asarray(W_LIN), -1)
+    var = jnp.zeros((b,)) if input_var is None else jnp.broadcast_to(input_var, (b,))
+    return p, var[:, None, None] * jnp.eye(3)
+
+
+def _np_greedy(images):
+    return np.argmax(np.asarray(images, np.float64).reshape(len(images), -1) @ W_LIN, -1)
+
+
+@pytest.mark.parametrize("clip", [True, False])
+def test_policy_step_normalised_noise_greedy_rows_and_known_variance(clip):
+    """The normalised Gaussian branch draws N(0, level^2) and clips only when eval.clip says so;
+    the perturbed greedy action is each row's own argmax (int32); a corruption's image has no
+    known variance (0), the Gaussian's is level^2."""
+    sigma = 0.3
+    settings = ev.EvalSettings(episodes=2, max_steps=4, seeds=(0,), gaussian_sigmas=(sigma,),
+                               fgsm_epsilons=(), pgd_epsilons=(), noise_space="normalised",
+                               clip=clip, propagate_noise=True, occlusion_levels=(0.25,))
+    step = jax.jit(sweep.make_policy_step(ev.Model("bayes", lin_apply, None, greedy), settings))
+    n = 64
+    base = np.random.default_rng(3).uniform(0.3, 0.7, (n, 16, 16, 1)).astype(np.float32)
+    base[:, :, :2] = 0.01  # columns near the ends, where a clip bites
+    base[:, :, -2:] = 0.99
+    obs = jnp.asarray(base)
+    out = step(None, jax.random.PRNGKey(2), obs, jnp.full((n,), sigma), jnp.int32(0))
+    seen = np.asarray(out.observed, np.float64)
+    noise = seen - base
+    # the applied noise's spread against numpy's draws through the same clip (or none)
+    z = np.random.default_rng(0).normal(size=(50,) + base.shape) * sigma
+    want = (np.clip(base + z, 0.0, 1.0) if clip else base + z) - base
+    assert abs(noise.std() - want.std()) < 0.03 * want.std(), (noise.std(), want.std())
+    if clip:
+        assert seen.min() >= 0.0 and seen.max() <= 1.0
+    else:
+        assert seen.min() < -0.3 and seen.max() > 1.3  # N(0, 0.3^2) from 0.01 and 0.99
+        assert abs(noise.std() - sigma) < 4 * sigma / np.sqrt(2 * noise.size)
+    new_choice = np.asarray(out.new_choice)
+    assert new_choice.dtype == np.int32
+    np.testing.assert_array_equal(new_choice, _np_greedy(seen))
+    assert len(set(new_choice.tolist())) > 1  # the rows differ: a flattened argmax would not
+    np.testing.assert_array_equal(np.asarray(out.clean_greedy), _np_greedy(base))
+    np.testing.assert_array_equal(np.asarray(out.changed), new_choice != _np_greedy(base))
+    np.testing.assert_allclose(np.asarray(out.action_var), sigma**2, rtol=1e-6)
+    occ = step(None, jax.random.PRNGKey(2), obs, jnp.full((n,), 0.25),
+               jnp.int32(PERTURBATIONS.index("occlusion")))
+    assert not np.array_equal(np.asarray(occ.observed), base)  # a perturbed image...
+    np.testing.assert_array_equal(np.asarray(occ.action_var), 0.0)  # ...of no known variance
+
+
+def test_policy_step_dither_follows_the_flip_matrix():
+    """eval.dither_rule = "flip_matrix": the dithered action is drawn from the clean action's
+    row of the matrix (here a cyclic permutation: a -> a + 1 always), not at the level's rate."""
+    settings = ev.EvalSettings(episodes=2, max_steps=4, seeds=(0,), gaussian_sigmas=(0.1,),
+                               fgsm_epsilons=(), pgd_epsilons=(), noise_space="normalised")
+    step = jax.jit(sweep.make_policy_step(ev.Model("det", lin_apply, None, greedy), settings))
+    base = np.random.default_rng(4).uniform(0.0, 1.0, (32, 16, 16, 1)).astype(np.float32)
+    cycle = jnp.asarray(np.roll(np.eye(3), 1, axis=1), jnp.float32)  # row a: all mass on a + 1
+    out = step(None, jax.random.PRNGKey(5), jnp.asarray(base), jnp.zeros((32,)),
+               jnp.int32(PERTURBATIONS.index("dither")), cycle)
+    clean = _np_greedy(base)
+    assert len(set(clean.tolist())) > 1
+    np.testing.assert_array_equal(np.asarray(out.action), (clean + 1) % 3)
+    np.testing.assert_array_equal(np.asarray(out.changed), True)
