@@ -1,7 +1,10 @@
 """The Gymnasium adapter (envs.gym): Gymnasium's own checker, a 1000-step vector smoke test with
 the documented NEXT_STEP autoreset, and SAME_STEP against the functional env run directly."""
 
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -9,6 +12,7 @@ import pytest
 
 gymnasium = pytest.importorskip("gymnasium")
 
+from _subproc import clean_env  # noqa: E402
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 from gymnasium.vector import AutoresetMode  # noqa: E402
 
@@ -28,6 +32,16 @@ def _can_render(env) -> bool:
 
 @pytest.mark.heavy
 def test_single_env_passes_gymnasiums_checker():
+    # In a fresh process: in one that had run the env tests' programs first, MuJoCo's EGL
+    # renderer aborted the whole process (seen under pytest's fd capture, at any XLA level).
+    proc = subprocess.run([sys.executable, "-c", "import test_gym; test_gym.check_single_env()"],
+                          cwd=Path(__file__).parent, capture_output=True, text=True, timeout=600,
+                          env=clean_env(PYTHONPATH=str(Path(__file__).resolve().parents[1])))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+
+
+def check_single_env():
+    """Gymnasium's checker on one registered env, its render, and its episode end."""
     # a registered id: the "module:" part imports envs.gym, which registers bac/*-v0
     env = gymnasium.make("envs.gym:bac/Empty-v0", render_size=(64, 48), **SMALL)
     assert env.spec.id == "bac/Empty-v0" and env.unwrapped.spec.kwargs["name"] == "empty"
