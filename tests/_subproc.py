@@ -8,7 +8,7 @@ import os
 # every launch compiles its programs from scratch, and the tests' XLA flags, without which it
 # would compile other programs than the test process (slower, and not bit for bit the same).
 SESSION_VARS = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
-              "XLA_FLAGS")
+                "XLA_FLAGS")
 
 
 def clean_env(**extra: str) -> dict[str, str]:

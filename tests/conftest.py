@@ -50,9 +50,12 @@ Path(os.environ["JAX_COMPILATION_CACHE_DIR"]).mkdir(parents=True, exist_ok=True)
 # two fusions, and the sweep's sigma = 0 rows must equal the clean ones bit for bit
 # (test_evaluate's noise-detection AUROC of 1/2). BAC_TEST_XLA_OPT=1 runs the suite at XLA's
 # default level, the one users run.
+# A level the caller's XLA_FLAGS already names is kept (the project's own flag merge).
 if os.environ.get("BAC_TEST_XLA_OPT", "0").strip() != "1":
-    os.environ["XLA_FLAGS"] = " ".join([*os.environ.get("XLA_FLAGS", "").split(),
-                                        "--xla_backend_optimization_level=1"])
+    from bac.base import xla_flags
+
+    os.environ["XLA_FLAGS"] = xla_flags.with_defaults(
+        os.environ.get("XLA_FLAGS", ""), ("--xla_backend_optimization_level=1",))
 
 
 def pytest_configure(config):
@@ -73,9 +76,9 @@ def pytest_collection_modifyitems(config, items):
 
     The slow tests go first, then the heavy ones, so that the short ones fill the workers' idle
     ends instead of one long test running alone at the end (a stable sort: the order is
-    otherwise unchanged). The
-    tests of one shared run form one xdist group (``--dist loadgroup``): one worker computes
-    the run and uses it, while the others go on with other tests instead of waiting for it.
+    otherwise unchanged). The tests of one shared run form one xdist group (``--dist
+    loadgroup``): one worker computes the run and uses it, while the others go on with other
+    tests instead of waiting for it.
     A test that needs a shared run is end to end, so it is marked slow too (``make check``
     leaves it out; ``make test`` and CI run it).
     """
